@@ -1,0 +1,26 @@
+"""minihil: a small, readable reference implementation of HIL-SERL.
+
+The C controller (minihil/controller.c) is compiled at install time by cffi in API mode;
+see minihil/_build_controller.py.
+"""
+from setuptools import find_packages, setup
+
+setup(
+    name="minihil",
+    version="0.1.0",
+    description="A small, readable reference implementation of HIL-SERL (Luo et al. 2024)",
+    python_requires=">=3.10",
+    packages=find_packages(include=["minihil", "minihil.*"]),
+    package_data={"minihil": ["controller.c", "controller.h", "weights/*.npz"]},
+    install_requires=[
+        "numpy>=1.24",
+        "cffi>=1.15",
+        # The C extension is compiled against this mujoco's headers; minihil checks the
+        # version at import and says how to rebuild when it differs.
+        "mujoco>=4.0.1,<4.1",
+        "pillow>=9.0",
+    ],
+    extras_require={"test": ["pytest>=7"]},
+    setup_requires=["cffi>=1.15"],
+    cffi_modules=["minihil/_build_controller.py:ffibuilder"],
+)
