@@ -1,0 +1,119 @@
+"""Adam (Kingma & Ba 2015) over one flat buffer, and the Polyak (soft) target-network update.
+
+Design: ``Adam(params)`` copies every parameter into ONE contiguous float32 array and makes each
+``param.data`` a view into it; it does the same for the gradients (``param._gbuf``). The backward
+pass then writes gradients straight into those views, and one Adam step is a handful of in-place
+vector operations over all the weights at once, instead of a dozen small operations per tensor.
+Anything that keeps using ``param.data`` (modules, load_state_dict, polyak_update) sees the same
+memory, so nothing else needs to know. Hold ``param.data``, not an old copy of it, after creating
+the optimizer.
+
+This file knows nothing about the autodiff: parameters are objects with ``.data`` (ndarray),
+``._gbuf`` (ndarray of the same shape), ``._has_grad`` (bool) and ``.name``.
+"""
+import numpy as np
+
+
+def pack_parameters(params):
+    """Move params into one flat data buffer and one flat gradient buffer (views keep shapes).
+    Returns (params without duplicates, flat data (N,), flat grad (N,))."""
+    unique, seen = [], set()
+    for p in params:
+        if id(p) not in seen:
+            seen.add(id(p))
+            unique.append(p)
+    if not unique:
+        raise ValueError("pack_parameters: got an empty parameter list")
+    dtypes = {p.data.dtype for p in unique}
+    if len(dtypes) != 1:
+        raise ValueError(f"pack_parameters: parameters have mixed dtypes {sorted(map(str, dtypes))}")
+    dtype = dtypes.pop()
+    n = sum(p.data.size for p in unique)
+    data, grad = np.empty(n, dtype), np.zeros(n, dtype)
+    offset = 0
+    for p in unique:
+        size, shape = p.data.size, p.data.shape
+        view, gview = data[offset:offset + size].reshape(shape), grad[offset:offset + size].reshape(shape)
+        view[...] = p.data
+        gview[...] = p._gbuf
+        p.data, p._gbuf = view, gview
+        offset += size
+    return unique, data, grad
+
+
+class Adam:
+    """Adam with bias correction:  m = b1 m + (1-b1) g;  v = b2 v + (1-b2) g^2;
+    w -= lr * (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps).
+    A parameter that received no gradient since zero_grad() counts as gradient 0.
+    A non-finite gradient raises ValueError naming the parameter, before anything is changed."""
+
+    def __init__(self, params, lr=3e-4, betas=(0.9, 0.999), eps=1e-8):
+        if not lr > 0:
+            raise ValueError(f"Adam: lr must be positive, got {lr}")
+        self.params, self._data, self._grad = pack_parameters(list(params))
+        self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
+        self.m, self.v = np.zeros_like(self._data), np.zeros_like(self._data)
+        self._tmp = np.empty_like(self._data)
+        self.t = 0
+
+    def zero_grad(self):
+        for p in self.params:
+            p._has_grad = False
+
+    def _check(self):
+        for p in self.params:
+            if p.data.base is not self._data or p._gbuf.base is not self._grad:
+                raise RuntimeError(f"Adam: parameter {p.name!r} no longer lives in this optimizer's buffer "
+                                   f"(was it given to another optimizer, or its .data replaced?)")
+            if not p._has_grad:
+                p._gbuf.fill(0)
+        g = self._grad
+        if not np.isfinite(np.dot(g, g)):  # one fast pass; inf/nan anywhere makes it non-finite
+            for p in self.params:
+                if not np.all(np.isfinite(p._gbuf)):
+                    raise ValueError(f"Adam: parameter {p.name!r} (shape {p.data.shape}) has a non-finite "
+                                     f"gradient (nan or inf); no weights were changed")
+
+    def step(self):
+        self._check()
+        self.t += 1
+        g, m, v, tmp = self._grad, self.m, self.v, self._tmp
+        np.subtract(g, m, out=tmp)          # m += (1 - b1) (g - m)
+        tmp *= 1 - self.b1
+        m += tmp
+        np.multiply(g, g, out=tmp)          # v += (1 - b2) (g^2 - v)
+        tmp -= v
+        tmp *= 1 - self.b2
+        v += tmp
+        np.sqrt(v, out=tmp)                 # tmp = sqrt(v_hat) + eps
+        tmp *= 1 / np.sqrt(1 - self.b2 ** self.t)
+        tmp += self.eps
+        np.divide(m, tmp, out=tmp)          # tmp = m / (sqrt(v_hat) + eps)
+        tmp *= -self.lr / (1 - self.b1 ** self.t)
+        self._data += tmp
+
+    def state_dict(self):
+        """Adam's moments and step count, e.g. for checkpoints: dict of arrays."""
+        return {"m": self.m.copy(), "v": self.v.copy(), "t": np.array(self.t)}
+
+    def load_state_dict(self, state):
+        if state["m"].shape != self.m.shape or state["v"].shape != self.v.shape:
+            raise ValueError(f"Adam.load_state_dict: moments of shape {state['m'].shape}, expected {self.m.shape}")
+        self.m[...], self.v[...], self.t = state["m"], state["v"], int(state["t"])
+
+
+def polyak_update(target, source, tau):
+    """Soft target update  target <- (1 - tau) target + tau source,  in place, per parameter.
+    target, source: Modules with the same parameter names and shapes (or lists of parameters)."""
+    if not 0.0 <= tau <= 1.0:
+        raise ValueError(f"polyak_update: tau must be in [0, 1], got {tau}")
+    t_params = target.named_parameters() if hasattr(target, "named_parameters") else dict(enumerate(target))
+    s_params = source.named_parameters() if hasattr(source, "named_parameters") else dict(enumerate(source))
+    if list(t_params) != list(s_params):
+        raise ValueError(f"polyak_update: target parameters {list(t_params)} differ from source {list(s_params)}")
+    for k, t in t_params.items():
+        s = s_params[k]
+        if t.data.shape != s.data.shape:
+            raise ValueError(f"polyak_update: {k} has shape {t.data.shape} in target, {s.data.shape} in source")
+        t.data *= 1.0 - tau
+        t.data += tau * s.data
