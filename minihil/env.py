@@ -10,6 +10,10 @@ import minihil  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is imported)
 import mujoco
 import numpy as np
 
+from minihil import se3
+from minihil.controller import Controller, ControllerParams
+from minihil.spaces import Box
+
 TASKS = ("flip", "insert")
 
 # Home postures (rad). Both keep the elbow well bent and the wrist away from its limits, so the
@@ -39,12 +43,12 @@ def _tool_xml(task):
     if task == "insert":
         px, py, pz = PEG_HALF
         return f"""
-          <site name="ft_site" pos="0 0 0" size="0.005" rgba="1 0 0 0"/>
+          <site name="ft_site" pos="0 0 0" size="0.005" group="3"/>
           <geom name="gripper" type="box" size="0.04 0.012 0.02" pos="0 0 0.02" rgba="0.2 0.2 0.2 1"
                 contype="0" conaffinity="0" mass="0.5"/>
           <geom name="peg" type="box" size="{px} {py} {pz}" pos="0 0 {0.04 + pz}"
                 rgba="0.1 0.5 0.1 1" mass="0.05" friction="0.3 0.005 0.0001"/>
-          <site name="tcp" pos="0 0 {0.04 + 2 * pz}" size="0.004" rgba="1 1 0 1"/>
+          <site name="tcp" pos="0 0 {0.04 + 2 * pz}" size="0.004" group="3"/>
           <camera name="wrist" pos="0.07 0 0" xyaxes="0 -1 0 -0.864 0 -0.504" fovy="60"/>
         """
     if task == "flip":
@@ -53,7 +57,7 @@ def _tool_xml(task):
         # Flange z points forward (world +x); the tcp frame sits at the pan centre with its z axis
         # along the pan normal (world up at home) and its x axis forward.
         return f"""
-          <site name="ft_site" pos="0 0 0" size="0.005" rgba="1 0 0 0"/>
+          <site name="ft_site" pos="0 0 0" size="0.005" group="3"/>
           <geom name="handle" type="capsule" fromto="0 0 0 0 0 {PAN_HANDLE - h}" size="0.012"
                 rgba="0.2 0.2 0.2 1" mass="0.2" contype="0" conaffinity="0"/>
           <!-- pan frame: x = flange z (forward), z = pan normal (world up at home) -->
@@ -64,7 +68,7 @@ def _tool_xml(task):
             <geom name="wall_nx" {wall} size="0.004 {h} 0.015" pos="{-h} 0 0.011"/>
             <geom name="wall_py" {wall} size="{h} 0.004 0.015" pos="0 {h} 0.011"/>
             <geom name="wall_ny" {wall} size="{h} 0.004 0.015" pos="0 {-h} 0.011"/>
-            <site name="tcp" pos="0 0 0" size="0.004" rgba="1 1 0 1"/>
+            <site name="tcp" pos="0 0 0" size="0.004" group="3"/>
             <camera name="wrist" pos="-0.2 0 0.12" xyaxes="0 -1 0 0.643 0 0.766" fovy="70"/>
           </body>
         """
@@ -88,7 +92,8 @@ def _scene_xml(task):
             <geom name="slot_nx" {block} size="{wt / 2} {gy + wt} {d / 2}" pos="{-gx - wt / 2} 0 {-d / 2}"/>
             <geom name="slot_py" {block} size="{gx} {wt / 2} {d / 2}" pos="0 {gy + wt / 2} {-d / 2}"/>
             <geom name="slot_ny" {block} size="{gx} {wt / 2} {d / 2}" pos="0 {-gy - wt / 2} {-d / 2}"/>
-            <site name="slot_bottom" pos="0 0 {-d}" size="0.003" rgba="1 0 1 1"/>
+            <!-- the frame the tcp must reach: slot bottom centre, axes as the tcp's at home -->
+            <site name="slot_bottom" pos="0 0 {-d}" quat="0 0 1 0" size="0.003" group="3"/>
           </body>
           <camera name="side" pos="0.5 -0.35 0.15" xyaxes="1 0 0 0 0.275 0.962" fovy="45"/>
         """
@@ -192,3 +197,372 @@ def arm_xml(task: str = "insert") -> str:
 def build_model(task: str = "insert") -> mujoco.MjModel:
     """Compile ``arm_xml(task)``: an ``MjModel`` with nq = 7 (insert) or 7 + 7 (flip)."""
     return mujoco.MjModel.from_xml_string(arm_xml(task))
+
+
+# ---------------------------------------------------------------------------------------------
+# Task settings (SI units). The paper's table values are marked.
+# ---------------------------------------------------------------------------------------------
+CONTROL_HZ = 10.0          # policy rate (paper: "Environment update frequency 10 HZ")
+N_SUBSTEPS = 100           # 1 kHz controller ticks per policy step (paper: 1000 Hz real-time layer)
+MAX_STEPS = 100            # paper: "Max episode length 100 environment steps" (both tasks)
+
+# insert: twist action scale, start randomisation (paper: "4 cm in x and y, 6 deg in rz"), success.
+INSERT_V_MAX = 0.1                  # m/s at action 1 (1 cm per step)
+INSERT_W_MAX = 0.3                  # rad/s at action 1 (1.7 deg per step)
+INSERT_START_XY = 0.02              # start tcp uniform in +-2 cm (x, y) around the slot axis
+INSERT_START_YAW = np.deg2rad(3.0)  # and +-3 deg about the vertical
+INSERT_START_HEIGHT = 0.03          # peg tip this far above the slot opening
+INSERT_REF_LEASH = (0.02, 0.2)      # the reference stays within 2 cm / 0.2 rad of the measured pose
+INSERT_SEAT_TOL = 0.003             # success: tip within 3 mm of the slot bottom, inside the slot
+
+# flip: wrench action scale, object placement, success and failure.
+FLIP_F_MAX = 40.0                   # N for |F_x|, |F_z| at action 1
+FLIP_TAU_MAX = 6.0                  # N m for |tau_y| at action 1
+FLIP_SPOT = 0.035                   # object centre uniform in +-3.5 cm (x, y) on the pan
+FLIP_FLIPPED_COS = -0.9             # success: object normal . pan normal below this (> 154 deg)
+FLIP_REST_SPEED = 0.15              # success: object speed relative to the pan below this, m/s
+FLIP_DROP_HEIGHT = 0.08             # failure: object centre this far below the pan surface
+
+
+def _flip_params(q_home):
+    """Flip runs the wrench law with a weak spring (soft impedance) that brings the pan back home
+    between tosses; the policy's feedforward wrench dominates it (40 N vs at most 5 N)."""
+    return ControllerParams(mode="impedance", kp_pos=100.0, kd_pos=15.0, kp_rot=3.0, kd_rot=0.3,
+                            delta_pos=0.05, delta_rot=0.3, kp_null=10.0, kd_null=2.0,
+                            q_null=q_home)
+
+
+def _insert_params(q_home):
+    """Insert runs the impedance law with reference limiting (the controller's defaults:
+    1000 N/m, 1 cm limit, so the spring pushes with at most 10 N)."""
+    return ControllerParams(mode="impedance", q_null=q_home)
+
+
+# ---------------------------------------------------------------------------------------------
+# The environment
+# ---------------------------------------------------------------------------------------------
+def make(task: str, obs: str = "state", image_size: int = 64, cameras=None, backend: str = "c",
+         max_steps: int = MAX_STEPS, seed=None) -> "Env":
+    """Build an environment.
+
+    task: "flip" or "insert".
+    obs: "state" (vectors only, with the object's / target's pose relative to the end effector)
+        or "pixels" (vectors without it, plus uint8 (image_size, image_size, 3) images).
+    image_size: side of the square camera images, pixels (the paper crops to 128).
+    cameras: camera names for pixel observations; default ("wrist", "side").
+    backend: controller backend, "c" (fast) or "numpy" (reference).
+    max_steps: episode length before truncation (paper: 100).
+    seed: seeds the env's own np.random.Generator (reset(seed) reseeds it).
+    """
+    return Env(task, obs=obs, image_size=image_size, cameras=cameras, backend=backend,
+               max_steps=max_steps, seed=seed)
+
+
+class Env:
+    """A Gymnasium-style robot environment without gymnasium (see ``make``)."""
+
+    dt = 1.0 / CONTROL_HZ
+
+    def __init__(self, task, obs="state", image_size=64, cameras=None, backend="c",
+                 max_steps=MAX_STEPS, seed=None):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
+        if obs not in ("state", "pixels"):
+            raise ValueError(f"obs must be 'state' or 'pixels', got {obs!r}")
+        if int(image_size) < 8 or int(image_size) > 480:
+            raise ValueError(f"image_size must be in 8..480 pixels, got {image_size!r}")
+        if int(max_steps) < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
+        self.task, self.obs_mode, self.max_steps = task, obs, int(max_steps)
+        self.image_size = int(image_size)
+        self.model = build_model(task)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.q_home = HOME_Q[task].copy()
+        mujoco.mj_resetDataKeyframe(m, self.data, 0)
+        params = _flip_params(self.q_home) if task == "flip" else _insert_params(self.q_home)
+        self.controller = Controller(m, self.data, "tcp", N_ARM, params, backend=backend)
+        self._site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
+        self._rng = np.random.default_rng(seed)
+        self._vel6 = np.zeros(6)
+        self._t = None                       # step counter; None until the first reset
+        self._p0, self._R0 = np.zeros(3), np.eye(3)
+        if task == "flip":
+            self._obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "pancake")
+            self._obj_qpos = m.jnt_qposadr[m.body_jntadr[self._obj]]
+            self._obj_dof = m.jnt_dofadr[m.body_jntadr[self._obj]]
+            self.action_space = Box((3,), np.float32, -1.0, 1.0)
+        else:
+            self._slot_bottom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "slot_bottom")
+            self._ft = (m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")],
+                        m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")])
+            self._ft_bias = np.zeros(6)
+            self._ref_pos, self._ref_R = np.zeros(3), np.eye(3)
+            self.action_space = Box((6,), np.float32, -1.0, 1.0)
+        # Cameras: one renderer, reused for every camera and step; none at all in state mode.
+        self.cameras = tuple(cameras) if cameras is not None else ("wrist", "side")
+        self._renderer, self._cam_ids, self._gif_renderer = None, (), None
+        if obs == "pixels":
+            ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras]
+            if not self.cameras or min(ids) < 0:
+                raise ValueError(f"cameras must be a non-empty subset of ('wrist', 'side'), "
+                                 f"got {cameras!r}")
+            self._cam_ids = tuple(ids)
+            self._renderer = mujoco.Renderer(m, self.image_size, self.image_size)
+        self.observation_space = self._make_observation_space()
+
+    # -- spaces --------------------------------------------------------------------------------
+    def _make_observation_space(self):
+        vec = lambda n: Box((n,), np.float32, -np.inf, np.inf)  # noqa: E731
+        space = {"tcp_pose": vec(7), "tcp_vel": vec(6)}
+        if self.task == "flip":
+            space.update(q=vec(N_ARM), dq=vec(N_ARM))
+            if self.obs_mode == "state":
+                space["object_pose"] = vec(9)
+        else:
+            space.update(tcp_force=vec(3), tcp_torque=vec(3))
+            if self.obs_mode == "state":
+                space["target_pose"] = vec(7)
+        if self.obs_mode == "pixels":
+            for c in self.cameras:
+                space[c] = Box((self.image_size, self.image_size, 3), np.uint8, 0, 255)
+        return space
+
+    # -- frames --------------------------------------------------------------------------------
+    def tcp_pose_world(self):
+        """(pos (3,), R (3, 3)) of the tcp site in the world (base) frame, copies."""
+        return self.data.site_xpos[self._site].copy(), self.data.site_xmat[self._site].reshape(3, 3).copy()
+
+    def _in_tcp_frame(self, pos, R):
+        """Pose of a world-frame (pos, R) seen from the current tcp frame: (pos (3,), quat (4,))."""
+        p, Rt = self.tcp_pose_world()
+        return Rt.T @ (pos - p), se3.mat_to_quat(Rt.T @ R)
+
+    # -- API -----------------------------------------------------------------------------------
+    def reset(self, seed=None):
+        """Start an episode: (obs, info). ``seed`` reseeds the env's generator; None continues it."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        if self.task == "flip":
+            self._reset_flip()
+        else:
+            self._reset_insert()
+        mujoco.mj_forward(m, d)
+        self._p0, self._R0 = self.tcp_pose_world()   # T_{b0}: the episode's first tcp frame
+        if self.task == "insert":
+            self._ft_bias = self._raw_ft()           # zero the F/T sensor, as on a real robot
+        self._t = 0
+        return self._observe(), {"success": self._success()}
+
+    def step(self, action):
+        """Apply one action for 0.1 s: (obs, reward, terminated, truncated, info).
+
+        reward is 1.0 on the step that succeeds, else 0.0. terminated: success, or (flip only)
+        the object fell off the pan (info["dropped"]). truncated: max_steps reached.
+        """
+        if self._t is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"{self.task} action must have shape {self.action_space.shape}, "
+                             f"got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a}")
+        a = np.clip(a, -1.0, 1.0)
+        if self.task == "flip":
+            self._apply_flip(a)
+        else:
+            self._apply_insert(a)
+        self.controller.run(N_SUBSTEPS)
+        mujoco.mj_forward(self.model, self.data)  # derived quantities for the state after the step
+        self._t += 1
+        success = self._success()
+        dropped = self.task == "flip" and self._dropped()
+        truncated = self._t >= self.max_steps and not success
+        info = {"success": success}
+        if self.task == "flip":
+            info["dropped"] = dropped
+        return self._observe(), float(success), bool(success or dropped), bool(truncated), info
+
+    def render(self, width=320, height=240, camera="side"):
+        """An RGB frame (height, width, 3) uint8 of the scene, for GIFs (not a policy input)."""
+        if self._gif_renderer is None or self._gif_renderer.width != width or self._gif_renderer.height != height:
+            if self._gif_renderer is not None:
+                self._gif_renderer.close()
+            self._gif_renderer = mujoco.Renderer(self.model, height, width)
+        self._gif_renderer.update_scene(self.data, camera=camera)
+        return self._gif_renderer.render()
+
+    def close(self):
+        """Free the renderers (the env can still step in state mode afterwards)."""
+        for r in (self._renderer, self._gif_renderer):
+            if r is not None:
+                r.close()
+        self._renderer = self._gif_renderer = None
+
+    def expert_state(self):
+        """Privileged ground truth for scripted experts only (policies never see it): a dict."""
+        p, R = self.tcp_pose_world()
+        if self.task == "flip":
+            obj_p, obj_R = self._obj_world()
+            rel_p, rel_q = self._in_tcp_frame(obj_p, obj_R)
+            return {"object_pos": rel_p, "object_quat": rel_q,
+                    "object_normal_cos": float(obj_R[:, 2] @ R[:, 2]),
+                    "object_vel": self.data.qvel[self._obj_dof:self._obj_dof + 3].copy(),
+                    "tcp_pos": p, "tcp_R": R, "tcp_pos_rel": self._R0.T @ (p - self._p0),
+                    "t": self._t}
+        bottom = self.data.site_xpos[self._slot_bottom].copy()
+        rel_p, rel_q = self._in_tcp_frame(bottom, self.data.site_xmat[self._slot_bottom].reshape(3, 3))
+        return {"slot_bottom_in_tcp": rel_p, "slot_quat_in_tcp": rel_q,
+                "slot_bottom": bottom, "tcp_pos": p, "tcp_R": R,
+                "t": self._t}
+
+    # -- observations ----------------------------------------------------------------------------
+    def _observe(self):
+        m, d = self.model, self.data
+        p, R = self.tcp_pose_world()
+        rel_p, rel_q = se3.relative_pose(self._p0, se3.mat_to_quat(self._R0), p, se3.mat_to_quat(R))
+        # MuJoCo gives (angular, linear) in the site frame; we use (v, w) like the twists.
+        mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self._site, self._vel6, 1)
+        obs = {"tcp_pose": np.concatenate([rel_p, rel_q]).astype(np.float32),
+               "tcp_vel": np.concatenate([self._vel6[3:], self._vel6[:3]]).astype(np.float32)}
+        if self.task == "flip":
+            obs["q"] = d.qpos[:N_ARM].astype(np.float32)
+            obs["dq"] = d.qvel[:N_ARM].astype(np.float32)
+            if self.obs_mode == "state":
+                # Position, then the object's x and z axes, all in the tcp frame: a continuous
+                # rotation representation (a quaternion's sign jumps near the 180 deg of a flip).
+                p, R = self.tcp_pose_world()
+                obj_p, obj_R = self._obj_world()
+                obj_R = R.T @ obj_R
+                obs["object_pose"] = np.concatenate([R.T @ (obj_p - p), obj_R[:, 0], obj_R[:, 2]]).astype(np.float32)
+        else:
+            ft = self._raw_ft() - self._ft_bias
+            obs["tcp_force"] = ft[:3].astype(np.float32)
+            obs["tcp_torque"] = ft[3:].astype(np.float32)
+            if self.obs_mode == "state":
+                tp, tq = self._in_tcp_frame(d.site_xpos[self._slot_bottom],
+                                            d.site_xmat[self._slot_bottom].reshape(3, 3))
+                obs["target_pose"] = np.concatenate([tp, tq]).astype(np.float32)
+        for name, cam in zip(self.cameras if self._renderer else (), self._cam_ids):
+            self._renderer.update_scene(d, camera=cam)
+            obs[name] = self._renderer.render()
+        return obs
+
+    # -- flip ----------------------------------------------------------------------------------
+    def _obj_world(self):
+        return self.data.xpos[self._obj].copy(), self.data.xmat[self._obj].reshape(3, 3).copy()
+
+    def _reset_flip(self):
+        """Scripted reset: arm at home (no randomisation, as in the paper), the object lying on
+        the pan at a random spot, then 0.3 s for both to settle."""
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        p, R = self.tcp_pose_world()
+        spot = self._rng.uniform(-FLIP_SPOT, FLIP_SPOT, size=2)
+        a = self._obj_qpos
+        d.qpos[a:a + 3] = p + R @ np.array([spot[0], spot[1], PANCAKE_HALF_THICKNESS + 5e-4])
+        d.qpos[a + 3:a + 7] = se3.mat_to_quat(R)
+        d.qvel[:] = 0.0
+        self.controller.set_impedance_target(p, se3.mat_to_quat(R))   # the weak spring's anchor
+        self.controller.set_wrench(np.zeros(6))
+        self.controller.run(3 * N_SUBSTEPS)
+
+    def _apply_flip(self, a):
+        """Action (F_x, F_z, tau_y) in the tcp frame, normalised -> world-frame feedforward wrench."""
+        _, R = self.tcp_pose_world()
+        f_b = np.array([a[0] * FLIP_F_MAX, 0.0, a[1] * FLIP_F_MAX])   # N, tcp frame
+        tau_b = np.array([0.0, a[2] * FLIP_TAU_MAX, 0.0])              # N m, tcp frame
+        self.controller.set_wrench(np.concatenate([R @ f_b, R @ tau_b]))
+
+    def _flip_relative(self):
+        """Object position in the tcp frame (3,), cos(normal angle), relative speed m/s."""
+        p, R = self.tcp_pose_world()
+        obj_p, obj_R = self._obj_world()
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._site,
+                                 self._vel6, 0)
+        v_obj = self.data.qvel[self._obj_dof:self._obj_dof + 3]
+        return R.T @ (obj_p - p), float(obj_R[:, 2] @ R[:, 2]), float(np.linalg.norm(v_obj - self._vel6[3:]))
+
+    def _dropped(self):
+        rel, _, _ = self._flip_relative()
+        return bool(rel[2] < -FLIP_DROP_HEIGHT)
+
+    # -- insert --------------------------------------------------------------------------------
+    def _solve_ik(self, pos, R, iters=100):
+        """Damped least-squares IK for the tcp from the home posture: joint angles (7,)."""
+        m, d = self.model, self.data
+        q = self.q_home.copy()
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        for _ in range(iters):
+            d.qpos[:N_ARM] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            p, Rt = self.tcp_pose_world()
+            e = np.concatenate([pos - p, se3.mat_to_rotvec(R @ Rt.T)])    # (6,)
+            if np.linalg.norm(e) < 1e-7:
+                break
+            mujoco.mj_jacSite(m, d, jacp, jacr, self._site)
+            J = np.concatenate([jacp[:, :N_ARM], jacr[:, :N_ARM]])        # (6, 7)
+            q = q + J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), e)
+        return q
+
+    def _reset_insert(self):
+        """Scripted reset: the peg above the slot, offset uniformly by +-2 cm in x, y and +-3 deg
+        in yaw (paper: 4 cm, 6 deg ranges), placed there by IK and held by the impedance law."""
+        m, d = self.model, self.data
+        dx, dy = self._rng.uniform(-INSERT_START_XY, INSERT_START_XY, size=2)
+        yaw = self._rng.uniform(-INSERT_START_YAW, INSERT_START_YAW)
+        c, s = np.cos(yaw), np.sin(yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.diag([-1.0, 1.0, -1.0])
+        pos = np.array(SLOT_POS) + np.array([dx, dy, INSERT_START_HEIGHT])
+        q = self._solve_ik(pos, R)
+        d.qpos[:N_ARM] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_kinematics(m, d)
+        self._ref_pos, self._ref_R = self.tcp_pose_world()
+        self.controller.set_impedance_target(self._ref_pos, se3.mat_to_quat(self._ref_R))
+        self.controller.set_wrench(np.zeros(6))
+        self.controller.run(20)   # 20 ms so that the wrist sensor reads the held peg's weight
+
+    def _apply_insert(self, a):
+        """Action = body twist (v, w) in the current tcp frame, normalised. It moves the impedance
+        reference: V_s = Ad_{T_bt} V_b (HIL-SERL appendix), T_ref <- exp([V_s] dt) T_ref."""
+        p, R = self.tcp_pose_world()
+        T, T_ref = np.eye(4), np.eye(4)
+        T[:3, :3], T[:3, 3] = R, p
+        T_ref[:3, :3], T_ref[:3, 3] = self._ref_R, self._ref_pos
+        V_b = np.concatenate([a[:3] * INSERT_V_MAX, a[3:] * INSERT_W_MAX])   # (6,) m/s, rad/s
+        T_ref = se3.twist_exp(se3.adjoint(T) @ V_b, self.dt) @ T_ref
+        # Anti-windup: a reference pushed into a wall stops a leash's length from the tcp, so
+        # the policy need not undo seconds of pushing (the controller's own limit bounds force).
+        lin, ang = INSERT_REF_LEASH
+        self._ref_pos = p + np.clip(T_ref[:3, 3] - p, -lin, lin)
+        e = se3.mat_to_rotvec(T_ref[:3, :3] @ R.T)
+        n = np.linalg.norm(e)
+        self._ref_R = (se3.rotvec_to_mat(e * (ang / n)) @ R) if n > ang else T_ref[:3, :3]
+        self.controller.set_impedance_target(self._ref_pos, se3.mat_to_quat(self._ref_R))
+
+    def _raw_ft(self):
+        """Wrist force (N) and torque (N m) in the tcp frame's axes, (6,)."""
+        f, t = self._ft
+        return np.concatenate([self.data.sensordata[f:f + 3], self.data.sensordata[t:t + 3]])
+
+    def _insert_tip_in_slot(self):
+        """Peg tip (the tcp) relative to the slot bottom centre, slot axes = world axes: (3,)."""
+        return self.data.site_xpos[self._site] - self.data.site_xpos[self._slot_bottom]
+
+    # -- success ---------------------------------------------------------------------------------
+    def _success(self):
+        """Ground truth. flip: the object turned over (normals opposite within ~25 deg), inside
+        the pan's walls, near its floor and at rest relative to it. insert: the peg tip within
+        3 mm of the slot bottom and inside the slot opening."""
+        if self.task == "flip":
+            rel, cos, speed = self._flip_relative()
+            return bool(cos < FLIP_FLIPPED_COS and abs(rel[0]) < PAN_HALF and abs(rel[1]) < PAN_HALF
+                        and -0.005 < rel[2] < 0.03 and speed < FLIP_REST_SPEED)
+        e = self._insert_tip_in_slot()
+        return bool(e[2] < INSERT_SEAT_TOL and abs(e[0]) < PEG_HALF[0] + SLOT_CLEARANCE
+                    and abs(e[1]) < PEG_HALF[1] + SLOT_CLEARANCE)
