@@ -313,8 +313,9 @@ class Controller:
         if pos.shape != (3,) or quat.shape != (4,) or not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):
             raise ValueError(f"set_impedance_target expects finite pos (3,) and quat (4,) w-x-y-z, "
                              f"got shapes {pos.shape} and {quat.shape}")
+        quat = se3.quat_normalize(quat)  # may raise: write nothing before this
         self._target[:3] = pos
-        self._target[3:] = se3.quat_normalize(quat)
+        self._target[3:] = quat
 
     def set_wrench(self, wrench) -> None:
         """Feedforward wrench at the site, world frame: (force (3) N, torque (3) N m).

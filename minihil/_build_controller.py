@@ -1,0 +1,65 @@
+"""cffi (API mode) builder of ``minihil._controller`` from minihil/controller.c.
+
+Run by setuptools at install time (``cffi_modules`` in setup.py), or by hand:
+``python minihil/_build_controller.py`` (writes the extension next to this file's package).
+
+How it is put together, and why:
+- It compiles against the C headers that the mujoco wheel ships (``mujoco/include``), so the
+  build needs mujoco installed (pyproject.toml lists it as a build requirement).
+- It does **not** link libmujoco: the mj_* symbols stay undefined in the shared object. With
+  ``pip install -e .`` the build runs in a temporary isolated environment whose mujoco disappears
+  afterwards, so linking (or an rpath) into it would leave a broken extension. Instead
+  ``minihil.controller.load_extension`` loads the *running* mujoco's ``libmujoco.so.*`` with
+  ``RTLD_GLOBAL`` before importing the extension, and checks ``mh_header_version()`` (the
+  ``mjVERSION_HEADER`` compiled in) against ``mujoco.mj_version()``.
+"""
+import os
+import sys
+
+from cffi import FFI
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+CDEF = """
+typedef struct mjModel_ mjModel;
+typedef struct mjData_ mjData;
+int mh_header_version(void);
+void mh_pose_error(const double pos[3], const double mat[9], const double target[7], double e[6]);
+void mh_impedance_wrench(const double e[6], const double de[6], const double gains[20],
+                         const double wrench_ff[6], double F[6]);
+int mh_wrench_to_torque(int n, const double* J, const double F[6], const double* bias,
+                        const double* q, const double* dq, const double* posture, double damping,
+                        double* tau);
+int mh_run(const mjModel* m, mjData* d, int site, int n_arm, int mode, int n_substeps,
+           const double* gains, const double* posture, const double* target,
+           const double* wrench_ff, double* out_wrench, double* out_tau);
+"""
+
+
+def _mujoco_include_dir() -> str:
+    import mujoco  # noqa: needs the wheel at build time for its headers only
+
+    include = os.path.join(os.path.dirname(mujoco.__file__), "include")
+    if not os.path.exists(os.path.join(include, "mujoco", "mujoco.h")):
+        raise RuntimeError(f"mujoco's C headers were not found under {include}; install the mujoco "
+                           f"wheel (pip install 'mujoco>=4.0.1,<4.1') and rebuild")
+    return include
+
+
+# On macOS a shared object must say that undefined symbols are resolved when it is loaded.
+_link_args = ["-undefined", "dynamic_lookup"] if sys.platform == "darwin" else []
+
+ffibuilder = FFI()
+ffibuilder.cdef(CDEF)
+ffibuilder.set_source(
+    "minihil._controller",
+    '#include "controller.h"\n',
+    sources=[os.path.relpath(os.path.join(HERE, "controller.c"))],
+    include_dirs=[HERE, _mujoco_include_dir()],
+    extra_compile_args=["-O2", "-std=c99"],
+    extra_link_args=_link_args,
+)
+
+if __name__ == "__main__":
+    # Build in place: the extension lands next to controller.py.
+    ffibuilder.compile(tmpdir=os.path.dirname(HERE), verbose=True)
