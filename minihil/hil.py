@@ -109,6 +109,7 @@ class ScriptedHuman:
         self.rng = None
         self._left = 0  # steps left in the current takeover
         self._used = 0  # intervened steps so far this episode
+        self.takeovers = []  # lengths granted to this episode's takeovers (for inspection)
 
     @property
     def success_rate(self) -> float:
@@ -119,6 +120,7 @@ class ScriptedHuman:
         self.rng = rng
         self._left = 0
         self._used = 0
+        self.takeovers = []
         self.expert.reset()
 
     def intervene(self, env, obs, policy_action):
@@ -129,6 +131,7 @@ class ScriptedHuman:
             if (is_off_course(policy_action, expert_action, s.off_course)
                     and self.rng.random() < takeover_probability(self.success_rate, s)):
                 self._left = min(takeover_length(self.success_rate, s), s.max_per_episode - self._used)
+                self.takeovers.append(self._left)
         if self._left == 0:
             return None
         self._left -= 1
