@@ -1,7 +1,8 @@
 """cffi (API mode) builder of ``minihil._controller`` from minihil/controller.c.
 
-Run by setuptools at install time (``cffi_modules`` in setup.py), or by hand:
-``python minihil/_build_controller.py`` (writes the extension next to this file's package).
+Run by setuptools at install time (``cffi_modules`` in setup.py): ``pip install -e .`` from the
+repository builds ``minihil/_controller*.so`` in place. That is the one way to build it (a second
+build by hand could leave two differently named copies, and Python would pick one by suffix).
 
 How it is put together, and why:
 - It compiles against the C headers that the mujoco wheel ships (``mujoco/include``), so the
@@ -11,8 +12,10 @@ How it is put together, and why:
   afterwards, so linking (or an rpath) into it would leave a broken extension. Instead
   ``minihil.controller.load_extension`` loads the *running* mujoco's ``libmujoco.so.*`` with
   ``RTLD_GLOBAL`` before importing the extension, and checks ``mh_header_version()`` (the
-  ``mjVERSION_HEADER`` compiled in) against ``mujoco.mj_version()``.
+  ``mjVERSION_HEADER`` compiled in) against ``mujoco.mj_version()``, and ``mh_source_hash()``
+  against the C files on disk (an editable install whose controller.c was edited must be rebuilt).
 """
+import hashlib
 import os
 import sys
 
@@ -24,6 +27,7 @@ CDEF = """
 typedef struct mjModel_ mjModel;
 typedef struct mjData_ mjData;
 int mh_header_version(void);
+const char* mh_source_hash(void);
 void mh_pose_error(const double pos[3], const double mat[9], const double target[7], double e[6]);
 void mh_impedance_wrench(const double e[6], const double de[6], const double gains[20],
                          const double wrench_ff[6], double F[6]);
@@ -34,6 +38,16 @@ int mh_run(const mjModel* m, mjData* d, int site, int n_arm, int mode, int n_sub
            const double* gains, const double* posture, const double* target,
            const double* wrench_ff, double* out_wrench, double* out_tau);
 """
+
+
+def source_hash(folder: str = HERE) -> str:
+    """sha256 of controller.c and controller.h: compiled into the extension, and compared at
+    import with the files on disk, so an edited C file is never silently ignored."""
+    h = hashlib.sha256()
+    for name in ("controller.h", "controller.c"):
+        with open(os.path.join(folder, name), "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()
 
 
 def _mujoco_include_dir() -> str:
@@ -53,13 +67,10 @@ ffibuilder = FFI()
 ffibuilder.cdef(CDEF)
 ffibuilder.set_source(
     "minihil._controller",
-    '#include "controller.h"\n',
+    '#include "controller.h"\n'
+    f'const char* mh_source_hash(void) {{ return "{source_hash()}"; }}\n',
     sources=[os.path.relpath(os.path.join(HERE, "controller.c"))],
     include_dirs=[HERE, _mujoco_include_dir()],
     extra_compile_args=["-O2", "-std=c99"],
     extra_link_args=_link_args,
 )
-
-if __name__ == "__main__":
-    # Build in place: the extension lands next to controller.py.
-    ffibuilder.compile(tmpdir=os.path.dirname(HERE), verbose=True)

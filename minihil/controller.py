@@ -21,6 +21,7 @@ seconds. Twists and wrenches are ordered (linear, angular). Quaternions are w-x-
 """
 import ctypes
 import glob
+import hashlib
 import os
 from dataclasses import dataclass, field
 from typing import Optional, Sequence, Union
@@ -191,6 +192,16 @@ REBUILD_HINT = ("rebuild it with `pip install -e .` from the minihil repository 
 _extension = None
 
 
+def _source_hash(folder: str) -> str:
+    """sha256 of controller.h + controller.c (the same as _build_controller.source_hash, which
+    compiles it into the extension; kept here so that importing needs no cffi builder)."""
+    h = hashlib.sha256()
+    for name in ("controller.h", "controller.c"):
+        with open(os.path.join(folder, name), "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()
+
+
 def load_extension():
     """Import the compiled controller (``minihil._controller``) or raise ImportError saying how to build it.
 
@@ -198,7 +209,7 @@ def load_extension():
     that it never points into a temporary build environment. Here we make the running mujoco's
     own library globally visible first (the same file the mujoco package already loaded, so one
     copy of MuJoCo lives in the process), and then check that the headers it was compiled against
-    match that library.
+    match that library, and that controller.c/.h on disk are the ones it was compiled from.
     """
     global _extension
     if _extension is not None:
@@ -218,6 +229,11 @@ def load_extension():
     if built != running:
         raise ImportError(f"minihil's C controller was compiled against MuJoCo {built} but MuJoCo "
                           f"{running} is installed; {REBUILD_HINT}.")
+    here = os.path.dirname(os.path.abspath(__file__))
+    if os.path.exists(os.path.join(here, "controller.c")):
+        if _controller.ffi.string(_controller.lib.mh_source_hash()).decode() != _source_hash(here):
+            raise ImportError(f"minihil's C controller was compiled from an older "
+                              f"minihil/controller.c or controller.h; {REBUILD_HINT}.")
     _extension = _controller
     return _extension
 

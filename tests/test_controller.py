@@ -379,7 +379,22 @@ def test_actuators_that_are_not_unit_torque_motors_are_rejected():
         C.Controller(model, mujoco.MjData(model), "tcp", N_ARM, backend="numpy")
 
 
+def test_extension_was_built_from_these_sources():
+    ext = C.load_extension()
+    import os
+    from minihil import _build_controller
+
+    folder = os.path.dirname(C.__file__)
+    built = ext.ffi.string(ext.lib.mh_source_hash()).decode()
+    assert built == C._source_hash(folder) == _build_controller.source_hash(folder)
+
+
 def test_missing_or_stale_extension_says_how_to_rebuild(monkeypatch):
+    monkeypatch.setattr(C, "_extension", None)
+    monkeypatch.setattr(C, "_source_hash", lambda folder: "edited")
+    with pytest.raises(ImportError, match=r"older minihil/controller.c.*pip install -e \."):
+        C.load_extension()
+    monkeypatch.undo()
     monkeypatch.setattr(C, "_extension", None)
     monkeypatch.setattr(mujoco, "mj_version", lambda: 1)
     with pytest.raises(ImportError, match=r"compiled against MuJoCo \d+ but MuJoCo 1 .*pip install -e \."):
