@@ -11,10 +11,12 @@ Paper, appendix "Robot Controller": the policy sends setpoints at 10 Hz; a real-
 This file holds, top to bottom:
 1. the NumPy reference of each law as a small pure function (:func:`impedance_wrench`,
    :func:`wrench_to_torque`), which is what a reader should check against the paper;
-2. :class:`ControllerParams` (gains and limits) and :class:`Controller`, which runs the loop of
-   ``controller tick + mj_step`` for n substeps, either in C (``minihil/controller.c`` through the
-   cffi extension ``minihil._controller``, the default) or in Python (``backend="numpy"``);
-3. the loader of the C extension, which checks that it was compiled against the installed mujoco.
+2. :class:`ControllerParams`, the gains and limits;
+3. :func:`load_extension`, the loader of the C extension, which checks that it was compiled
+   against the installed mujoco and from the C files on disk;
+4. :class:`Controller`, which runs the loop of ``controller tick + mj_step`` for n substeps,
+   either in C (``minihil/controller.c`` through the cffi extension ``minihil._controller``, the
+   default) or in Python (``backend="numpy"``).
 
 Frames and units: world frame for every pose, twist and wrench; metres, radians, newtons, N m,
 seconds. Twists and wrenches are ordered (linear, angular). Quaternions are w-x-y-z (MuJoCo's).
@@ -23,7 +25,7 @@ import ctypes
 import glob
 import hashlib
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Sequence, Union
 
 import numpy as np
@@ -133,6 +135,13 @@ class ControllerParams:
 
     Defaults suit a ~1-3 kg simulated arm with joint armature around 0.01-0.1 kg m^2; they are
     softer than a real Franka's (SERL used about 2000 N/m and 150 N m/rad).
+
+    Two consequences of reference limiting worth knowing when choosing values:
+    - in contact, the spring pushes with at most ``kp_pos * delta_pos`` (10 N by default);
+    - in free motion towards a far target, the end effector settles at about
+      ``kp_pos * delta_pos / kd_pos`` (0.17 m/s by default), where spring and damper balance.
+    Explicit damping is stable while ``kd * dt`` stays well below the (joint-space) inertia it
+    acts on: joint armature in the MJCF (as real motors have) keeps the wrist well-behaved.
     """
     mode: str = "impedance"
     """"impedance" (spring-damper to the target, plus feedforward) or "wrench" (feedforward only)."""
@@ -268,6 +277,10 @@ class Controller:
     the state it acts on. After :meth:`run`, ``data.qpos/qvel/time`` are new but derived
     quantities (site_xpos, sensordata, ...) still describe the state before the last
     integration; call ``mujoco.mj_forward`` (or ``mj_kinematics``) before reading them.
+
+    The C backend releases the GIL while it runs (cffi does so for every call), so other Python
+    threads keep running; none of them may touch this model/data meanwhile. MuJoCo errors raised
+    inside the C loop (e.g. mjData's arena too small) abort the process instead of raising.
     """
 
     def __init__(self, model, data, site: str, n_arm: int, params: Optional[ControllerParams] = None,
