@@ -1,0 +1,517 @@
+"""RLPD, the off-policy learner of HIL-SERL (Section 3.1, Eq. (1) and (2)).
+
+RLPD (Ball et al. 2023) is soft actor-critic with three changes that make it learn from a handful
+of demonstrations: an *ensemble* of critics (``num_qs=10``), a target that takes the minimum over
+a *random subset* of them (``num_min_qs=2``), and *LayerNorm* in the critics. The fourth piece,
+sampling half of every batch from the demo buffer, lives in ``minihil/buffers.py``
+(``sample_symmetric``). Everything HIL-SERL sets differently is a field of ``RLPDConfig``.
+
+Reading order: the config, then one pure function per equation (``target_q``, ``critic_loss``,
+``actor_loss``, ``temperature_loss``, ``tanh_gaussian``), then ``RLPDAgent`` that wires them to the
+networks of ``minihil/nn.py``.
+
+Shapes: B batch, D features (the encoder's output), A continuous action size, E critics.
+"""
+import dataclasses
+import json
+import math
+
+import numpy as np
+
+from minihil import nn
+
+
+# ============================================ config ============================================
+
+# Discount per task, from the HIL-SERL appendix tables: object flipping 0.985 (Table "Policy
+# training details for the object flipping task"), RAM insertion 0.97 (Table "... RAM insertion").
+TASK_DISCOUNTS = {"flip": 0.985, "insert": 0.97}
+
+
+@dataclasses.dataclass
+class RLPDConfig:
+    """RLPD settings. Each default names where it comes from."""
+
+    num_qs: int = 10
+    """critics in the ensemble (RLPD: 10; the official HIL-SERL code uses 2)."""
+    num_min_qs: int = 2
+    """target critics in the random subset whose minimum is the target (RLPD: 2)."""
+    hidden_dims: tuple = (256, 256)
+    """hidden layer sizes of the critics and the actor (HIL-SERL tables: "Policy MLP size 256x256")."""
+    layer_norm: bool = True
+    """LayerNorm after every hidden layer (RLPD's critic change; HIL-SERL code uses it in the actor too)."""
+    activation: str = "tanh"
+    """hidden activation (official HIL-SERL code: LayerNorm + tanh MLPs; RLPD uses relu)."""
+    discount: float = 0.97
+    """gamma (HIL-SERL tables: insert 0.97, flip 0.985; use ``RLPDConfig.for_task``)."""
+    tau: float = 0.005
+    """Polyak rate of the target critics (RLPD and HIL-SERL code: 0.005)."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor (HIL-SERL tables: 3e-4)."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics and of a trainable encoder (HIL-SERL tables: 3e-4)."""
+    temp_lr: float = 3e-4
+    """Adam learning rate of log(alpha) (RLPD / HIL-SERL code: 3e-4)."""
+    batch_size: int = 256
+    """rows per critic update, half demo and half RL (RLPD and HIL-SERL code: 256)."""
+    critic_actor_ratio: int = 2
+    """critic updates per actor update (official HIL-SERL code: 2)."""
+    init_temperature: float = 0.01
+    """initial alpha (official HIL-SERL code: 0.01; RLPD uses 1.0). With a sparse 0/1 reward the
+    Q-values are at most 1, and Adam moves log(alpha) by about lr per update, so alpha = 1 would
+    drown the Q term in entropy for thousands of updates of a 25k-transition budget."""
+    target_entropy: float = None
+    """entropy the temperature aims for; None means -|A|/2 (RLPD and HIL-SERL code)."""
+    backup_entropy: bool = False
+    """subtract alpha * log pi(a'|s') in the target (RLPD: False; SAC: True)."""
+    log_std_min: float = -20.0
+    """lower clip of the actor's log standard deviation (RLPD's TanhNormal: -20)."""
+    log_std_max: float = 2.0
+    """upper clip of the actor's log standard deviation (RLPD's TanhNormal: 2)."""
+
+    @classmethod
+    def for_task(cls, task, **overrides):
+        """The defaults with the task's discount from the HIL-SERL tables (flip 0.985, insert 0.97)."""
+        if task not in TASK_DISCOUNTS:
+            raise ValueError(f"RLPDConfig.for_task: unknown task {task!r}; known tasks: {sorted(TASK_DISCOUNTS)}")
+        return cls(**{"discount": TASK_DISCOUNTS[task], **overrides})
+
+    def __post_init__(self):
+        self.hidden_dims = tuple(int(h) for h in self.hidden_dims)
+        if not 1 <= self.num_min_qs <= self.num_qs:
+            raise ValueError(f"RLPDConfig: need 1 <= num_min_qs <= num_qs, got {self.num_min_qs} and {self.num_qs}")
+        if not 0.0 <= self.discount <= 1.0:
+            raise ValueError(f"RLPDConfig: discount must be in [0, 1], got {self.discount}")
+        if self.critic_actor_ratio < 1:
+            raise ValueError(f"RLPDConfig: critic_actor_ratio must be >= 1, got {self.critic_actor_ratio}")
+        if self.init_temperature <= 0:
+            raise ValueError(f"RLPDConfig: init_temperature must be > 0, got {self.init_temperature}")
+
+
+# ====================================== the equations ===========================================
+
+# RLPD (Ball et al. 2023, Sec. 4): the target uses the minimum over a random subset of the critics.
+def sample_min_subset(num_qs, num_min_qs, rng):
+    """Which target critics enter the minimum of Eq. (1): ``num_min_qs`` distinct members of
+    ``range(num_qs)``, drawn uniformly with ``rng``, once per update (as RLPD does).
+    Returns: (num_min_qs,) int64, sorted."""
+    return np.sort(rng.choice(num_qs, size=num_min_qs, replace=False))
+
+
+# HIL-SERL Eq. (1): the target y = r + gamma * E_{a'~pi}[Q_target(s', a')], with RLPD's subset min.
+def target_q(reward, mask, next_q, gamma, next_logp=None, alpha=0.0, backup_entropy=False):
+    """The regression target of the critics (computed without gradients).
+
+    Args:
+        reward: (B,) r(s, a).
+        mask: (B,) 0 on a true termination (no bootstrap), 1 otherwise -- a time limit keeps
+            mask = 1, because the state after a time-out still has a future.
+        next_q: (M, B) Q_target(s', a') of the M target critics chosen by ``sample_min_subset``,
+            with a' ~ pi(s') drawn from the *current* policy (there is no target policy).
+        gamma: discount.
+        next_logp: (B,) log pi(a'|s'), needed only with ``backup_entropy``.
+        alpha: temperature, used only with ``backup_entropy``.
+    Returns: y, (B,) float32.
+    """
+    q_next = np.min(next_q, axis=0)                                         # (B,)
+    if backup_entropy:
+        q_next = q_next - alpha * next_logp                                 # soft value of s'
+    return (reward + gamma * mask * q_next).astype(np.float32)              # (B,)
+
+
+# HIL-SERL Eq. (1): L_Q = E[(Q(s, a) - y)^2], every ensemble member regressed on the same y.
+def critic_loss(q, y):
+    """Mean squared error over critics and batch.
+
+    Args: q: Tensor (E, B) Q_phi(s, a) of every critic; y: (B,) target (a constant).
+    Returns: scalar Tensor.
+    """
+    return nn.square(q - y).mean()                                          # (E, B) -> ()
+
+
+# HIL-SERL Eq. (2): L_pi = -E_s[ E_{a~pi}[Q(s, a)] + alpha * H(pi(.|s)) ], Q = mean over critics.
+def actor_loss(q, logp, alpha):
+    """The policy loss with the entropy bonus written as -alpha * log pi (one-sample estimate).
+
+    Args: q: Tensor (E, B) Q(s, a) for a ~ pi(s) (reparameterised, so gradients reach the actor);
+          logp: Tensor (B,) log pi(a|s); alpha: float temperature (a constant here).
+    Returns: scalar Tensor.
+    """
+    return (alpha * logp - q.mean(axis=0)).mean()                           # (B,) -> ()
+
+
+# SAC (Haarnoja et al. 2018), used by HIL-SERL Eq. (2): alpha is tuned so that H(pi) -> target.
+def temperature_loss(log_alpha, logp, target_entropy):
+    """alpha * (H - target_entropy), with the entropy H = -E[log pi] held constant.
+
+    Gradient descent on log_alpha raises alpha while the policy's entropy is below the target and
+    lowers it while above.
+    Args: log_alpha: Tensor (1,) (the trained parameter); logp: (B,) array; target_entropy: float.
+    Returns: scalar Tensor.
+    """
+    entropy = -float(np.mean(logp))
+    return (nn.exp(log_alpha) * (entropy - target_entropy)).sum()           # (1,) -> ()
+
+
+# HIL-SERL Eq. (2) policy: a Gaussian squashed by tanh into the action box [-1, 1].
+def tanh_gaussian(mean, log_std, eps):
+    """a = tanh(u), u = mean + exp(log_std) * eps, and log pi(a|s) with the tanh correction.
+
+    log pi(a) = log N(u; mean, std) - sum_i log(1 - tanh(u_i)^2), and the correction is written
+    as log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), which stays finite when |u| is large
+    (the naive form takes log of 0 as tanh(u) rounds to +-1).
+    Args: mean, log_std: Tensor (B, A); eps: (B, A) standard normal noise (fixed, so that a is
+          a differentiable function of mean and log_std: the reparameterisation trick).
+    Returns: (a Tensor (B, A) in (-1, 1), logp Tensor (B,)).
+    """
+    u = mean + nn.exp(log_std) * eps                                        # (B, A)
+    a = nn.tanh(u)
+    # log N(u; mean, std) with (u - mean) / std = eps:
+    log_normal = (-0.5 * eps * eps - 0.5 * math.log(2 * math.pi)) - log_std  # (B, A)
+    log_det = 2.0 * (math.log(2.0) - u - nn.softplus(-2.0 * u))             # (B, A) log(1 - a^2)
+    return a, (log_normal - log_det).sum(axis=-1)                           # (B, A), (B,)
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss became NaN or inf; raised before any weight changed in that step."""
+
+
+# ========================================== the agent ===========================================
+
+def _ensemble_subset_forward(ensemble, x, members):
+    """Evaluate only the ensemble members ``members`` of an nn.EnsembleMLP (no graph is built).
+
+    The target of Eq. (1) needs 2 of the 10 target critics; evaluating only those costs a fifth of
+    a full forward. x: (B, in) -> (len(members), B, out). Uses the MLP's layer lists directly
+    (nn.EnsembleMLP has no member selection of its own).
+    """
+    with nn.no_grad():
+        h = x
+        for k, layer in enumerate(ensemble.layers):
+            W = nn.Tensor(layer.W.data[members])
+            b = None if layer.b is None else nn.Tensor(layer.b.data[members])
+            h = nn.linear(h, W, b)                                          # (M, B, out)
+            if k < len(ensemble.layers) - 1:
+                if ensemble.norms:
+                    norm = ensemble.norms[k]
+                    h = nn.layer_norm(h, nn.Tensor(norm.gamma.data[members]),
+                                      nn.Tensor(norm.beta.data[members]), norm.eps)
+                h = ensemble.act(h)
+        return ensemble.final_act(h)
+
+
+class _Frozen:
+    """Context manager: the given parameters get no gradient inside (the critics while the actor
+    loss is backpropagated, which only needs d Q / d a)."""
+
+    def __init__(self, params):
+        self.params = params
+
+    def __enter__(self):
+        for p in self.params:
+            p.requires_grad = False
+
+    def __exit__(self, *exc):
+        for p in self.params:
+            p.requires_grad = True
+
+
+def _check_finite(name, value):
+    if not np.all(np.isfinite(value)):
+        raise NonFiniteLossError(f"RLPD: {name} is {np.asarray(value).ravel()[:4]} (not finite); no weights "
+                                 f"were changed by this step. Lower the learning rates, check rewards and "
+                                 f"observations for huge values, or resume from the last good checkpoint.")
+
+
+class RLPDAgent:
+    """RLPD's actor, critic ensemble, target critics and temperature, with their optimisers.
+
+    Args:
+        obs_dim: D, size of the feature vector (``encoders.obs_dim`` for state observations).
+        act_dim: A, size of the continuous action (the gripper of a grasp critic is not part of it).
+        config: RLPDConfig.
+        rng: np.random.Generator for the initial weights, the target subset and the policy noise.
+        encoder: optional object mapping a batch of raw observations to an nn.Tensor (B, D) (see
+            ``minihil/encoders.py``). None: observations are already (B, D) features. A trainable
+            encoder is updated by the critic loss only; the actor sees its output detached.
+    """
+
+    def __init__(self, obs_dim, act_dim, config, rng, encoder=None):
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"RLPDAgent: rng must be an np.random.Generator, got {type(rng).__name__}")
+        self.obs_dim, self.act_dim, self.config, self.rng = int(obs_dim), int(act_dim), config, rng
+        self.encoder = encoder
+        cfg = config
+        hidden = list(cfg.hidden_dims)
+        self.actor = nn.MLP([self.obs_dim, *hidden, 2 * self.act_dim], rng,
+                            layer_norm=cfg.layer_norm, activation=cfg.activation)
+        self.critic = nn.EnsembleMLP(cfg.num_qs, [self.obs_dim + self.act_dim, *hidden, 1], rng,
+                                     layer_norm=cfg.layer_norm, activation=cfg.activation)
+        self.target_critic = nn.EnsembleMLP(cfg.num_qs, [self.obs_dim + self.act_dim, *hidden, 1], rng,
+                                            layer_norm=cfg.layer_norm, activation=cfg.activation)
+        self.target_critic.load_state_dict(self.critic.state_dict())  # targets start equal
+        self.log_alpha = nn.Parameter(np.array([math.log(cfg.init_temperature)], np.float32), name="log_alpha")
+        self.target_entropy = -0.5 * self.act_dim if cfg.target_entropy is None else float(cfg.target_entropy)
+
+        encoder_params = [] if encoder is None else list(encoder.parameters())
+        self.critic_opt = nn.Adam(self.critic.parameters() + encoder_params, lr=cfg.critic_lr)
+        self.actor_opt = nn.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.temp_opt = nn.Adam([self.log_alpha], lr=cfg.temp_lr)
+        self.num_updates = 0          # calls of update(): actor and temperature steps
+        self.num_critic_updates = 0   # critic steps (critic_actor_ratio per update)
+
+    @property
+    def alpha(self):
+        return float(np.exp(self.log_alpha.data[0]))
+
+    @property
+    def rows_per_update(self):
+        """Rows ``update`` wants: critic_actor_ratio * batch_size (one minibatch per critic step)."""
+        return self.config.critic_actor_ratio * self.config.batch_size
+
+    # ------------------------------------------------------------------ features and policy
+    def _features(self, obs):
+        """Raw observations -> Tensor (B, D) (through the encoder when there is one)."""
+        if self.encoder is not None:
+            f = self.encoder(obs)
+        else:
+            f = nn.Tensor(np.asarray(obs, dtype=np.float32))
+        if f.ndim != 2 or f.shape[1] != self.obs_dim:
+            raise ValueError(f"RLPDAgent: features have shape {f.shape}, expected (B, {self.obs_dim})")
+        return f
+
+    def _policy(self, features):
+        """pi(.|s): mean and clipped log-std, each Tensor (B, A)."""
+        out = self.actor(features)                                          # (B, 2A)
+        mean, log_std = out[:, :self.act_dim], out[:, self.act_dim:]
+        return mean, nn.clip(log_std, self.config.log_std_min, self.config.log_std_max)
+
+    def _sample(self, features, rng):
+        mean, log_std = self._policy(features)
+        eps = rng.standard_normal(mean.shape).astype(np.float32)            # (B, A)
+        return tanh_gaussian(mean, log_std, eps)
+
+    def _q(self, critic, features, action):
+        """Q of every member: Tensor (E, B)."""
+        x = nn.concat([features, action], axis=-1)                          # (B, D + A)
+        q = critic(x)                                                       # (E, B, 1)
+        return q.reshape(q.shape[0], q.shape[1])                            # (E, B)
+
+    def act(self, obs_features, rng=None, deterministic=False):
+        """An action in [-1, 1]^A for one observation (D,) or a batch (B, D).
+
+        ``deterministic`` returns tanh(mean) (evaluation); otherwise a sample, drawn with ``rng``
+        (default: the agent's own generator).
+        """
+        single = self.encoder is None and np.ndim(obs_features) == 1
+        with nn.no_grad():
+            f = self._features(np.asarray(obs_features, np.float32)[None] if single else obs_features)
+            if deterministic:
+                a = nn.tanh(self._policy(f)[0]).data
+            else:
+                a = self._sample(f, self.rng if rng is None else rng)[0].data
+        a = np.asarray(a, dtype=np.float32)
+        return a[0] if single else a
+
+    def q_values(self, obs, action):
+        """Q of every critic for given (obs, action): (E, B) array (for analysis, no gradients)."""
+        with nn.no_grad():
+            return self._q(self.critic, self._features(obs), nn.Tensor(np.asarray(action, np.float32))).data
+
+    # ------------------------------------------------------------------ updates
+    def _check_batch(self, batch):
+        need = ("obs", "action", "reward", "next_obs", "mask")
+        missing = [k for k in need if k not in batch]
+        if missing:
+            raise ValueError(f"RLPDAgent.update: batch lacks {missing}; it has {sorted(batch)}")
+        action = np.asarray(batch["action"], np.float32)
+        B = action.shape[0]
+        if action.shape != (B, self.act_dim):
+            raise ValueError(f"RLPDAgent.update: action has shape {action.shape}, expected (B, {self.act_dim})")
+        out = {"action": action}
+        for k in ("reward", "mask"):
+            v = np.asarray(batch[k], np.float32)
+            if v.shape != (B,):
+                raise ValueError(f"RLPDAgent.update: {k} has shape {v.shape}, expected ({B},)")
+            out[k] = v
+        if self.encoder is None:
+            for k in ("obs", "next_obs"):
+                v = np.asarray(batch[k], np.float32)
+                if v.shape != (B, self.obs_dim):
+                    raise ValueError(f"RLPDAgent.update: {k} has shape {v.shape}, expected ({B}, {self.obs_dim})")
+                out[k] = v
+        else:
+            out["obs"], out["next_obs"] = batch["obs"], batch["next_obs"]
+        for k in ("action", "reward", "mask") + (("obs", "next_obs") if self.encoder is None else ()):
+            if not np.all(np.isfinite(out[k])):
+                raise ValueError(f"RLPDAgent.update: batch[{k!r}] contains NaN or inf")
+        R = self.config.critic_actor_ratio
+        if B % R:
+            raise ValueError(f"RLPDAgent.update: {B} rows cannot be split into critic_actor_ratio={R} "
+                             f"minibatches; pass a multiple of {R} (normally rows_per_update={self.rows_per_update})")
+        return out
+
+    @staticmethod
+    def _rows(x, rows):
+        if isinstance(x, dict):
+            return {k: np.ascontiguousarray(v[rows]) for k, v in x.items()}
+        return np.ascontiguousarray(x[rows])
+
+    def update(self, batch):
+        """critic_actor_ratio critic steps, then one actor step and one temperature step.
+
+        Args:
+            batch: dict(obs (B, D), action (B, A), reward (B,), next_obs (B, D), mask (B,)); other
+                keys (done, from_demo, a grasp action, ...) are ignored. With an encoder, obs and
+                next_obs are whatever the encoder takes. The B rows are split into
+                critic_actor_ratio minibatches by striding (rows k, k+R, k+2R, ...), so that a
+                symmetric batch (demo rows first, RL rows last) gives every minibatch half of each;
+                the actor uses the last minibatch. Sample ``rows_per_update`` rows per call.
+        Returns: dict of floats: loss/critic, loss/actor, loss/temperature, alpha, q/mean, q/std
+            (spread over the ensemble), q/target, policy/entropy.
+        Raises: ValueError on a malformed batch (nothing changes); NonFiniteLossError
+            (a FloatingPointError) when a loss is not finite, before that step changes weights.
+        """
+        b = self._check_batch(batch)
+        R = self.config.critic_actor_ratio
+        metrics = {}
+        for k in range(R):
+            rows = slice(k, None, R)
+            mb = {key: self._rows(v, rows) for key, v in b.items()}
+            metrics.update(self._critic_step(mb))
+        metrics.update(self._actor_step(mb))
+        self.num_updates += 1
+        return metrics
+
+    def _critic_step(self, mb):
+        cfg = self.config
+        # ---- ALGO LOGIC: Eq. (1) target, no gradients ----
+        with nn.no_grad():
+            next_f = self._features(mb["next_obs"])
+            next_a, next_logp = self._sample(next_f, self.rng)  # the current policy, not a target policy
+            members = sample_min_subset(cfg.num_qs, cfg.num_min_qs, self.rng)
+            x_next = nn.concat([next_f, next_a], axis=-1)                   # (B, D + A)
+            next_q = _ensemble_subset_forward(self.target_critic, x_next, members).data[..., 0]  # (M, B)
+        y = target_q(mb["reward"], mb["mask"], next_q, cfg.discount,
+                     next_logp.data, self.alpha, cfg.backup_entropy)        # (B,)
+        # ---- Eq. (1) loss ----
+        q = self._q(self.critic, self._features(mb["obs"]), nn.Tensor(mb["action"]))  # (E, B)
+        loss = critic_loss(q, y)
+        # ---- plumbing: guard, step, Polyak ----
+        _check_finite("the critic loss", loss.data)
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        nn.polyak_update(self.target_critic, self.critic, cfg.tau)
+        self.num_critic_updates += 1
+        return {"loss/critic": float(loss.data), "q/mean": float(q.data.mean()),
+                "q/std": float(q.data.std(axis=0).mean()), "q/target": float(y.mean())}
+
+    def _actor_step(self, mb):
+        # ---- ALGO LOGIC: Eq. (2), gradients reach the actor through a = tanh(mean + std * eps) ----
+        with nn.no_grad():
+            f = self._features(mb["obs"])  # the encoder is trained by the critic loss only
+        a, logp = self._sample(f, self.rng)
+        # The critics are frozen through forward and backward: only dQ/da is needed, not dQ/dphi.
+        with _Frozen(self.critic.parameters()):
+            q = self._q(self.critic, f, a)                                  # (E, B)
+            loss = actor_loss(q, logp, self.alpha)
+            t_loss = temperature_loss(self.log_alpha, logp.data, self.target_entropy)
+            # ---- plumbing: guard, then step ----
+            _check_finite("the actor loss", loss.data)
+            _check_finite("the temperature loss", t_loss.data)
+            self.actor_opt.zero_grad()
+            loss.backward()
+        self.actor_opt.step()
+        self.temp_opt.zero_grad()
+        t_loss.backward()
+        self.temp_opt.step()
+        return {"loss/actor": float(loss.data), "loss/temperature": float(t_loss.data),
+                "alpha": self.alpha, "policy/entropy": -float(logp.data.mean())}
+
+    # ------------------------------------------------------------------ snapshots and checkpoints
+    def actor_params(self):
+        """What the actor process needs to act: {name: array copy} (actor, plus encoder if any)."""
+        d = {f"actor/{k}": v for k, v in self.actor.state_dict().items()}
+        if self.encoder is not None:
+            d.update({f"encoder/{k}": v for k, v in self.encoder.state_dict().items()})
+        return d
+
+    def load_actor_params(self, params):
+        """Load a snapshot made by ``actor_params`` (checked first; on a mismatch nothing changes)."""
+        actor = {k[len("actor/"):]: v for k, v in params.items() if k.startswith("actor/")}
+        encoder = {k[len("encoder/"):]: v for k, v in params.items() if k.startswith("encoder/")}
+        other = [k for k in params if not k.startswith(("actor/", "encoder/"))]
+        if other:
+            raise ValueError(f"RLPDAgent.load_actor_params: unexpected entries {other}")
+        if self.encoder is None and encoder:
+            raise ValueError("RLPDAgent.load_actor_params: the snapshot has encoder weights but this agent has no encoder")
+        self.actor.load_state_dict(actor)
+        if self.encoder is not None:
+            self.encoder.load_state_dict(encoder)
+
+    def _modules(self):
+        mods = {"actor": self.actor, "critic": self.critic, "target_critic": self.target_critic}
+        if self.encoder is not None:
+            mods["encoder"] = self.encoder
+        return mods
+
+    def _optimizers(self):
+        return {"critic": self.critic_opt, "actor": self.actor_opt, "temperature": self.temp_opt}
+
+    def state_dict(self):
+        """Everything a checkpoint needs, as {name: ndarray}: weights, target critics, log_alpha,
+        optimiser moments, counters, the generator state and the config (JSON strings)."""
+        d = {}
+        for name, m in self._modules().items():
+            d.update({f"{name}/{k}": v for k, v in m.state_dict().items()})
+        d["log_alpha"] = self.log_alpha.data.copy()
+        for name, opt in self._optimizers().items():
+            d.update({f"optim/{name}/{k}": v for k, v in _optimizer_state(opt).items()})
+        d["counters"] = np.array([self.num_updates, self.num_critic_updates], np.int64)
+        d["rng_state"] = np.array([json.dumps(self.rng.bit_generator.state)])
+        d["config"] = np.array([json.dumps(dataclasses.asdict(self.config))])
+        d["dims"] = np.array([self.obs_dim, self.act_dim], np.int64)
+        return d
+
+    def load_state_dict(self, d):
+        """Restore a ``state_dict``. Shapes are checked (nn's load_state_dict) before copying."""
+        d = dict(d)
+        if "dims" not in d or tuple(np.asarray(d["dims"]).tolist()) != (self.obs_dim, self.act_dim):
+            raise ValueError(f"RLPDAgent.load_state_dict: checkpoint dims {d.get('dims')} differ from "
+                             f"(obs_dim, act_dim) = {(self.obs_dim, self.act_dim)}")
+        groups = {}
+        for name in list(self._modules()) + [f"optim/{o}" for o in self._optimizers()]:
+            groups[name] = {k[len(name) + 1:]: v for k, v in d.items() if k.startswith(name + "/")}
+        # Check every module first so that a mismatch changes nothing ...
+        for name, m in self._modules().items():
+            params = m.named_parameters()
+            if set(params) != set(groups[name]) or any(np.shape(groups[name][k]) != p.shape for k, p in params.items()):
+                raise ValueError(f"RLPDAgent.load_state_dict: the {name} weights do not match this agent "
+                                 f"(different sizes or config?)")
+        # ... then copy.
+        for name, m in self._modules().items():
+            m.load_state_dict(groups[name])
+        np.copyto(self.log_alpha.data, d["log_alpha"])
+        for name, opt in self._optimizers().items():
+            _load_optimizer_state(opt, groups[f"optim/{name}"])
+        self.num_updates, self.num_critic_updates = (int(x) for x in d["counters"])
+        self.rng.bit_generator.state = json.loads(str(d["rng_state"][0]))
+
+    def save(self, path):
+        """Write ``state_dict()`` to an .npz (no pickle)."""
+        np.savez(path, **self.state_dict())
+
+    def load(self, path):
+        """Load a file written by ``save``."""
+        with np.load(path, allow_pickle=False) as f:
+            self.load_state_dict({k: f[k] for k in f.files})
+
+
+def _optimizer_state(opt):
+    """{name: array} of an nn.Adam's moments and step count."""
+    return {k: np.array(v, copy=True) for k, v in opt.state_dict().items()}
+
+
+def _load_optimizer_state(opt, state):
+    opt.load_state_dict(state)
