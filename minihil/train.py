@@ -395,9 +395,13 @@ def train(cfg: TrainConfig, argv=None) -> dict:
 
     agent_cfg = agent_config(cfg)
     config["agent"] = dataclasses.asdict(agent_cfg)
-    if not cfg.resume:
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(config, f, indent=2)
+    if cfg.resume:  # keep the original settings; note how the run was continued
+        with open(os.path.join(run_dir, "config.json")) as f:
+            saved = json.load(f)
+        saved.setdefault("resumed", []).append({"command": command, "steps": cfg.steps})
+        config = saved
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(config, f, indent=2)
 
     from minihil.actor import Actor
     from minihil.buffers import sample_symmetric

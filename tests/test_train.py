@@ -1,0 +1,163 @@
+"""Smoke runs of ``python -m minihil.train`` with tiny budgets: files, determinism, resume, NaN.
+
+Every run here is a few hundred env steps with a tiny network; learning itself is measured by
+benchmarks/bench_learn.py, not here.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from minihil import rlpd, train
+from minihil.metrics import EPISODE_COLUMNS, read_csv
+
+TINY = ["--task", "insert", "--obs", "state", "--demos", "2", "--batch-size", "16", "--num-qs", "2",
+        "--hidden", "16", "--learning-starts", "50", "--checkpoint-every", "100", "--log-every", "100",
+        "--itv-p-start", "0.5", "--itv-off-course", "0.0"]
+
+
+def run(out, *extra, seed=0, steps=200, eval_trials=2, gif=False):
+    argv = TINY + ["--seed", str(seed), "--steps", str(steps), "--eval-trials", str(eval_trials),
+                   "--out", str(out), "--gif" if gif else "--no-gif", *extra]
+    return train.main(argv)
+
+
+def resume(out, *extra):
+    return train.main(["--resume", str(out), *extra])
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    assert run(out, gif=True) == 0
+    return out
+
+
+def test_help_lists_every_setting_with_its_default():
+    result = subprocess.run([sys.executable, "-m", "minihil.train", "--help"], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    docs = train.field_docs(train.TrainConfig)
+    for field in train.dataclasses.fields(train.TrainConfig):
+        assert field.name in docs, f"TrainConfig.{field.name} has no docstring"
+        assert "--" + field.name.replace("_", "-") in result.stdout
+    assert "(default: 100)" in result.stdout  # eval_trials
+
+
+def test_paper_defaults_per_task():
+    flip = train.resolve(train.TrainConfig(task="flip"))
+    insert = train.resolve(train.TrainConfig(task="insert"))
+    assert (flip.steps, flip.human, flip.demos) == (25_000, "none", 20)
+    assert (insert.steps, insert.human, insert.demos) == (32_000, "scripted", 20)
+    with pytest.raises(ValueError, match="known tasks"):
+        train.resolve(train.TrainConfig(task="juggle"))
+
+
+def test_smoke_run_writes_every_file(smoke):
+    for name in ("config.json", "metrics.csv", "learning_curves.png", "eval.json", "rollout.gif"):
+        assert (smoke / name).is_file(), name
+    for name in ("learner.npz", "actor.npz", "demo_buffer.npz", "rl_buffer.npz", "state.json"):
+        assert (smoke / "checkpoint" / name).is_file(), name
+
+    config = json.loads((smoke / "config.json").read_text())
+    assert config["command"].startswith("python -m minihil.train") and "--steps 200" in config["command"]
+    assert config["train"]["steps"] == 200 and config["train"]["human"] == "scripted"
+    assert config["agent"]["num_qs"] == 2 and config["agent"]["discount"] == 0.97
+
+    rows = read_csv(smoke / "metrics.csv")
+    assert rows and list(rows[0]) == EPISODE_COLUMNS
+    assert [r["episode"] for r in rows] == list(range(1, len(rows) + 1))
+    for r in rows:
+        assert r["episode/success"] in (0, 1) and 0 <= r["episode/intervention_rate"] <= 1
+        assert (r["episode/cycle_time_s"] is None) == (r["episode/success"] == 0)
+
+    ev = json.loads((smoke / "eval.json").read_text())
+    for key in ("success_rate", "eval_trials", "mean_cycle_time_s", "env_transitions",
+                "demo_transitions", "wall_seconds"):
+        assert key in ev, key
+    assert ev["eval_trials"] == 2 and 0 <= ev["success_rate"] <= 1
+    assert ev["env_transitions"] == 200 and ev["demo_transitions"] > 0 and ev["wall_seconds"] > 0
+    assert Image.open(smoke / "rollout.gif").n_frames > 1
+    assert Image.open(smoke / "learning_curves.png").size[0] > 100
+
+
+def test_interventions_reach_the_demo_buffer_in_the_real_loop(smoke):
+    """Routing end to end: demo buffer = demos + interventions, RL buffer = every online step."""
+    state = json.loads((smoke / "checkpoint" / "state.json").read_text())["counters"]
+    with np.load(smoke / "checkpoint" / "demo_buffer.npz", allow_pickle=False) as f:
+        demo = len(f["action"])
+    with np.load(smoke / "checkpoint" / "rl_buffer.npz", allow_pickle=False) as f:
+        rl = len(f["action"])
+    assert state["intervention_transitions"] > 0
+    assert demo == state["demo_transitions"] + state["intervention_transitions"]
+    assert rl == state["env_transitions"]
+
+
+def test_same_seed_twice_gives_identical_metrics(smoke, tmp_path):
+    assert run(tmp_path / "again", gif=True) == 0
+    assert (tmp_path / "again" / "metrics.csv").read_bytes() == (smoke / "metrics.csv").read_bytes()
+    a = json.loads((smoke / "eval.json").read_text())
+    b = json.loads((tmp_path / "again" / "eval.json").read_text())
+    assert a["success_rate"] == b["success_rate"] and a["updates"] == b["updates"]
+
+
+def checkpoint_counters(out):
+    return json.loads((out / "checkpoint" / "state.json").read_text())["counters"]
+
+
+def test_resume_continues_exactly_where_it_stopped(smoke, tmp_path):
+    out = tmp_path / "resumed"
+    assert run(out, "--checkpoint-every", "30", steps=100) == 0
+    first = checkpoint_counters(out)
+    assert 0 < first["env_transitions"] <= 100  # checkpoints are taken at episode ends
+    assert resume(out, "--steps", "200") == 0
+    # Stopping at 100 and continuing to 200 gives the same episodes as one run to 200.
+    assert (out / "metrics.csv").read_bytes() == (smoke / "metrics.csv").read_bytes()
+    rows = read_csv(out / "metrics.csv")
+    last = checkpoint_counters(out)
+    assert last["env_transitions"] == rows[last["episodes"] - 1]["step"] > first["env_transitions"]
+    config = json.loads((out / "config.json").read_text())
+    assert config["resumed"][0]["steps"] == 200 and "--resume" in config["resumed"][0]["command"]
+
+
+def test_resume_refuses_to_change_the_algorithm_settings(smoke, capsys):
+    assert resume(smoke, "--num-qs", "4") == 1
+    assert "only" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered")
+def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    update = rlpd.RLPDAgent.update
+    calls = {"n": 0}
+
+    def poisoned(self, batch):
+        calls["n"] += 1
+        if calls["n"] > 80:  # after 80 good updates, a reward so large that the loss overflows
+            batch = dict(batch, reward=np.full_like(batch["reward"], 3e38))
+        return update(self, batch)
+
+    monkeypatch.setattr(rlpd.RLPDAgent, "update", poisoned)
+    out = tmp_path / "nan"
+    assert run(out, "--checkpoint-every", "30", steps=300) == 1
+    err = capsys.readouterr().err
+    assert "not finite" in err and "last good checkpoint" in err
+    stopped_at = int(err.split("training stopped at step ")[1].split(":")[0])
+    # The checkpoint is the last one before the failure, from before update 81; it loads and resumes.
+    state = checkpoint_counters(out)
+    assert 0 < state["env_transitions"] < stopped_at and state["updates"] <= 80
+    assert not (out / "eval.json").exists()
+    monkeypatch.setattr(rlpd.RLPDAgent, "update", update)
+    assert resume(out, "--steps", "200") == 0
+    assert json.loads((out / "eval.json").read_text())["env_transitions"] == 200
+
+
+def test_bad_settings_are_refused_with_a_clear_message(tmp_path, capsys):
+    assert train.main(["--task", "insert", "--steps", "-5", "--out", str(tmp_path / "x")]) == 1
+    assert "--steps" in capsys.readouterr().err
+    assert train.main(["--resume", str(tmp_path / "nowhere")]) == 1
+    assert "config.json" in capsys.readouterr().err
