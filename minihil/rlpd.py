@@ -172,8 +172,9 @@ def tanh_gaussian(mean, log_std, eps):
     return a, (log_normal - log_det).sum(axis=-1)                           # (B, A), (B,)
 
 
-class NonFiniteLossError(FloatingPointError):
-    """A loss became NaN or inf; raised before any weight changed in that step."""
+class NonFiniteLossError(FloatingPointError, ValueError):
+    """A loss (or a gradient) became NaN or inf; raised before any weight changed in that step.
+    Both a FloatingPointError and a ValueError, so either ``except`` catches it."""
 
 
 # ========================================== the agent ===========================================
@@ -221,6 +222,15 @@ def _check_finite(name, value):
         raise NonFiniteLossError(f"RLPD: {name} is {np.asarray(value).ravel()[:4]} (not finite); no weights "
                                  f"were changed by this step. Lower the learning rates, check rewards and "
                                  f"observations for huge values, or resume from the last good checkpoint.")
+
+
+def _step(optimizer, name):
+    """optimizer.step(), with nn.Adam's refusal of a non-finite gradient (it raises before
+    changing anything) turned into NonFiniteLossError."""
+    try:
+        optimizer.step()
+    except ValueError as err:
+        raise NonFiniteLossError(f"RLPD: the {name} update was refused: {err}") from err
 
 
 class RLPDAgent:
@@ -401,7 +411,7 @@ class RLPDAgent:
         _check_finite("the critic loss", loss.data)
         self.critic_opt.zero_grad()
         loss.backward()
-        self.critic_opt.step()
+        _step(self.critic_opt, "critic")
         nn.polyak_update(self.target_critic, self.critic, cfg.tau)
         self.num_critic_updates += 1
         return {"loss/critic": float(loss.data), "q/mean": float(q.data.mean()),
@@ -422,10 +432,10 @@ class RLPDAgent:
             _check_finite("the temperature loss", t_loss.data)
             self.actor_opt.zero_grad()
             loss.backward()
-        self.actor_opt.step()
+        _step(self.actor_opt, "actor")
         self.temp_opt.zero_grad()
         t_loss.backward()
-        self.temp_opt.step()
+        _step(self.temp_opt, "temperature")
         return {"loss/actor": float(loss.data), "loss/temperature": float(t_loss.data),
                 "alpha": self.alpha, "policy/entropy": -float(logp.data.mean())}
 

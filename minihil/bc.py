@@ -1,0 +1,178 @@
+"""Behaviour cloning: the imitation baseline trained on the same demonstrations as HIL-SERL.
+
+The paper compares RL against imitation (Section 4.3, "Experimental Results", Table 1: HG-DAgger
+for most tasks, "flat" BC on 200 demonstrations for object flipping); minihil's baseline uses the
+same demonstrations as RL, so the comparison is on equal data. BC here is the standard one: a
+policy network regressed onto the demonstrated actions. It is a Gaussian policy with a fixed
+unit variance, whose maximum-likelihood fit is exactly the mean-squared-error regression of its
+mean, so we fit the mean with MSE and act with it (deterministic). The network is the one RLPD's actor uses -- an MLP
+256x256 with LayerNorm and tanh hidden units -- with a tanh output, so actions stay in [-1, 1].
+
+    policy = train_bc(features, actions, rng=rng)            # (N, D), (N, A) arrays
+    policy = train_bc(demo_buffer, obs_keys=keys, rng=rng)   # or straight from a ReplayBuffer
+    action = policy.act(features)                            # (D,) -> (A,), (B, D) -> (B, A)
+"""
+import dataclasses
+import json
+
+import numpy as np
+
+from minihil import nn
+from minihil.encoders import flatten_obs
+
+
+@dataclasses.dataclass
+class BCConfig:
+    """BC settings (network as RLPD's actor; optimiser as in the HIL-SERL tables)."""
+
+    hidden_dims: tuple = (256, 256)
+    """hidden layer sizes (HIL-SERL tables: policy MLP 256x256)."""
+    layer_norm: bool = True
+    """LayerNorm after each hidden layer (as the RLPD actor)."""
+    activation: str = "tanh"
+    """hidden activation (as the RLPD actor)."""
+    lr: float = 3e-4
+    """Adam learning rate (HIL-SERL tables: 3e-4)."""
+    batch_size: int = 256
+    """demo transitions per gradient step (as RLPD)."""
+    steps: int = 2000
+    """gradient steps (about 250 passes over 20 demos of ~100 steps)."""
+
+    def __post_init__(self):
+        self.hidden_dims = tuple(int(h) for h in self.hidden_dims)
+        if self.steps < 0 or self.batch_size < 1 or not self.lr > 0:
+            raise ValueError(f"BCConfig: need steps >= 0, batch_size >= 1 and lr > 0, got {self}")
+
+
+# HIL-SERL Section 4.3, the BC baseline: max-likelihood of the demo actions under a
+# fixed-variance Gaussian policy, i.e. the mean-squared error of its mean.
+def bc_loss(predicted, action):
+    """Args: predicted: Tensor (B, A) the policy's mean; action: (B, A) demonstrated actions.
+    Returns: scalar Tensor, mean over batch and action dimensions of the squared error."""
+    return nn.square(predicted - action).mean()
+
+
+class BCPolicy:
+    """A deterministic policy features -> action in [-1, 1].
+
+    Args: obs_dim D, act_dim A, config BCConfig, rng (initial weights), obs_keys (optional: the
+    observation entries whose concatenation are the features, so ``act`` also takes obs dicts).
+    """
+
+    def __init__(self, obs_dim, act_dim, config, rng, obs_keys=None):
+        self.obs_dim, self.act_dim, self.config = int(obs_dim), int(act_dim), config
+        self.obs_keys = None if obs_keys is None else list(obs_keys)
+        self.net = nn.MLP([self.obs_dim, *config.hidden_dims, self.act_dim], rng, layer_norm=config.layer_norm,
+                          activation=config.activation, final_activation="tanh")
+
+    def _features(self, obs):
+        if isinstance(obs, dict):
+            if self.obs_keys is None:
+                raise ValueError("BCPolicy.act: got an observation dict but the policy has no obs_keys; "
+                                 "pass features (D,) or (B, D)")
+            obs = flatten_obs(obs, self.obs_keys)
+        x = np.asarray(obs, dtype=np.float32)
+        if x.shape[-1:] != (self.obs_dim,) or x.ndim not in (1, 2):
+            raise ValueError(f"BCPolicy: features have shape {x.shape}, expected ({self.obs_dim},) or (B, {self.obs_dim})")
+        return x
+
+    def act(self, features):
+        """(D,) -> (A,) or (B, D) -> (B, A) float32 in [-1, 1] (an obs dict works with obs_keys)."""
+        x = self._features(features)
+        with nn.no_grad():
+            a = self.net(nn.Tensor(x[None] if x.ndim == 1 else x)).data
+        return a[0] if x.ndim == 1 else a
+
+    def state_dict(self):
+        """{name: array}: the weights, plus dims, keys and config as JSON (no pickle)."""
+        d = {f"net/{k}": v for k, v in self.net.state_dict().items()}
+        d["meta"] = np.array([json.dumps({"obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                                          "obs_keys": self.obs_keys,
+                                          "config": dataclasses.asdict(self.config)})])
+        return d
+
+    def load_state_dict(self, d):
+        meta = json.loads(str(np.asarray(d["meta"])[0])) if "meta" in d else {}
+        if (meta.get("obs_dim"), meta.get("act_dim")) != (self.obs_dim, self.act_dim):
+            raise ValueError(f"BCPolicy.load_state_dict: saved dims {(meta.get('obs_dim'), meta.get('act_dim'))}, "
+                             f"this policy has {(self.obs_dim, self.act_dim)}")
+        self.net.load_state_dict({k[4:]: v for k, v in d.items() if k.startswith("net/")})
+        self.obs_keys = meta.get("obs_keys", self.obs_keys)
+
+    def save(self, path):
+        np.savez(path, **self.state_dict())
+
+    @classmethod
+    def load(cls, path):
+        """A policy rebuilt from a file written by ``save`` (or ``np.savez(**state_dict())``)."""
+        with np.load(path, allow_pickle=False) as f:
+            d = {k: f[k] for k in f.files}
+        if "meta" not in d:
+            raise ValueError(f"BCPolicy.load: {path} has no 'meta' entry; not a saved BC policy")
+        meta = json.loads(str(d["meta"][0]))
+        policy = cls(meta["obs_dim"], meta["act_dim"], BCConfig(**meta["config"]),
+                     np.random.default_rng(0), meta["obs_keys"])
+        policy.load_state_dict(d)
+        return policy
+
+
+def _demo_arrays(data, actions, obs_keys):
+    """(features (N, D) float32, actions (N, A) float32) from any of the accepted inputs."""
+    if hasattr(data, "transitions"):                  # a ReplayBuffer
+        data = data.transitions()
+    if isinstance(data, dict) and "action" in data:   # {obs, action} with obs a dict or (N, D)
+        if actions is not None:
+            raise ValueError("train_bc: give actions either inside data['action'] or as an argument, not both")
+        obs, actions = data["obs"], data["action"]
+    else:
+        obs = data
+    if isinstance(obs, dict):
+        if obs_keys is None:
+            raise ValueError("train_bc: dict observations need obs_keys (e.g. encoders.state_keys(space))")
+        obs = flatten_obs(obs, obs_keys)
+    if actions is None:
+        raise ValueError("train_bc: no actions given")
+    x, a = np.asarray(obs, dtype=np.float32), np.asarray(actions, dtype=np.float32)
+    if x.ndim != 2 or a.ndim != 2 or len(x) != len(a) or len(x) == 0:
+        raise ValueError(f"train_bc: need features (N, D) and actions (N, A) with N > 0, got {x.shape} and {a.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(a))):
+        raise ValueError("train_bc: the demonstrations contain NaN or inf")
+    if np.any(np.abs(a) > 1):
+        raise ValueError(f"train_bc: actions must lie in [-1, 1] (the env's normalised space), max |a| = {np.abs(a).max()}")
+    return x, a
+
+
+def train_bc(data, actions=None, obs_keys=None, config=None, rng=None, steps=None, log_every=0):
+    """Fit a BCPolicy to demonstrations.
+
+    Args:
+        data: features (N, D) or an observation dict of (N, ...) arrays, with ``actions``
+            (N, A); or a dict ``{obs, action}``; or a ReplayBuffer (its live transitions).
+        obs_keys: the entries to concatenate when observations are dicts (``encoders.state_keys``).
+        config: BCConfig (default: BCConfig()). ``steps`` overrides config.steps.
+        rng: np.random.Generator for the weights and the minibatches (required).
+        log_every: print the loss every this many steps (0: quiet).
+    Returns: BCPolicy, with ``.losses`` the per-step training loss (list of floats).
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"train_bc: rng must be an np.random.Generator, got {type(rng).__name__}")
+    config = BCConfig() if config is None else config
+    if steps is not None:
+        config = dataclasses.replace(config, steps=int(steps))
+    x, a = _demo_arrays(data, actions, obs_keys)
+    policy = BCPolicy(x.shape[1], a.shape[1], config, rng, obs_keys)
+    opt = nn.Adam(policy.net.parameters(), lr=config.lr)
+    policy.losses = []
+    for step in range(config.steps):
+        rows = rng.integers(0, len(x), size=min(config.batch_size, len(x)))  # (B,)
+        # ---- ALGO LOGIC: regress the demonstrated actions ----
+        loss = bc_loss(policy.net(nn.Tensor(x[rows])), a[rows])
+        if not np.isfinite(loss.data):
+            raise FloatingPointError(f"train_bc: the loss is {float(loss.data)} at step {step}")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.losses.append(float(loss.data))
+        if log_every and (step + 1) % log_every == 0:
+            print(f"bc step {step + 1}/{config.steps}: loss {np.mean(policy.losses[-log_every:]):.5f}", flush=True)
+    return policy
