@@ -73,4 +73,5 @@ ffibuilder.set_source(
     include_dirs=[HERE, _mujoco_include_dir()],
     extra_compile_args=["-O2", "-std=c99"],
     extra_link_args=_link_args,
+    libraries=[] if sys.platform == "win32" else ["m"],  # sqrt, atan2
 )
