@@ -244,6 +244,18 @@ def test_c_loop_matches_numpy_loop_on_env_arm(task):
     assert_same_state(states, tol=CONTACT_TOL if task == "flip" else LOOP_TOL)
 
 
+def test_step1_then_step2_is_exactly_mj_step(arm_model):
+    # the loop's tick splits mj_step around the control law; physics must not change by that
+    a, b = home_data(arm_model), home_data(arm_model)
+    a.ctrl[:] = b.ctrl[:] = np.linspace(-2.0, 2.0, arm_model.nu)
+    for _ in range(200):
+        mujoco.mj_step(arm_model, a)
+        mujoco.mj_step1(arm_model, b)
+        mujoco.mj_step2(arm_model, b)
+    np.testing.assert_array_equal(a.qpos, b.qpos)
+    np.testing.assert_array_equal(a.qvel, b.qvel)
+
+
 def tip_table_normal_force(model, data):
     """Sum of normal contact forces between the tip and the table, N."""
     tip = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "tip")
@@ -368,6 +380,8 @@ def test_bad_inputs_raise_value_error(arm_model):
         ctrl.set_impedance_target([0, 0, 0], [0, 0, 0, 0])
     with pytest.raises(ValueError, match="set_wrench"):
         ctrl.set_wrench([0, 0, np.inf, 0, 0, 0])
+    with pytest.raises(ValueError, match="n_substeps"):
+        ctrl.run(-1)
     for a, b in zip(before, ctrl.target()):  # nothing was lost
         np.testing.assert_array_equal(a, b)
 
