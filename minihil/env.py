@@ -216,8 +216,8 @@ INSERT_REF_LEASH = (0.02, 0.2)      # the reference stays within 2 cm / 0.2 rad 
 INSERT_SEAT_TOL = 0.003             # success: tip within 3 mm of the slot bottom, inside the slot
 
 # flip: wrench action scale, object placement, success and failure.
-FLIP_F_MAX = 40.0                   # N for |F_x|, |F_z| at action 1
-FLIP_TAU_MAX = 6.0                  # N m for |tau_y| at action 1
+FLIP_F_MAX = 60.0                   # N for |F_x|, |F_z| at action 1
+FLIP_TAU_MAX = 10.0                 # N m for |tau_y| at action 1
 FLIP_SPOT = 0.035                   # object centre uniform in +-3.5 cm (x, y) on the pan
 FLIP_FLIPPED_COS = -0.9             # success: object normal . pan normal below this (> 154 deg)
 FLIP_REST_SPEED = 0.15              # success: object speed relative to the pan below this, m/s
@@ -226,7 +226,7 @@ FLIP_DROP_HEIGHT = 0.08             # failure: object centre this far below the 
 
 def _flip_params(q_home):
     """Flip runs the wrench law with a weak spring (soft impedance) that brings the pan back home
-    between tosses; the policy's feedforward wrench dominates it (40 N vs at most 5 N)."""
+    between tosses; the policy's feedforward wrench dominates it (60 N vs at most 5 N)."""
     return ControllerParams(mode="impedance", kp_pos=100.0, kd_pos=15.0, kp_rot=3.0, kd_rot=0.3,
                             delta_pos=0.05, delta_rot=0.3, kp_null=10.0, kd_null=2.0,
                             q_null=q_home)
@@ -414,8 +414,8 @@ class Env:
                     "tcp_pos": p, "tcp_R": R, "tcp_pos_rel": self._R0.T @ (p - self._p0),
                     "t": self._t}
         bottom = self.data.site_xpos[self._slot_bottom].copy()
-        rel_p, rel_q = self._in_tcp_frame(bottom, self.data.site_xmat[self._slot_bottom].reshape(3, 3))
-        return {"slot_bottom_in_tcp": rel_p, "slot_quat_in_tcp": rel_q,
+        R_slot = self.data.site_xmat[self._slot_bottom].reshape(3, 3)
+        return {"slot_bottom_in_tcp": R.T @ (bottom - p), "slot_R_in_tcp": R.T @ R_slot,
                 "slot_bottom": bottom, "tcp_pos": p, "tcp_R": R,
                 "t": self._t}
 
