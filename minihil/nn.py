@@ -514,16 +514,49 @@ def _check_matmul(name, a, b):
                          f"(last axis of the first must equal second-to-last of the second)")
 
 
+def _bmm(a, b, out=None):
+    """np.matmul for 2-D or stacked 3-D operands (a 2-D operand is shared by every member).
+
+    NumPy's stacked matmul hands a slice to BLAS only when it is contiguous, and otherwise runs a
+    slow generic loop: measured here, (10,256,256) @ (10,256,70)-transposed took 136 ms that way
+    against 0.8 ms as ten 2-D matmuls (2-D matmul passes transposes to BLAS as flags)."""
+    if a.ndim == 2 and b.ndim == 2 or a.ndim > 3 or b.ndim > 3 or (a.ndim == b.ndim == 3 and a.shape[0] != b.shape[0]):
+        return np.matmul(a, b, out=out)
+    if b.ndim == 2 and out is None:  # a shared matrix: fold the members into the rows (one GEMM)
+        return np.matmul(a.reshape(-1, a.shape[-1]), b).reshape(a.shape[:-1] + (b.shape[-1],))
+    E = a.shape[0] if a.ndim == 3 else b.shape[0]
+    if out is None:
+        out = np.empty((E, a.shape[-2], b.shape[-1]), np.result_type(a, b))
+    for e in range(E):
+        np.matmul(a[e] if a.ndim == 3 else a, b[e] if b.ndim == 3 else b, out=out[e])
+    return out
+
+
+def _bmm_summed(a, b, out=None):
+    """sum_e a[e] @ b[e] for stacked a (E, n, k) and b (E, k, m) -> (n, m), without an (E, n, m)
+    temporary (the gradient of an input shared by all ensemble members)."""
+    out = np.matmul(a[0], b[0], out=out)
+    tmp = np.empty_like(out)
+    for e in range(1, a.shape[0]):
+        out += np.matmul(a[e], b[e], out=tmp)
+    return out
+
+
 def _matmul_backward(g, a, b):
     """Add the gradients of a @ b (a: (..., n, k), b: (..., k, m), g: (..., n, m)) into a and b."""
     if a.requires_grad:
-        a._accum(_unbroadcast(np.matmul(g, _swap(b.data)), a.shape))
+        if a.ndim == 2 and b.ndim == 3:  # a shared by every member of b
+            _set_or_add(a, lambda out: _bmm_summed(g, _swap(b.data), out=out))
+        elif a.shape == g.shape[:-1] + (b.shape[-2],) and (a.ndim <= 3 and b.ndim <= 3):
+            _set_or_add(a, lambda out: _bmm(g, _swap(b.data), out=out))
+        else:
+            a._accum(_unbroadcast(np.matmul(g, _swap(b.data)), a.shape))
     if b.requires_grad:
         if b.ndim == 2:  # shared weight: fold every leading axis of a into the batch (one GEMM)
             a2, g2 = a.data.reshape(-1, a.shape[-1]), g.reshape(-1, g.shape[-1])
             _set_or_add(b, lambda out: np.matmul(a2.T, g2, out=out))
-        elif g.shape[:-2] == b.shape[:-2]:
-            _set_or_add(b, lambda out: np.matmul(_swap(a.data), g, out=out))
+        elif b.ndim == 3 and a.ndim <= 3 and g.shape[0] == b.shape[0]:
+            _set_or_add(b, lambda out: _bmm(_swap(a.data), g, out=out))
         else:
             b._accum(_unbroadcast(np.matmul(_swap(a.data), g), b.shape))
 
@@ -534,7 +567,7 @@ def matmul(a, b):
     if a.ndim < 2:
         raise ValueError(f"matmul: shapes {a.shape} and {b.shape}: both operands need at least 2 axes")
     _check_matmul("matmul", a, b)
-    return Tensor._make(np.matmul(a.data, b.data), (a, b), lambda g: _matmul_backward(g, a, b))
+    return Tensor._make(_bmm(a.data, b.data), (a, b), lambda g: _matmul_backward(g, a, b))
 
 
 def linear(x, W, b=None):
@@ -542,7 +575,7 @@ def linear(x, W, b=None):
     b: (out,) or (E, 1, out). Returns (B, out) or (E, B, out)."""
     x = _tensor(x)
     _check_matmul("linear", x, W)
-    data = np.matmul(x.data, W.data)
+    data = _bmm(x.data, W.data)
     if b is not None:
         data += b.data  # data is a fresh array, not anyone's input
 
