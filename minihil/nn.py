@@ -75,6 +75,8 @@ class Tensor:
     def _make(cls, data, parents, backward):
         """The output of an op: tracks parents only when some input needs a gradient."""
         out = Tensor.__new__(Tensor)
+        if not isinstance(data, np.ndarray):  # NumPy turns 0-d results into scalars
+            data = np.asarray(data)
         out.data, out.grad, out._owned, out.name = data, None, False, None
         if _GRAD_ENABLED and any(p.requires_grad for p in parents):
             out.requires_grad, out._parents, out._backward = True, parents, backward
@@ -303,7 +305,7 @@ def _unary(x, data, dlocal):
     x = _tensor(x)
 
     def backward(g):
-        d = dlocal(x.data, data)
+        d = np.asarray(dlocal(x.data, data))
         d *= g  # d is a fresh array made by dlocal, so this is not a mutation of g
         x._accum(d)
     return Tensor._make(data, (x,), backward)
@@ -323,7 +325,7 @@ def tanh(x):
     x = _tensor(x)
 
     def dtanh(xd, y):
-        d = y * y
+        d = np.square(y, out=np.empty_like(y))
         np.subtract(1.0, d, out=d)
         return d
     return _unary(x, np.tanh(x.data), dtanh)
@@ -1039,7 +1041,7 @@ def gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4, seed=0):
             a = analytic.reshape(-1)[k]
             if not abs(a - numeric) <= atol + rtol * abs(numeric):
                 label = t.name or f"input {i}"
-                raise GradcheckError(f"gradcheck: {label} element {np.unravel_index(k, t.shape)}: "
+                raise GradcheckError(f"gradcheck: {label} element {tuple(int(j) for j in np.unravel_index(k, t.shape))}: "
                                      f"backward gives {a:.8g}, finite differences give {numeric:.8g}")
     return True
 
