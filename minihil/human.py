@@ -76,18 +76,18 @@ class FlipExpert:
 
     def act(self, env, obs):
         s = env.expert_state()
-        resting = abs(s["object_pos"][2]) < 0.02 and np.linalg.norm(s["object_vel"]) < 0.1
         if self._plan:
             return np.asarray(self._plan.pop(0), np.float32)
-        flat = abs(s["object_normal_cos"]) > 0.9
-        if np.linalg.norm(s["object_vel"]) < 0.05 and not flat:
+        x, z = s["object_pos"][0], s["object_pos"][2]
+        still = np.linalg.norm(s["object_vel"]) < 0.05
+        flat_on_floor = abs(s["object_normal_cos"]) > 0.97 and abs(z) < 0.015
+        if not still or (flat_on_floor and s["object_normal_cos"] < 0):
+            self._wait = None    # in flight, or flipped: hold the pan still
+            return np.zeros(3, np.float32)
+        if not flat_on_floor:
             # Stuck on edge or leaning on a wall: a short jolt lets it fall flat.
-            x = s["object_pos"][0]
             self._plan = [(0.0, -0.5, 0.0)]
             return np.array([-0.3 * np.sign(x), 0.5, 0.3 * np.sign(x)], np.float32)
-        if not resting or s["object_normal_cos"] < -0.9:
-            self._wait = None    # in flight, or already flipped: hold the pan still
-            return np.zeros(3, np.float32)
         if self._wait is None:   # a person takes a moment before each throw
             self._wait = int(self.rng.integers(2, 4 + int(8 * (1.0 - self.skill))))
         if self._wait > 0:
