@@ -11,10 +11,18 @@ Reading order: the config, then one pure function per equation (``target_q``, ``
 networks of ``minihil/nn.py``.
 
 Shapes: B batch, D features (the encoder's output), A continuous action size, E critics.
+
+Room for the grasp critic (Section 3.3, Eq. (3), a later ``minihil/dqn.py``): RLPD trains only on
+the continuous action; a discrete gripper head picks its action by argmax over its own Q-values
+from the same features, and the two are concatenated for the robot. ``update`` ignores batch keys
+it does not know (a stored gripper action, ``from_demo``, ...), and the observation -> features
+step is a separate encoder object (``minihil/encoders.py``) that both heads can share:
+``agent.features(obs)`` gives exactly what the critics see.
 """
 import dataclasses
 import json
 import math
+import typing
 
 import numpy as np
 
@@ -60,7 +68,7 @@ class RLPDConfig:
     """initial alpha (official HIL-SERL code: 0.01; RLPD uses 1.0). With a sparse 0/1 reward the
     Q-values are at most 1, and Adam moves log(alpha) by about lr per update, so alpha = 1 would
     drown the Q term in entropy for thousands of updates of a 25k-transition budget."""
-    target_entropy: float = None
+    target_entropy: typing.Optional[float] = None
     """entropy the temperature aims for; None means -|A|/2 (RLPD and HIL-SERL code)."""
     backup_entropy: bool = False
     """subtract alpha * log pi(a'|s') in the target (RLPD: False; SAC: True)."""
@@ -289,6 +297,11 @@ class RLPDAgent:
         if f.ndim != 2 or f.shape[1] != self.obs_dim:
             raise ValueError(f"RLPDAgent: features have shape {f.shape}, expected (B, {self.obs_dim})")
         return f
+
+    def features(self, obs):
+        """The features the critics and the actor see: Tensor (B, D) (a graph through a trainable
+        encoder unless called under nn.no_grad()). For heads that share the encoder."""
+        return self._features(obs)
 
     def _policy(self, features):
         """pi(.|s): mean and clipped log-std, each Tensor (B, A)."""
