@@ -267,8 +267,8 @@ print("learning curves:", os.path.join(run_dir, "learning_curves.png"))
 # %% [markdown]
 # Expected output: a progress line per `log-every` steps and a `learning_curves.png` with the
 # running success rate, cycle time and intervention rate. With MINIHIL_QUICK=1 the policy has had
-# a few hundred updates and will rarely succeed; with the paper's budget the README reports a
-# success rate of at least 0.95.
+# a few hundred updates and will rarely succeed; 3,000 transitions (without MINIHIL_QUICK) are a
+# tenth of the paper's budget. The README lists what full-budget runs reach, with their commands.
 #
 # Questions for the reader:
 #
