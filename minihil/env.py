@@ -7,6 +7,8 @@ one environment step is 100 controller ticks, all run inside ``minihil.controlle
 """
 import minihil  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is imported)
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -224,6 +226,16 @@ FLIP_REST_SPEED = 0.15              # success: object speed relative to the pan 
 FLIP_DROP_HEIGHT = 0.08             # failure: object centre this far below the pan surface
 
 
+def _quat(R):
+    """Quaternion (4,) w-x-y-z with w >= 0 of a rotation matrix (3, 3), by MuJoCo's C code.
+
+    The same value as ``se3.mat_to_quat`` (tests check it) at a tenth of the cost; env.step
+    calls it every step, so it matters here (see benchmarks/bench_env.py)."""
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).ravel())
+    return q if q[0] >= 0 else -q
+
+
 def _flip_params(q_home):
     """Flip runs the wrench law with a weak spring (soft impedance) that brings the pan back home
     between tosses; the policy's feedforward wrench dominates it (60 N vs at most 5 N)."""
@@ -297,7 +309,7 @@ class Env:
             self._ft = (m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")],
                         m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")])
             self._ft_bias = np.zeros(6)
-            self._ref_pos, self._ref_R = np.zeros(3), np.eye(3)
+            self._ref_pos, self._ref_quat = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])
             self.action_space = Box((6,), np.float32, -1.0, 1.0)
         # Cameras: one renderer, reused for every camera and step; none at all in state mode.
         self.cameras = tuple(cameras) if cameras is not None else ("wrist", "side")
@@ -336,7 +348,7 @@ class Env:
     def _in_tcp_frame(self, pos, R):
         """Pose of a world-frame (pos, R) seen from the current tcp frame: (pos (3,), quat (4,))."""
         p, Rt = self.tcp_pose_world()
-        return Rt.T @ (pos - p), se3.mat_to_quat(Rt.T @ R)
+        return Rt.T @ (pos - p), _quat(Rt.T @ R)
 
     # -- API -----------------------------------------------------------------------------------
     def reset(self, seed=None):
@@ -423,7 +435,9 @@ class Env:
     def _observe(self):
         m, d = self.model, self.data
         p, R = self.tcp_pose_world()
-        rel_p, rel_q = se3.relative_pose(self._p0, se3.mat_to_quat(self._R0), p, se3.mat_to_quat(R))
+        # Ego-centric pose T_{b0}^{-1} T_{bt} (HIL-SERL appendix), written out for speed; it equals
+        # se3.relative_transform(T_b0, T_bt) (tests/test_env.py checks).
+        rel_p, rel_q = self._R0.T @ (p - self._p0), _quat(self._R0.T @ R)
         # MuJoCo gives (angular, linear) in the site frame; we use (v, w) like the twists.
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self._site, self._vel6, 1)
         obs = {"tcp_pose": np.concatenate([rel_p, rel_q]).astype(np.float32),
@@ -522,28 +536,44 @@ class Env:
         d.qpos[:N_ARM] = q
         d.qvel[:] = 0.0
         mujoco.mj_kinematics(m, d)
-        self._ref_pos, self._ref_R = self.tcp_pose_world()
-        self.controller.set_impedance_target(self._ref_pos, se3.mat_to_quat(self._ref_R))
+        self._ref_pos, R_ref = self.tcp_pose_world()
+        self._ref_quat = _quat(R_ref)
+        self.controller.set_impedance_target(self._ref_pos, self._ref_quat)
         self.controller.set_wrench(np.zeros(6))
         self.controller.run(20)   # 20 ms so that the wrist sensor reads the held peg's weight
 
     def _apply_insert(self, a):
         """Action = body twist (v, w) in the current tcp frame, normalised. It moves the impedance
-        reference: V_s = Ad_{T_bt} V_b (HIL-SERL appendix), T_ref <- exp([V_s] dt) T_ref."""
+        reference for dt: V_s = [Ad_{T_bt}] V_b in the base frame (HIL-SERL appendix), then the
+        reference point moves with that twist's velocity field, v_s + w_s x p_ref (for p_ref at
+        the tcp this is R v_b), and the reference frame turns by w_s dt."""
         p, R = self.tcp_pose_world()
-        T, T_ref = np.eye(4), np.eye(4)
+        T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, p
-        T_ref[:3, :3], T_ref[:3, 3] = self._ref_R, self._ref_pos
         V_b = np.concatenate([a[:3] * INSERT_V_MAX, a[3:] * INSERT_W_MAX])   # (6,) m/s, rad/s
-        T_ref = se3.twist_exp(se3.adjoint(T) @ V_b, self.dt) @ T_ref
+        V_s = se3.adjoint(T) @ V_b                                          # (6,) base frame
+        w_x_p = np.empty(3)
+        mujoco.mju_cross(w_x_p, V_s[3:], self._ref_pos)
+        ref_pos = self._ref_pos + (V_s[:3] + w_x_p) * self.dt
+        # exp(w_s dt) * q_ref == q_ref * exp(R_ref^T w_s dt); MuJoCo integrates the local form.
+        R_ref = np.empty(9)
+        mujoco.mju_quat2Mat(R_ref, self._ref_quat)
+        ref_quat = self._ref_quat.copy()
+        mujoco.mju_quatIntegrate(ref_quat, R_ref.reshape(3, 3).T @ V_s[3:], self.dt)
         # Anti-windup: a reference pushed into a wall stops a leash's length from the tcp, so
         # the policy need not undo seconds of pushing (the controller's own limit bounds force).
         lin, ang = INSERT_REF_LEASH
-        self._ref_pos = p + np.clip(T_ref[:3, 3] - p, -lin, lin)
-        e = se3.mat_to_rotvec(T_ref[:3, :3] @ R.T)
-        n = np.linalg.norm(e)
-        self._ref_R = (se3.rotvec_to_mat(e * (ang / n)) @ R) if n > ang else T_ref[:3, :3]
-        self.controller.set_impedance_target(self._ref_pos, se3.mat_to_quat(self._ref_R))
+        self._ref_pos = p + np.minimum(np.maximum(ref_pos - p, -lin), lin)
+        q, q_inv, q_err, e = _quat(R), np.empty(4), np.empty(4), np.empty(3)
+        mujoco.mju_negQuat(q_inv, q)
+        mujoco.mju_mulQuat(q_err, ref_quat, q_inv)          # reference relative to the tcp, base axes
+        mujoco.mju_quat2Vel(e, q_err, 1.0)                   # as a rotation vector, rad
+        n = math.sqrt(e @ e)
+        if n > ang:
+            mujoco.mju_axisAngle2Quat(q_err, e / n, ang)
+            mujoco.mju_mulQuat(ref_quat, q_err, q)
+        self._ref_quat = ref_quat if ref_quat[0] >= 0 else -ref_quat
+        self.controller.set_impedance_target(self._ref_pos, self._ref_quat)
 
     def _raw_ft(self):
         """Wrist force (N) and torque (N m) in the tcp frame's axes, (6,)."""
