@@ -50,11 +50,11 @@ def test_run_episode_returns_transitions():
 
 def test_insert_expert_recovers_from_an_off_course_state():
     """A policy drove the peg 3 cm sideways and pressed it onto the slot block; the expert takes
-    over from there and still inserts it."""
+    over from there and still inserts it (a steady expert, so that misjudging is not the test)."""
     env = E.make("insert")
-    expert = human.make_expert("insert", rng=np.random.default_rng(0))
+    expert = human.make_expert("insert", skill=1.0, rng=np.random.default_rng(0))
     wins = 0
-    for seed in range(4):
+    for seed in range(5):
         obs, _ = env.reset(seed=seed)
         expert.reset()
         for _ in range(6):                                   # off course: sideways and down
@@ -65,7 +65,7 @@ def test_insert_expert_recovers_from_an_off_course_state():
             if terminated or truncated:
                 break
         wins += info["success"]
-    assert wins >= 3
+    assert wins >= 4
 
 
 def test_flip_expert_takes_over_after_a_failed_toss():
