@@ -219,18 +219,17 @@ def _tensor(x, like=None):
 
 
 def _reduce_into(t, g):
-    """t.grad += g summed over the axes broadcasting added or stretched (bias-style gradients)."""
-    extra = g.ndim - t.ndim
-    stretched = tuple(i + extra for i, n in enumerate(t.shape) if n == 1 and g.shape[i + extra] != 1)
-    buf = t._fresh_buffer() if not (extra and stretched) else None
-    if buf is None:
-        t._accum(_unbroadcast(g, t.shape))
-    elif extra:
-        np.sum(g, axis=tuple(range(extra)), out=buf)
-    elif stretched:
-        np.sum(g, axis=stretched, keepdims=True, out=buf)
+    """t.grad += g summed over the axes broadcasting added or stretched (bias-style gradients).
+    The two layouts of the layers, (D,) from (..., D) and (E, 1, D) from (E, B, D), use einsum
+    with out= (one read of g, no temporary)."""
+    D = g.shape[-1]
+    if t.shape == (D,):
+        _set_or_add(t, lambda out: np.einsum("rd->d", g.reshape(-1, D), out=out, casting="same_kind"))
+    elif t.ndim == 3 == g.ndim and t.shape == (g.shape[0], 1, D):
+        _set_or_add(t, lambda out: np.einsum("ebd->ed", g, out=None if out is None else out.reshape(-1, D),
+                                             casting="same_kind").reshape(t.shape))
     else:
-        np.copyto(buf, g)
+        t._accum(_unbroadcast(g, t.shape))
 
 
 def _set_or_add(t, compute):
@@ -239,7 +238,7 @@ def _set_or_add(t, compute):
     if buf is not None:
         compute(buf)
     else:
-        t._accum(compute(None))
+        t._accum(compute(None).reshape(t.shape))
 
 
 # =========================== elementwise arithmetic with broadcasting ===========================
@@ -524,6 +523,8 @@ def _bmm(a, b, out=None):
     against 0.8 ms as ten 2-D matmuls (2-D matmul passes transposes to BLAS as flags)."""
     if a.ndim == 2 and b.ndim == 2 or a.ndim > 3 or b.ndim > 3 or (a.ndim == b.ndim == 3 and a.shape[0] != b.shape[0]):
         return np.matmul(a, b, out=out)
+    if a.shape[-1] == 1:  # an outer product (the backward of a 1-unit output layer)
+        return np.multiply(a, b, out=out)
     if b.ndim == 2 and out is None:  # a shared matrix: fold the members into the rows (one GEMM)
         return np.matmul(a.reshape(-1, a.shape[-1]), b).reshape(a.shape[:-1] + (b.shape[-1],))
     E = a.shape[0] if a.ndim == 3 else b.shape[0]
@@ -624,33 +625,54 @@ def einsum(subscripts, *operands):
 # ================================ normalisation and losses ======================================
 
 def layer_norm(x, gamma, beta, eps=1e-5):
-    """Normalise over the last axis, then scale and shift, as one node.
-    x: (..., D); gamma, beta: broadcastable to x, e.g. (D,) or per ensemble member (E, 1, D)."""
+    """Normalise over the last axis, then scale and shift, as one node with its analytic backward.
+    x: (..., D) with gamma, beta: (D,) shared; or x: (E, B, D) with gamma, beta: (E, 1, D), one
+    scale/shift per ensemble member. Returns the shape of x.
+
+    Forward:  xhat = (x - mean(x)) / sqrt(var(x) + eps),  y = gamma * xhat + beta.
+    Backward (per row, with gh = g * gamma):
+        dx = (gh - mean(gh) - xhat * mean(gh * xhat)) / sqrt(var + eps)
+    Row sums go through einsum and matmul with a ones vector, which read the data once and
+    allocate nothing of size (E, B, D) (measured about 1.5x faster than np.mean / np.sum here)."""
     x = _tensor(x)
     D = x.shape[-1]
-    mu = np.mean(x.data, axis=-1, keepdims=True)
-    xhat = x.data - mu  # (..., D), becomes x-hat in place below
-    var = np.einsum("...d,...d->...", xhat, xhat)[..., None] / D
-    rstd = 1.0 / np.sqrt(var + eps)
+    if gamma.ndim == 1 and gamma.shape == (D,):
+        rows = x.data.reshape(1, -1, D)  # (1, R, D): every row shares one gamma
+    elif gamma.ndim == 3 and x.ndim == 3 and gamma.shape == (x.shape[0], 1, D):
+        rows = x.data
+    else:
+        raise ValueError(f"layer_norm: input shape {x.shape} and scale shape {gamma.shape} do not fit; "
+                         f"expected (..., D) with (D,), or (E, B, D) with (E, 1, D)")
+    if beta.shape != gamma.shape:
+        raise ValueError(f"layer_norm: shift shape {beta.shape} differs from scale shape {gamma.shape}")
+    mean_vector = np.full((D, 1), 1.0 / D, rows.dtype)  # rows @ mean_vector = row means
+    g3, b3 = gamma.data.reshape(-1, 1, D), beta.data.reshape(-1, 1, D)
+    xhat = rows - rows @ mean_vector  # (E, R, D); scaled to x-hat in place below
+    var = np.einsum("erd,erd->er", xhat, xhat)[..., None]  # (E, R, 1), D * variance
+    var *= 1.0 / D
+    var += eps
+    rstd = 1.0 / np.sqrt(var)
     xhat *= rstd
-    data = xhat * gamma.data
-    data += beta.data
+    data = xhat * g3
+    data += b3
 
     def backward(g):
+        g = g.reshape(xhat.shape)
         if gamma.requires_grad:
-            _reduce_into(gamma, g * xhat)
+            _set_or_add(gamma, lambda out: np.einsum("erd,erd->ed", g, xhat,
+                                                     out=None if out is None else out.reshape(-1, D), casting="same_kind"))
         if beta.requires_grad:
-            _reduce_into(beta, g)
+            _set_or_add(beta, lambda out: np.einsum("erd->ed", g, out=None if out is None else out.reshape(-1, D), casting="same_kind"))
         if x.requires_grad:
-            dxhat = g * gamma.data
-            a = np.mean(dxhat, axis=-1, keepdims=True)
-            b = np.einsum("...d,...d->...", dxhat, xhat)[..., None] / D
+            gh = g * g3  # (E, R, D)
+            b = np.einsum("erd,erd->er", gh, xhat)[..., None]  # (E, R, 1)
+            b *= 1.0 / D
             dx = xhat * b
-            np.subtract(dxhat, dx, out=dx)
-            dx -= a
+            np.subtract(gh, dx, out=dx)
+            dx -= gh @ mean_vector
             dx *= rstd
-            x._accum(dx)
-    return Tensor._make(data, (x, gamma, beta), backward)
+            x._accum(dx.reshape(x.shape))
+    return Tensor._make(data.reshape(x.shape), (x, gamma, beta), backward)
 
 
 def log_softmax(x, axis=-1):

@@ -108,6 +108,26 @@ def test_parameter_used_twice_accumulates():
     assert nn.gradcheck(lambda x, W, b: layer(layer(x)), [X((2, 3)), layer.W, layer.b])
 
 
+@pytest.mark.parametrize("ensemble", [None, 3])
+def test_every_parameter_kind_accumulates_when_used_twice(ensemble):
+    net = nn.MLP([4, 5, 2], rng()) if ensemble is None else nn.EnsembleMLP(3, [4, 5, 2], rng())
+    net.astype(np.float64)
+    x = X((6, 4))
+    assert nn.gradcheck(lambda *p: net(x) + net(x * 2.0), net.parameters())
+
+
+def test_gradients_accumulate_across_backward_calls_into_owned_buffers():
+    net = nn.EnsembleMLP(2, [3, 4, 1], rng())
+    opt = nn.Adam(net.parameters())  # gradients now live in the optimizer's flat buffer
+    x = X((5, 3))
+    net(x).sum().backward()
+    once = {k: p.grad.copy() for k, p in net.named_parameters().items()}
+    net(x).sum().backward()
+    for k, p in net.named_parameters().items():
+        assert np.allclose(p.grad, 2 * once[k], rtol=1e-5), k
+    opt.zero_grad()
+
+
 # ---------------------------------------------------------------- Adam
 
 def test_adam_matches_hand_computed_steps():
