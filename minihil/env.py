@@ -51,7 +51,7 @@ def _tool_xml(task):
           <geom name="peg" type="box" size="{px} {py} {pz}" pos="0 0 {0.04 + pz}"
                 rgba="0.1 0.5 0.1 1" mass="0.05" friction="0.3 0.005 0.0001"/>
           <site name="tcp" pos="0 0 {0.04 + 2 * pz}" size="0.004" group="3"/>
-          <camera name="wrist" pos="0.07 0 0" xyaxes="0 -1 0 -0.864 0 -0.504" fovy="60"/>
+          <camera name="wrist" pos="0.09 0 0.03" xyaxes="0 -1 0 -0.614 0 -0.789" fovy="55"/>
         """
     if task == "flip":
         h = PAN_HALF
@@ -109,7 +109,7 @@ def _scene_xml(task):
             <geom name="pancake_bottom" type="cylinder" size="{r} {t / 2}" pos="0 0 {-t / 2}"
                   rgba="0.5 0.25 0.1 1" mass="0.03" friction="0.6 0.005 0.0001"/>
           </body>
-          <camera name="side" pos="0.55 -0.6 0.45" xyaxes="1 0 0 0 0.164 0.986" fovy="50"/>
+          <camera name="side" pos="0.55 -0.42 0.45" xyaxes="1 0 0 0 0.21 0.978" fovy="50"/>
         """
     raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
 
