@@ -61,8 +61,8 @@ class TrainConfig:
     """run folder to continue from its checkpoint (settings are taken from its config.json)"""
     eval_trials: int = 100
     """evaluation episodes after training, on seeds never used in training"""
-    utd: int = 1
-    """update-to-data ratio: learner updates per online transition"""
+    utd: float = 1.0
+    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional"""
     learning_starts: int = 100
     """online transitions before the first update"""
     random_steps: int = 0
@@ -368,185 +368,244 @@ def run_eval(cfg: TrainConfig, act, run_dir, counters: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# The loop
+# One run: the parts, the start (demos or a checkpoint), the loop, the end (curves, evaluation).
 
-def train(cfg: TrainConfig, argv=None) -> dict:
-    """Run one experiment into ``cfg.out`` (or continue ``cfg.resume``); returns eval.json's dict."""
-    start = time.time()
-    cfg = resolve(cfg)
-    run_dir = cfg.resume or cfg.out
-    os.makedirs(run_dir, exist_ok=True)
-    if not cfg.resume and os.path.exists(os.path.join(run_dir, CHECKPOINT)):
-        raise ValueError(f"{run_dir} already holds a run; continue it with --resume {run_dir} "
-                         f"or choose another --out")
-    command = " ".join(shlex.quote(a) for a in (["python", "-m", "minihil.train"] +
-                                                 list(sys.argv[1:] if argv is None else argv)))
-    rngs = make_rngs(cfg.seed)
+@dataclass
+class Run:
+    """Everything one training run is made of (built by ``build_run``)."""
+    cfg: TrainConfig
+    dir: str
+    env: object
+    keys: list
+    featurize: object
+    rngs: dict
+    learner: object = None
+    actor: object = None
+    log: object = None
+    counters: dict = None
+    snapshot: dict = None  # the ParamSnapshot the actor holds (saved with checkpoints)
+    clock: float = 0.0  # time.time() at which this process started the run
+
+
+def build_run(cfg: TrainConfig, clock: float) -> Run:
+    from minihil import encoders
+    from minihil.actor import Actor
+    from minihil.buffers import sample_symmetric
+    from minihil.learner import Learner
+    from minihil.metrics import EpisodeLog
 
     env = make_env(cfg)
     keys = policy_keys(env.observation_space, cfg.obs)
-    featurize = make_featurize(env.observation_space, keys)
-    act_dim = env.action_space.shape[0]
-    from minihil import encoders
-    obs_dim = encoders.obs_dim(env.observation_space, keys)
-    config = {"train": dataclasses.asdict(cfg), "command": command, "policy_keys": keys}
+    run = Run(cfg, cfg.resume or cfg.out, env, keys, make_featurize(env.observation_space, keys),
+              make_rngs(cfg.seed), clock=clock)
     if cfg.algo == "bc":
-        return train_bc(cfg, env, keys, featurize, obs_dim, act_dim, rngs, run_dir, config, start)
-
+        return run
+    obs_dim, act_dim = encoders.obs_dim(env.observation_space, keys), env.action_space.shape[0]
     agent_cfg = agent_config(cfg)
-    config["agent"] = dataclasses.asdict(agent_cfg)
-    if cfg.resume:  # keep the original settings; note how the run was continued
-        with open(os.path.join(run_dir, "config.json")) as f:
-            saved = json.load(f)
-        saved.setdefault("resumed", []).append({"command": command, "steps": cfg.steps})
-        config = saved
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
-
-    from minihil.actor import Actor
-    from minihil.buffers import sample_symmetric
-    from minihil.learner import Learner, NonFiniteLoss
-    from minihil.metrics import EpisodeLog, plot_curves, read_csv
-
-    # ---- demonstrations (kept only when successful) into the demo buffer ----
-    capacity = cfg.buffer_capacity or (cfg.steps + 200 * cfg.demos + 1000)
+    capacity = cfg.buffer_capacity or (cfg.steps + env.max_steps * cfg.demos + 1000)
     demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
     rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
-    learner = Learner(make_agent(obs_dim, act_dim, agent_cfg, rngs["agent"]), demo_buffer, rl_buffer,
-                      featurize, sample_symmetric, rngs["sample"], rows_per_update(agent_cfg))
+    run.learner = Learner(make_agent(obs_dim, act_dim, agent_cfg, run.rngs["agent"]), demo_buffer,
+                          rl_buffer, run.featurize, sample_symmetric, run.rngs["sample"],
+                          rows_per_update(agent_cfg))
     # The actor's policy copy gets its weights only from snapshots; its own init is irrelevant.
     policy_copy = make_agent(obs_dim, act_dim, agent_cfg, np.random.default_rng(0))
-    actor = Actor(env, make_human(cfg, rngs), policy_copy,
-                  featurize, keys, rngs, random_steps=cfg.random_steps)
-    log = EpisodeLog(os.path.join(run_dir, "metrics.csv"), dt=env.dt)
+    run.actor = Actor(env, make_human(cfg, run.rngs), policy_copy, run.featurize, keys, run.rngs,
+                      random_steps=cfg.random_steps)
+    run.log = EpisodeLog(os.path.join(run.dir, "metrics.csv"), dt=env.dt)
+    return run
 
-    if cfg.resume:
-        counters, snapshot = load_checkpoint(run_dir, learner, actor, rngs)
-        log.restore(read_csv(log.path)[:counters["episodes"]])
-        print(f"resuming {run_dir} at step {counters['env_transitions']} "
-              f"(episode {counters['episodes']}, {learner.updates} updates)", flush=True)
+
+def elapsed(run: Run) -> float:
+    """Training wall time so far, earlier sessions of a resumed run included."""
+    return run.counters["wall_seconds_before"] + (time.time() - run.clock)
+
+
+def checkpoint(run: Run) -> None:
+    run.counters.update(env_transitions=run.actor.steps, episodes=run.actor.episodes,
+                        updates=run.learner.updates, wall_seconds=elapsed(run))
+    save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, run.rngs, run.counters)
+
+
+def demonstrations(run: Run) -> tuple:
+    """``(episodes, demo_transitions)``: the scripted expert's successful episodes (Section 3.5)."""
+    episodes, attempts = [], 0
+    if run.cfg.demos > 0:
+        expert = make_expert(run.cfg, run.rngs["demo"])
+        episodes, attempts = collect_demos(run.env, expert, run.cfg.demos, run.rngs["demo"], run.keys)
+    n = int(sum(len(ep["action"]) for ep in episodes))
+    print(f"demos: {len(episodes)} successful of {attempts} expert episodes, {n} transitions", flush=True)
+    return episodes, n
+
+
+def start(run: Run) -> None:
+    """Fill the demo buffer and save checkpoint 0, or restore the run's checkpoint."""
+    from minihil.metrics import read_csv
+    if run.cfg.resume:
+        run.counters, run.snapshot = load_checkpoint(run.dir, run.learner, run.actor, run.rngs)
+        run.log.restore(read_csv(run.log.path)[:run.counters["episodes"]])
+        print(f"resuming {run.dir} at step {run.counters['env_transitions']} "
+              f"(episode {run.counters['episodes']}, {run.learner.updates} updates)", flush=True)
     else:
-        episodes, attempts = [], 0
-        if cfg.demos > 0:
-            episodes, attempts = collect_demos(env, make_expert(cfg, rngs["demo"]), cfg.demos,
-                                               rngs["demo"], keys)
+        episodes, n = demonstrations(run)
         for ep in episodes:
-            demo_buffer.add_batch(**ep)
-        demo_transitions = int(sum(len(ep["action"]) for ep in episodes))
-        print(f"demos: {cfg.demos} successful of {attempts} expert episodes, "
-              f"{demo_transitions} transitions", flush=True)
-        snapshot = learner.snapshot()
-        actor.load_params(snapshot)
-        counters = {"env_transitions": 0, "episodes": 0, "demo_transitions": demo_transitions,
-                    "intervention_transitions": 0, "updates": 0, "wall_seconds": 0.0,
-                    "last_sync": 0, "next_checkpoint": cfg.checkpoint_every}
-        save_checkpoint(run_dir, learner, actor, snapshot, rngs, counters)
-    wall_before = counters["wall_seconds"]
+            run.learner.buffers["demo"].add_batch(**ep)  # demos go to the demo buffer only
+        run.snapshot = run.learner.snapshot()
+        run.actor.load_params(run.snapshot)
+        run.counters = {"env_transitions": 0, "episodes": 0, "demo_transitions": n,
+                        "intervention_transitions": 0, "updates": 0, "wall_seconds": 0.0,
+                        "last_sync": 0, "next_checkpoint": run.cfg.checkpoint_every}
+    run.counters["wall_seconds_before"] = run.counters["wall_seconds"]
+    if not run.cfg.resume:
+        checkpoint(run)
 
-    def elapsed():
-        return wall_before + (time.time() - start)
 
-    def checkpoint():
-        counters.update(env_transitions=actor.steps, episodes=actor.episodes,
-                        updates=learner.updates, wall_seconds=elapsed())
-        save_checkpoint(run_dir, learner, actor, snapshot, rngs, counters)
-
-    next_log = (actor.steps // cfg.log_every + 1) * cfg.log_every
-    t_rate, s_rate = time.time(), actor.steps
+def learn(run: Run) -> None:
+    """The loop of Fig. 2 until ``cfg.steps`` online transitions: actor -> learner -> actor."""
+    from minihil.learner import NonFiniteLoss
+    cfg, actor, learner, counters = run.cfg, run.actor, run.learner, run.counters
+    progress = Progress(cfg, actor.steps)
     stats = {}
     while actor.steps < cfg.steps:
         message = actor.collect(min(cfg.send_every, cfg.steps - actor.steps))
-        learner.ingest(message)
+        learner.ingest(message)  # routing: interventions to both buffers (Section 3.4)
         counters["intervention_transitions"] += int(message["intervened"].sum())
         # ---------------- ALGO LOGIC: RLPD updates at the update-to-data ratio ----------------
         if learner.received >= cfg.learning_starts:
+            n = len(message["action"])  # updates: multiples of 1/utd crossed by this message
+            n_updates = int(cfg.utd * learner.received) - int(cfg.utd * (learner.received - n))
             try:
-                stats = learner.update(cfg.utd * len(message["action"]))
+                stats = learner.update(n_updates) or stats
             except NonFiniteLoss as err:
-                log.write()
-                plot_curves(os.path.join(run_dir, "learning_curves.png"), log.rows, title=run_dir)
+                finish_curves(run)
                 raise TrainingStopped(
                     f"training stopped at step {actor.steps}: {err}. The weights were not changed; "
-                    f"the last good checkpoint is {os.path.join(run_dir, CHECKPOINT)} "
-                    f"(step {counters['env_transitions']}); try a lower learning rate or another seed"
-                ) from err
+                    f"the last good checkpoint is {os.path.join(run.dir, CHECKPOINT)} (step "
+                    f"{counters['env_transitions']}); resume it with --resume {run.dir}, or try "
+                    f"lower learning rates or another seed") from err
         if actor.steps - counters["last_sync"] >= cfg.sync_every:
-            snapshot = learner.snapshot()
-            actor.load_params(snapshot)  # learner -> actor: the only way weights travel
+            run.snapshot = learner.snapshot()
+            actor.load_params(run.snapshot)  # learner -> actor: the only way weights travel
             counters["last_sync"] = actor.steps
         # ------------------------------------------------------------------------------------
         for success, length, itv in zip(message["episode/success"], message["episode/length"],
                                         message["episode/intervened_steps"]):
-            log.add(actor.steps, bool(success), int(length), int(itv))
+            run.log.add(actor.steps, bool(success), int(length), int(itv))
         if actor.at_episode_boundary and actor.steps >= counters["next_checkpoint"]:
-            log.write()
+            run.log.write()
             counters["next_checkpoint"] = actor.steps + cfg.checkpoint_every
-            checkpoint()
-        if actor.steps >= next_log or actor.steps >= cfg.steps:
-            now = time.time()
-            last = log.rows[-1] if log.rows else {}
-            loss = " ".join(f"{k} {v:.3g}" for k, v in list(stats.items())[:3])
-            print(f"step {actor.steps:6d}/{cfg.steps} | episodes {actor.episodes:4d} | "
-                  f"success(20) {last.get('avg20/success') or 0:.2f} | "
-                  f"intervention(20) {last.get('avg20/intervention_rate') or 0:.2f} | "
-                  f"{(actor.steps - s_rate) / max(now - t_rate, 1e-9):.0f} steps/s | "
-                  f"updates {learner.updates} | {loss}", flush=True)
-            t_rate, s_rate = now, actor.steps
-            next_log = (actor.steps // cfg.log_every + 1) * cfg.log_every
-
-    # The last checkpoint is at the last episode boundary; a cut-off episode is not in it.
+            checkpoint(run)
+        progress.maybe_print(actor, learner, run.log, stats)
+    # The last checkpoint is at the last episode end: an episode cut off by the budget is not in it.
     if actor.at_episode_boundary:
-        checkpoint()
-    log.write()
-    plot_curves(os.path.join(run_dir, "learning_curves.png"), log.rows,
-                title=f"{cfg.task} {cfg.obs} {cfg.algo} seed {cfg.seed}")
-    wall = elapsed()
+        checkpoint(run)
 
+
+class Progress:
+    """The progress line: steps, episodes, success and intervention rates, steps per second."""
+
+    def __init__(self, cfg, step):
+        self.cfg, self.t, self.step = cfg, time.time(), step
+        self.next = (step // cfg.log_every + 1) * cfg.log_every
+
+    def maybe_print(self, actor, learner, log, stats):
+        if actor.steps < self.next and actor.steps < self.cfg.steps:
+            return
+        now = time.time()
+        last = log.rows[-1] if log.rows else {}
+        losses = " ".join(f"{k} {v:.3g}" for k, v in stats.items() if k in ("loss/critic", "q/mean", "alpha"))
+        print(f"step {actor.steps:6d}/{self.cfg.steps} | episodes {actor.episodes:4d} | "
+              f"success(20) {last.get('avg20/success') or 0:.2f} | "
+              f"intervention(20) {last.get('avg20/intervention_rate') or 0:.2f} | "
+              f"{(actor.steps - self.step) / max(now - self.t, 1e-9):.0f} steps/s | "
+              f"updates {learner.updates} | {losses}", flush=True)
+        self.t, self.step = now, actor.steps
+        self.next = (actor.steps // self.cfg.log_every + 1) * self.cfg.log_every
+
+
+def finish_curves(run: Run) -> None:
+    from minihil.metrics import plot_curves
+    run.log.write()
+    c = run.cfg
+    plot_curves(os.path.join(run.dir, "learning_curves.png"), run.log.rows,
+                title=f"{c.task} {c.obs} {c.algo} seed {c.seed}: running averages over 20 episodes")
+
+
+def write_config(run: Run, command: str) -> None:
+    """config.json: resolved settings and the exact command line (resumes are appended)."""
+    path = os.path.join(run.dir, "config.json")
+    if run.cfg.resume:
+        with open(path) as f:
+            config = json.load(f)
+        config.setdefault("resumed", []).append({"command": command, "steps": run.cfg.steps})
+    else:
+        config = {"train": dataclasses.asdict(run.cfg), "command": command, "policy_keys": run.keys}
+        if run.cfg.algo == "rlpd":
+            config["agent"] = dataclasses.asdict(run.learner.agent.config)
+    with open(path, "w") as f:
+        json.dump(config, f, indent=2)
+
+
+def train(cfg: TrainConfig, argv=None) -> dict:
+    """Run one experiment into ``cfg.out`` (or continue ``cfg.resume``); returns eval.json's dict."""
+    clock = time.time()  # wall time counts from here: demonstrations included
+    cfg = resolve(cfg)
+    run_dir = cfg.resume or cfg.out
+    if not cfg.resume and os.path.exists(os.path.join(run_dir, CHECKPOINT)):
+        raise ValueError(f"{run_dir} already holds a run; continue it with --resume {run_dir} "
+                         f"or choose another --out")
+    os.makedirs(run_dir, exist_ok=True)
+    run = build_run(cfg, clock)
+    write_config(run, " ".join(shlex.quote(a) for a in ["python", "-m", "minihil.train"] +
+                               list(sys.argv[1:] if argv is None else argv)))
+    if cfg.algo == "bc":
+        return train_bc(run)
+    start(run)
+    learn(run)
+    finish_curves(run)
+    wall = elapsed(run)
     # ---------------- evaluation: the final policy alone, deterministic ----------------
-    policy, eval_rng = learner.agent, np.random.default_rng(0)
+    agent, featurize, keys = run.learner.agent, run.featurize, run.keys
 
     def act(obs):
-        return np.asarray(policy.act(featurize(only(obs, keys))[None], eval_rng, True))[0]
+        return np.asarray(agent.act(featurize(only(obs, keys))[None], None, True))[0]
 
-    summary = run_eval(cfg, act, run_dir, {
-        "env_transitions": actor.steps, "demo_transitions": counters["demo_transitions"],
-        "intervention_transitions": counters["intervention_transitions"],
-        "episodes": actor.episodes, "updates": learner.updates, "wall_seconds": wall})
+    c = run.counters
+    summary = run_eval(cfg, act, run.dir, {
+        "env_transitions": run.actor.steps, "demo_transitions": c["demo_transitions"],
+        "intervention_transitions": c["intervention_transitions"], "episodes": run.actor.episodes,
+        "updates": run.learner.updates, "wall_seconds": wall})
     print(f"eval: success {summary['success_rate']:.2f} over {summary['eval_trials']} trials, "
-          f"cycle {summary['mean_cycle_time_s']} s, {wall:.0f} s wall -> {run_dir}", flush=True)
-    env.close()
+          f"mean cycle time {summary['mean_cycle_time_s']} s; {wall:.0f} s of training -> {run.dir}",
+          flush=True)
+    run.env.close()
     return summary
 
 
 # ----------------------------------------------------------------------------------------------
 # The BC baseline: the same demos, the same evaluation, no online data.
 
-def train_bc(cfg, env, keys, featurize, obs_dim, act_dim, rngs, run_dir, config, start) -> dict:
+def train_bc(run: Run) -> dict:
     from minihil import bc
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
-    demo_expert = make_expert(cfg, rngs["demo"])
-    episodes, attempts = collect_demos(env, demo_expert, cfg.demos, rngs["demo"], keys)
-    demo_transitions = int(sum(len(ep["action"]) for ep in episodes))
-    print(f"demos: {cfg.demos} successful of {attempts} expert episodes, "
-          f"{demo_transitions} transitions", flush=True)
+    cfg = run.cfg
+    episodes, n = demonstrations(run)
     # ---------------- ALGO LOGIC: behaviour cloning on the demonstrations ----------------
-    features = np.concatenate([featurize(ep["obs"]) for ep in episodes])  # (N, D)
+    features = np.concatenate([run.featurize(ep["obs"]) for ep in episodes])  # (N, D)
     actions = np.concatenate([ep["action"] for ep in episodes])  # (N, A)
-    policy = bc.train_bc(features, actions, steps=cfg.bc_steps, rng=rngs["bc"])
+    policy = bc.train_bc(features, actions, steps=cfg.bc_steps, rng=run.rngs["bc"])
     # ------------------------------------------------------------------------------------
-    np.savez(os.path.join(run_dir, "bc_policy.npz"), **policy.state_dict())
-    wall = time.time() - start
+    np.savez(os.path.join(run.dir, "bc_policy.npz"), **policy.state_dict())
+    wall = time.time() - run.clock
 
     def act(obs):
-        return np.asarray(policy.act(featurize(only(obs, keys))[None]))[0]
+        return np.asarray(policy.act(run.featurize(only(obs, run.keys))[None]))[0]
 
-    summary = run_eval(cfg, act, run_dir, {"env_transitions": 0, "demo_transitions": demo_transitions,
+    summary = run_eval(cfg, act, run.dir, {"env_transitions": 0, "demo_transitions": n,
                                            "intervention_transitions": 0, "episodes": 0,
                                            "updates": cfg.bc_steps, "wall_seconds": wall})
     print(f"eval: success {summary['success_rate']:.2f} over {summary['eval_trials']} trials -> "
-          f"{run_dir}", flush=True)
-    env.close()
+          f"{run.dir}", flush=True)
+    run.env.close()
     return summary
 
 
