@@ -589,12 +589,16 @@ def train_bc(run: Run) -> dict:
     from minihil import bc
     cfg = run.cfg
     episodes, n = demonstrations(run)
-    # ---------------- ALGO LOGIC: behaviour cloning on the demonstrations ----------------
-    features = np.concatenate([run.featurize(ep["obs"]) for ep in episodes])  # (N, D)
+    obs = {k: np.concatenate([ep["obs"][k] for ep in episodes]) for k in run.keys}  # (N, ...)
     actions = np.concatenate([ep["action"] for ep in episodes])  # (N, A)
-    policy = bc.train_bc(features, actions, steps=cfg.bc_steps, rng=run.rngs["bc"])
+    overrides = {"batch_size": cfg.batch_size,
+                 "hidden_dims": None if cfg.hidden is None else (cfg.hidden, cfg.hidden)}
+    bc_cfg = dataclasses.replace(bc.BCConfig(), **{k: v for k, v in overrides.items() if v is not None})
+    # ---------------- ALGO LOGIC: behaviour cloning on the demonstrations ----------------
+    policy = bc.train_bc(obs, actions, obs_keys=run.keys, config=bc_cfg, steps=cfg.bc_steps,
+                         rng=run.rngs["bc"])
     # ------------------------------------------------------------------------------------
-    np.savez(os.path.join(run.dir, "bc_policy.npz"), **policy.state_dict())
+    policy.save(os.path.join(run.dir, "bc_policy.npz"))
     wall = time.time() - run.clock
 
     def act(obs):

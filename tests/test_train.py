@@ -161,3 +161,14 @@ def test_bad_settings_are_refused_with_a_clear_message(tmp_path, capsys):
     assert "--steps" in capsys.readouterr().err
     assert train.main(["--resume", str(tmp_path / "nowhere")]) == 1
     assert "config.json" in capsys.readouterr().err
+
+
+def test_bc_baseline_uses_the_same_demos_and_the_same_eval_format(smoke, tmp_path):
+    out = tmp_path / "bc"
+    assert train.main(["--task", "insert", "--algo", "bc", "--demos", "2", "--bc-steps", "20",
+                       "--hidden", "16", "--batch-size", "16", "--eval-trials", "2", "--no-gif",
+                       "--out", str(out)]) == 0
+    bc, rl = (json.loads((d / "eval.json").read_text()) for d in (out, smoke))
+    assert sorted(bc) == sorted(rl) and bc["algo"] == "bc" and bc["env_transitions"] == 0
+    assert bc["demo_transitions"] == rl["demo_transitions"]  # same seed: the same demonstrations
+    assert (out / "bc_policy.npz").is_file() and (out / "config.json").is_file()
