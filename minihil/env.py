@@ -3,7 +3,48 @@ and "RAM Insertion"), in one file: the arm as MJCF, the tasks, the cameras and t
 
 The arm is a 7-joint, torque-driven chain of primitive geoms (roughly Franka-sized, without the
 Franka's link offsets). Physics runs at 1 kHz (timestep 0.001 s); the policy acts at 10 Hz, so
-one environment step is 100 controller ticks, all run inside ``minihil.controller``.
+one environment step is 100 controller ticks, all run inside ``minihil.controller`` (in C).
+
+API (Gymnasium-style, no gymnasium)::
+
+    env = minihil.env.make("insert", obs="state" | "pixels", image_size=64)
+    obs, info = env.reset(seed=0)       # seed: reseed the env's np.random.Generator; None: continue
+    obs, reward, terminated, truncated, info = env.step(action)   # action in [-1, 1]^A
+    frame = env.render()                # (240, 320, 3) uint8 side view, for GIFs
+    env.close()
+
+Observations (a dict; vectors float32, images uint8 (H, W, 3)):
+
+    tcp_pose     (7,)  end-effector pose relative to the episode's first one, T_b0^-1 T_bt:
+                       position (m) in the start frame, quaternion w-x-y-z with w >= 0
+    tcp_vel      (6,)  end-effector twist (v m/s, w rad/s) in the current end-effector frame
+    q, dq        (7,)  flip only: joint angles (rad) and velocities (rad/s)
+    tcp_force    (3,)  insert only: wrist force (N), end-effector axes, zeroed at reset
+    tcp_torque   (3,)  insert only: wrist torque (N m), likewise
+    object_pose  (9,)  flip, state mode: object position (m) and its x and z axes, in the
+                       end-effector frame (continuous, unlike a quaternion near a 180 deg flip)
+    target_pose  (7,)  insert, state mode: the seated pose of the tcp (slot bottom centre, tool
+                       axes) in the end-effector frame: position (m), quaternion w-x-y-z, w >= 0
+    wrist, side        pixel mode: camera images (``cameras=`` picks which)
+
+Tasks:
+
+- ``flip``: a pan is fixed to the end effector (tcp = pan centre, x forward, z up); a flat
+  two-coloured object lies at a random spot (+-3.5 cm). Action (F_x, F_z, tau_y) in the tcp
+  frame, scaled to 60 N / 10 N m, sent as a feedforward wrench; a weak spring (100 N/m) pulls the
+  pan home between tosses. Success: the object is upside down relative to the pan (normals within
+  ~25 deg of opposite), inside its walls, near its floor and at rest relative to it. Failure: it
+  fell off the pan (``info["dropped"]``), which also terminates the episode (reward 0).
+- ``insert``: a peg (50 x 10 mm plate) held by the end effector, a slot with 1 mm clearance per
+  side and 20 mm deep. Action: a twist (v, w) in the tcp frame, scaled to 0.1 m/s and 0.3 rad/s,
+  integrated into the reference of the impedance controller (1000 N/m, reference limited to
+  1 cm, so at most ~10 N of spring force). Start: 3 cm above the slot, offset uniformly by
+  +-2 cm in x, y and +-3 deg in yaw (the paper's 4 cm, 6 deg ranges). Success: the peg tip within
+  3 mm of the slot bottom, inside the opening.
+
+Rewards are sparse: 1.0 on the step that succeeds (which terminates), else 0.0;
+``info["success"]`` is the ground truth at every step; ``truncated`` after ``max_steps`` (100).
+``env.expert_state()`` gives privileged quantities to the scripted experts (minihil/human.py).
 """
 import minihil  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is imported)
 
@@ -366,7 +407,10 @@ class Env:
         if self.task == "insert":
             self._ft_bias = self._raw_ft()           # zero the F/T sensor, as on a real robot
         self._t = 0
-        return self._observe(), {"success": self._success()}
+        info = {"success": self._success()}
+        if self.task == "flip":
+            info["dropped"] = False
+        return self._observe(), info
 
     def step(self, action):
         """Apply one action for 0.1 s: (obs, reward, terminated, truncated, info).
@@ -546,7 +590,8 @@ class Env:
         """Action = body twist (v, w) in the current tcp frame, normalised. It moves the impedance
         reference for dt: V_s = [Ad_{T_bt}] V_b in the base frame (HIL-SERL appendix), then the
         reference point moves with that twist's velocity field, v_s + w_s x p_ref (for p_ref at
-        the tcp this is R v_b), and the reference frame turns by w_s dt."""
+        the tcp this is R v_b), and the reference frame turns by w_s dt. That is exp([V_s] dt) T_ref
+        exactly in rotation and to first order in position (under 0.2 mm per step at full speed)."""
         p, R = self.tcp_pose_world()
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, p

@@ -282,3 +282,32 @@ def test_relative_pose_uses_se3():
                                se3.pose_to_matrix(p, se3.mat_to_quat(R)))
     np.testing.assert_allclose(obs["tcp_pose"][:3], T[:3, 3], atol=1e-6)
     np.testing.assert_allclose(se3.quat_to_mat(obs["tcp_pose"][3:]), T[:3, :3], atol=1e-5)
+
+
+def test_two_envs_with_one_seed_agree_pixels_included():
+    a = rollout(E.make("flip", obs="pixels", image_size=16), seed=11, n=3)
+    b = rollout(E.make("flip", obs="pixels", image_size=16), seed=11, n=3)
+    assert_same(a, b)
+
+
+def test_fast_quaternion_matches_se3():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        R = se3.rotvec_to_mat(rng.uniform(-3, 3, 3))
+        np.testing.assert_allclose(E._quat(R), se3.mat_to_quat(R), atol=1e-9)
+
+
+def test_insert_reference_update_is_the_adjoint_motion():
+    """One step's reference update equals exp([Ad_T V_b] dt) T_ref: exactly in rotation, to first
+    order in position (the second-order term is below 0.2 mm per step at full speed)."""
+    env = E.make("insert")
+    env.reset(seed=6)
+    p, R = env.tcp_pose_world()
+    T = se3.pose_to_matrix(p, se3.mat_to_quat(R))
+    T_ref = se3.pose_to_matrix(env._ref_pos, env._ref_quat)
+    a = np.array([0.8, -0.5, 0.3, -0.2, 0.6, 0.9])
+    V_b = np.r_[a[:3] * E.INSERT_V_MAX, a[3:] * E.INSERT_W_MAX]
+    expected = se3.twist_exp(se3.adjoint(T) @ V_b, env.dt) @ T_ref
+    env._apply_insert(a)
+    np.testing.assert_allclose(env._ref_pos, expected[:3, 3], atol=2e-4)
+    np.testing.assert_allclose(se3.quat_to_mat(env._ref_quat), expected[:3, :3], atol=1e-9)
