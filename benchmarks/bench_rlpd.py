@@ -7,9 +7,10 @@ the same run, interleaved -- the time of the bare NumPy matmuls that such an upd
 (the "BLAS floor": forward, weight-gradient and input-gradient GEMMs of the critics, the two
 target critics, the actor). ``update / floor`` is then the cost of everything else: autodiff
 bookkeeping, LayerNorm, tanh, Adam, Polyak. The machine is shared and noisy: read the ratio.
+"cpu" is the process CPU time of one update summed over BLAS threads (at most 2x wall here).
 
 Configurations: the RLPD defaults (10 critics, ratio 2), the official HIL-SERL code's 2 critics,
-and 10 critics with ratio 1; batch 256, hidden 256x256.
+then cheaper variants (ratio 1, hidden 128) for tight wall-clock budgets; batch 256.
 """
 import argparse
 import os
@@ -20,6 +21,12 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from minihil import rlpd  # noqa: E402
+
+
+def _bmm(a, b):
+    """Stacked matmul as one 2-D BLAS call per member (NumPy's stacked matmul can be slower)."""
+    E = a.shape[0] if a.ndim == 3 else b.shape[0]
+    return [np.matmul(a[e] if a.ndim == 3 else a, b[e] if b.ndim == 3 else b) for e in range(E)]
 
 
 def floor_fn(cfg, D, A, rng):
@@ -36,23 +43,26 @@ def floor_fn(cfg, D, A, rng):
 
     def critic_fwd(members=None):
         w1, w2, w3 = (W1, W2, W3) if members is None else (W1[members], W2[members], W3[members])
-        return np.matmul(np.matmul(np.matmul(x, w1), w2), w3)
+        return _bmm(np.stack(_bmm(np.stack(_bmm(x, w1)), w2)), w3)
+
+    hT = np.swapaxes(h, 1, 2)
+    W2T, W3T, W1T = (np.swapaxes(w, 1, 2) for w in (W2, W3, W1))
 
     def run():
         for _ in range(cfg.critic_actor_ratio):
             s @ aW1 @ aW2 @ aW3                       # pi(s') for a'
             critic_fwd(np.arange(M))                  # the target subset
             critic_fwd()                              # Q(s, a)
-            np.matmul(np.swapaxes(h, 1, 2), g3)       # dW3
-            gh = np.matmul(g3, np.swapaxes(W3, 1, 2))  # dh2
-            np.matmul(np.swapaxes(h, 1, 2), gh)       # dW2
-            gh = np.matmul(gh, np.swapaxes(W2, 1, 2))  # dh1
-            np.matmul(x.T, gh)                        # dW1
+            _bmm(hT, g3)                              # dW3
+            gh = np.stack(_bmm(g3, W3T))              # dh2
+            _bmm(hT, gh)                              # dW2
+            gh = np.stack(_bmm(gh, W2T))              # dh1
+            _bmm(x.T, gh)                             # dW1
         s @ aW1 @ aW2 @ aW3                           # actor forward
         critic_fwd()                                  # Q(s, pi(s))
-        gh = np.matmul(g3, np.swapaxes(W3, 1, 2))     # dQ/da back through the critics
-        gh = np.matmul(gh, np.swapaxes(W2, 1, 2))
-        np.matmul(gh, np.swapaxes(W1, 1, 2))
+        gh = np.stack(_bmm(g3, W3T))                  # dQ/da back through the critics
+        gh = np.stack(_bmm(gh, W2T))
+        _bmm(gh, W1T)
         hb.T @ hb; hb @ aW2.T; s.T @ hb; hb.T @ hb[:, :2 * A]  # actor backward (dW and dh)
     return run
 
@@ -69,8 +79,11 @@ def main():
         "RLPD default (10 critics, ratio 2)": rlpd.RLPDConfig(),
         "official HIL-SERL (2 critics, ratio 2)": rlpd.RLPDConfig(num_qs=2),
         "10 critics, ratio 1": rlpd.RLPDConfig(critic_actor_ratio=1),
+        "2 critics, ratio 1": rlpd.RLPDConfig(num_qs=2, critic_actor_ratio=1),
+        "2 critics, ratio 1, hidden 128": rlpd.RLPDConfig(num_qs=2, critic_actor_ratio=1, hidden_dims=(128, 128)),
+        "10 critics, ratio 1, hidden 128": rlpd.RLPDConfig(critic_actor_ratio=1, hidden_dims=(128, 128)),
     }
-    print(f"obs_dim {D}, act_dim {A}, batch 256, hidden 256x256, seed {args.seed}, "
+    print(f"obs_dim {D}, act_dim {A}, batch 256, hidden 256x256 unless noted, seed {args.seed}, "
           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}")
     for name, cfg in configs.items():
         rng = np.random.default_rng(args.seed)
@@ -84,16 +97,18 @@ def main():
         floor = floor_fn(cfg, D, A, rng)
         agent.update(batch)
         floor()
-        t_update, t_floor = [], []
+        t_update, t_floor, cpu_update = [], [], []
         for _ in range(args.iters):  # interleaved, so both see the same machine load
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             agent.update(batch)
             t_update.append(time.perf_counter() - t)
+            cpu_update.append(time.process_time() - c)
             t = time.perf_counter()
             floor()
             t_floor.append(time.perf_counter() - t)
-        u, f = 1e3 * np.median(t_update), 1e3 * np.median(t_floor)
-        print(f"{name:42s} update {u:7.1f} ms   BLAS floor {f:7.1f} ms   update/floor {u / f:4.2f}")
+        u, f, c = (1e3 * np.median(x) for x in (t_update, t_floor, cpu_update))
+        print(f"{name:40s} update {u:7.1f} ms (cpu {c:7.1f} ms, all threads)   "
+              f"BLAS floor {f:7.1f} ms   update/floor {u / f:4.2f}")
 
 
 if __name__ == "__main__":

@@ -393,7 +393,9 @@ class RLPDAgent:
         Returns: dict of floats: loss/critic, loss/actor, loss/temperature, alpha, q/mean, q/std
             (spread over the ensemble), q/target, policy/entropy.
         Raises: ValueError on a malformed batch (nothing changes); NonFiniteLossError
-            (a FloatingPointError) when a loss is not finite, before that step changes weights.
+            (a FloatingPointError) when a loss or gradient is not finite, before that step changes
+            any weight (earlier steps of the same call stay applied; the loop falls back to its
+            last good checkpoint).
         """
         b = self._check_batch(batch)
         R = self.config.critic_actor_ratio
