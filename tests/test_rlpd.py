@@ -363,3 +363,35 @@ def test_agent_with_an_encoder_takes_dict_observations():
     flat = encoders.flatten_batch(batch, keys)
     plain = RLPDAgent(enc.dim, A, small_config(), np.random.default_rng(0))
     assert plain.update(flat)["q/target"] == pytest.approx(m["q/target"])
+
+
+class LinearEncoder(nn.Module):
+    """A trainable encoder standing in for the vision encoder: features = tanh(obs @ W + b)."""
+
+    def __init__(self, in_dim, dim, rng):
+        self.dim = dim
+        self.layer = nn.Linear(in_dim, dim, rng)
+
+    def forward(self, obs):
+        return nn.tanh(self.layer(nn.Tensor(np.asarray(obs["x"], np.float32))))
+
+
+def test_a_trainable_encoder_learns_through_the_critic_loss_only():
+    enc = LinearEncoder(3, D, np.random.default_rng(0))
+    agent = RLPDAgent(D, A, small_config(critic_actor_ratio=1), np.random.default_rng(1), encoder=enc)
+    rng = np.random.default_rng(2)
+    batch = dict(obs={"x": rng.standard_normal((8, 3))}, action=rng.uniform(-1, 1, (8, A)),
+                 reward=rng.random(8), next_obs={"x": rng.standard_normal((8, 3))}, mask=np.ones(8))
+    b = agent._check_batch(batch)
+    w0 = enc.layer.W.data.copy()
+    agent._actor_step(b)
+    np.testing.assert_array_equal(enc.layer.W.data, w0)  # the actor sees detached features
+    agent._critic_step(b)
+    assert not np.array_equal(enc.layer.W.data, w0)       # the critic loss trains the encoder
+    snapshot = agent.actor_params()
+    assert any(k.startswith("encoder/") for k in snapshot)
+    other = RLPDAgent(D, A, small_config(critic_actor_ratio=1), np.random.default_rng(5),
+                      encoder=LinearEncoder(3, D, np.random.default_rng(9)))
+    other.load_actor_params(snapshot)
+    obs = {"x": rng.standard_normal((4, 3))}
+    np.testing.assert_array_equal(other.act(obs, deterministic=True), agent.act(obs, deterministic=True))
