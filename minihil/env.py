@@ -32,13 +32,13 @@ Tasks:
 - ``flip``: a pan is fixed to the end effector (tcp = pan centre, x forward, z up); a flat
   two-coloured object lies at a random spot (+-3.5 cm). Action (F_x, F_z, tau_y) in the tcp
   frame, scaled to 60 N / 10 N m, sent as a feedforward wrench; a weak spring (100 N/m) pulls the
-  pan home between tosses. Success: the object is upside down relative to the pan (normals within
+  pan home between tosses, and outside a +-15 cm safety box outward forces are dropped. Success: the object is upside down relative to the pan (normals within
   ~25 deg of opposite), inside its walls, near its floor and at rest relative to it. Failure: it
   fell off the pan (``info["dropped"]``), which also terminates the episode (reward 0).
 - ``insert``: a peg (50 x 10 mm plate) held by the end effector, a slot with 1 mm clearance per
   side and 20 mm deep. Action: a twist (v, w) in the tcp frame, scaled to 0.1 m/s and 0.3 rad/s,
   integrated into the reference of the impedance controller (1000 N/m, reference limited to
-  1 cm, so at most ~10 N of spring force). Start: 3 cm above the slot, offset uniformly by
+  1 cm, so at most ~10 N of spring force) and kept in a safety box around the slot. Start: 3 cm above the slot, offset uniformly by
   +-2 cm in x, y and +-3 deg in yaw (the paper's 4 cm, 6 deg ranges). Success: the peg tip within
   3 mm of the slot bottom, inside the opening.
 
@@ -257,6 +257,12 @@ INSERT_START_YAW = np.deg2rad(3.0)  # and +-3 deg about the vertical
 INSERT_START_HEIGHT = 0.03          # peg tip this far above the slot opening
 INSERT_REF_LEASH = (0.02, 0.2)      # the reference stays within 2 cm / 0.2 rad of the measured pose
 INSERT_SEAT_TOL = 0.003             # success: tip within 3 mm of the slot bottom, inside the slot
+# Safety box, as on the real robot: the reference stays within +-4 cm (x, y) of the slot axis,
+# between 5 mm below the slot bottom and 6 cm above the opening, and within 0.2 rad of pointing
+# straight down (so yaw up to ~11 deg).
+INSERT_BOX_XY = 0.04
+INSERT_BOX_Z = (-SLOT_DEPTH - 0.005, 0.06)
+INSERT_BOX_ROT = 0.2
 
 # flip: wrench action scale, object placement, success and failure.
 FLIP_F_MAX = 60.0                   # N for |F_x|, |F_z| at action 1
@@ -265,6 +271,7 @@ FLIP_SPOT = 0.035                   # object centre uniform in +-3.5 cm (x, y) o
 FLIP_FLIPPED_COS = -0.9             # success: object normal . pan normal below this (> 154 deg)
 FLIP_REST_SPEED = 0.15              # success: object speed relative to the pan below this, m/s
 FLIP_DROP_HEIGHT = 0.08             # failure: object centre this far below the pan surface
+FLIP_BOX = 0.15                     # safety box: outside home +-15 cm, outward forces are dropped
 
 
 def _quat(R):
@@ -351,6 +358,9 @@ class Env:
                         m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")])
             self._ft_bias = np.zeros(6)
             self._ref_pos, self._ref_quat = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])
+            self._slot_top = np.array(SLOT_POS)
+            self._down = np.array([0.0, 0.0, 1.0, 0.0])      # tool pointing down: R = diag(-1, 1, -1)
+            self._down_inv = np.array([0.0, 0.0, -1.0, 0.0])
             self.action_space = Box((6,), np.float32, -1.0, 1.0)
         # Cameras: one renderer, reused for every camera and step; none at all in state mode.
         self.cameras = tuple(cameras) if cameras is not None else ("wrist", "side")
@@ -530,10 +540,14 @@ class Env:
 
     def _apply_flip(self, a):
         """Action (F_x, F_z, tau_y) in the tcp frame, normalised -> world-frame feedforward wrench."""
-        _, R = self.tcp_pose_world()
+        p, R = self.tcp_pose_world()
         f_b = np.array([a[0] * FLIP_F_MAX, 0.0, a[1] * FLIP_F_MAX])   # N, tcp frame
         tau_b = np.array([0.0, a[2] * FLIP_TAU_MAX, 0.0])              # N m, tcp frame
-        self.controller.set_wrench(np.concatenate([R @ f_b, R @ tau_b]))
+        f = R @ f_b                                                     # N, world frame
+        # Safety box: outside it, a force that would push the pan further out is dropped.
+        out = p - self._p0
+        f[(out > FLIP_BOX) & (f > 0) | (out < -FLIP_BOX) & (f < 0)] = 0.0
+        self.controller.set_wrench(np.concatenate([f, R @ tau_b]))
 
     def _flip_relative(self):
         """Object position in the tcp frame (3,), cos(normal angle), relative speed m/s."""
@@ -617,6 +631,16 @@ class Env:
         if n > ang:
             mujoco.mju_axisAngle2Quat(q_err, e / n, ang)
             mujoco.mju_mulQuat(ref_quat, q_err, q)
+        # Safety box around the slot (position, and tilt/yaw from pointing straight down).
+        lo = self._slot_top + np.array([-INSERT_BOX_XY, -INSERT_BOX_XY, INSERT_BOX_Z[0]])
+        hi = self._slot_top + np.array([INSERT_BOX_XY, INSERT_BOX_XY, INSERT_BOX_Z[1]])
+        self._ref_pos = np.minimum(np.maximum(self._ref_pos, lo), hi)
+        mujoco.mju_mulQuat(q_err, ref_quat, self._down_inv)  # reference relative to "down"
+        mujoco.mju_quat2Vel(e, q_err, 1.0)
+        n = math.sqrt(e @ e)
+        if n > INSERT_BOX_ROT:
+            mujoco.mju_axisAngle2Quat(q_err, e / n, INSERT_BOX_ROT)
+            mujoco.mju_mulQuat(ref_quat, q_err, self._down)
         self._ref_quat = ref_quat if ref_quat[0] >= 0 else -ref_quat
         self.controller.set_impedance_target(self._ref_pos, self._ref_quat)
 
