@@ -9,9 +9,9 @@ Networks (the RLPD / HIL-SERL state-based sizes):
   part of the timed update, in both frameworks alike). Adam (lr 3e-4) on the critic.
 - actor: MLP(s) 64 -> 256 -> 256 (LayerNorm, tanh) -> mean and log-std (6 each), a tanh-squashed
   Gaussian sample a = tanh(mu + std * noise), loss = mean(alpha * log pi(a|s) - mean_k Q_k(s, a)),
-  backward through the critic ensemble into the action; Adam on the actor only. As in a usual
-  PyTorch SAC, the critic's parameters are not frozen, so both frameworks also compute (and
-  discard) the critic's parameter gradients.
+  backward through the critic ensemble into the action; Adam on the actor only. The critic's
+  parameters are frozen (requires_grad off) during the actor loss in both frameworks, as
+  minihil/rlpd.py does, so neither computes critic weight gradients it would throw away.
 
 Both frameworks start from the same weights and the same noise; the first losses are compared to
 check that they compute the same thing. Timings: warm-up, then `rounds` rounds that alternate
@@ -59,7 +59,11 @@ class NumpySAC:
         a = nn.tanh(u)
         logp = (-0.5 * noise ** 2 - 0.5 * np.log(2 * np.pi) - log_std
                 - nn.log(1.0 - nn.square(a) + 1e-6)).sum(axis=-1)  # (B,)
+        for p in self.critic.parameters():
+            p.requires_grad = False
         q = self.critic(nn.concat([obs, a], axis=-1)).mean(axis=0)[:, 0]  # (B,)
+        for p in self.critic.parameters():
+            p.requires_grad = True
         loss = (ALPHA * logp - q).mean()
         loss.backward()
         self.actor_opt.step()
@@ -112,7 +116,11 @@ def build_torch(np_sac, threads):
             a = torch.tanh(mu + log_std.exp() * noise)
             logp = (-0.5 * noise ** 2 - 0.5 * np.log(2 * np.pi) - log_std
                     - torch.log(1.0 - a ** 2 + 1e-6)).sum(-1)
+            for p in self.c.values():
+                p.requires_grad_(False)
             q = self.mlp(self.c, torch.cat([obs, a], dim=-1), 3).mean(0)[:, 0]
+            for p in self.c.values():
+                p.requires_grad_(True)
             loss = (ALPHA * logp - q).mean()
             loss.backward()
             self.actor_opt.step()

@@ -79,7 +79,10 @@ class Tensor:
             data = np.asarray(data)
         out.data, out.grad, out._owned, out.name = data, None, False, None
         if _GRAD_ENABLED and any(p.requires_grad for p in parents):
-            out.requires_grad, out._parents, out._backward = True, parents, backward
+            # Which inputs get a gradient is decided here, when the graph is built (each op's
+            # backward captured the same flags), even if requires_grad changes before backward().
+            out.requires_grad, out._backward = True, backward
+            out._parents = tuple(p for p in parents if p.requires_grad)
         else:
             out.requires_grad, out._parents, out._backward = False, (), None
         return out
@@ -209,7 +212,7 @@ def _topological_order(root):
         visited.add(id(node))
         stack.append((node, True))
         for p in node._parents:
-            if p.requires_grad and id(p) not in visited:
+            if id(p) not in visited:
                 stack.append((p, False))
     return order
 
@@ -250,10 +253,12 @@ def _binary(name, a, b, forward, grad_a, grad_b):
     except ValueError:
         raise ValueError(f"{name}: shapes {a.shape} and {b.shape} do not broadcast") from None
 
+    need_a, need_b = a.requires_grad, b.requires_grad  # decided now, as the graph is built
+
     def backward(g):
-        if a.requires_grad:
+        if need_a:
             a._accum(_unbroadcast(grad_a(g, a.data, b.data, data), a.shape))
-        if b.requires_grad:
+        if need_b:
             b._accum(_unbroadcast(grad_b(g, a.data, b.data, data), b.shape))
     return Tensor._make(data, (a, b), backward)
 
@@ -399,10 +404,10 @@ def sum_(x, axis=None, keepdims=False):
 
 def mean(x, axis=None, keepdims=False):
     x = _tensor(x)
-    n = np.prod([x.shape[a] for a in _norm_axis(axis, x.ndim)], dtype=np.int64)
+    n = int(np.prod([x.shape[a] for a in _norm_axis(axis, x.ndim)]))
     data = np.asarray(np.mean(x.data, axis=axis, keepdims=keepdims))
     return Tensor._make(data, (x,), lambda g: x._accum(
-        np.broadcast_to(_expand_reduced(g / n, x.shape, axis, keepdims), x.shape)))
+        np.broadcast_to(_expand_reduced(g * (1.0 / n), x.shape, axis, keepdims), x.shape)))
 
 
 def _extreme(x, axis, keepdims, reduce):
@@ -486,10 +491,11 @@ def concat(tensors, axis=0):
     except ValueError:
         raise ValueError(f"concat: shapes {[t.shape for t in tensors]} do not match outside axis {axis}") from None
     edges = np.cumsum([0] + [t.shape[axis] for t in tensors])
+    needs = [t.requires_grad for t in tensors]
 
     def backward(g):
-        for t, lo, hi in zip(tensors, edges[:-1], edges[1:]):
-            if t.requires_grad:
+        for t, need, lo, hi in zip(tensors, needs, edges[:-1], edges[1:]):
+            if need:
                 sl = [slice(None)] * g.ndim
                 sl[axis] = slice(lo, hi)
                 t._accum(g[tuple(sl)])
@@ -545,16 +551,17 @@ def _bmm_summed(a, b, out=None):
     return out
 
 
-def _matmul_backward(g, a, b):
-    """Add the gradients of a @ b (a: (..., n, k), b: (..., k, m), g: (..., n, m)) into a and b."""
-    if a.requires_grad:
+def _matmul_backward(g, a, b, need_a, need_b):
+    """Add the gradients of a @ b (a: (..., n, k), b: (..., k, m), g: (..., n, m)) into a and b
+    (into those of them that needed a gradient when the graph was built)."""
+    if need_a:
         if a.ndim == 2 and b.ndim == 3:  # a shared by every member of b
             _set_or_add(a, lambda out: _bmm_summed(g, _swap(b.data), out=out))
         elif a.shape == g.shape[:-1] + (b.shape[-2],) and (a.ndim <= 3 and b.ndim <= 3):
             _set_or_add(a, lambda out: _bmm(g, _swap(b.data), out=out))
         else:
             a._accum(_unbroadcast(np.matmul(g, _swap(b.data)), a.shape))
-    if b.requires_grad:
+    if need_b:
         if b.ndim == 2:  # shared weight: fold every leading axis of a into the batch (one GEMM)
             a2, g2 = a.data.reshape(-1, a.shape[-1]), g.reshape(-1, g.shape[-1])
             _set_or_add(b, lambda out: np.matmul(a2.T, g2, out=out))
@@ -570,7 +577,8 @@ def matmul(a, b):
     if a.ndim < 2:
         raise ValueError(f"matmul: shapes {a.shape} and {b.shape}: both operands need at least 2 axes")
     _check_matmul("matmul", a, b)
-    return Tensor._make(_bmm(a.data, b.data), (a, b), lambda g: _matmul_backward(g, a, b))
+    need_a, need_b = a.requires_grad, b.requires_grad
+    return Tensor._make(_bmm(a.data, b.data), (a, b), lambda g: _matmul_backward(g, a, b, need_a, need_b))
 
 
 def linear(x, W, b=None):
@@ -582,9 +590,11 @@ def linear(x, W, b=None):
     if b is not None:
         data += b.data  # data is a fresh array, not anyone's input
 
+    need_x, need_W, need_b = x.requires_grad, W.requires_grad, b is not None and b.requires_grad
+
     def backward(g):
-        _matmul_backward(g, x, W)
-        if b is not None and b.requires_grad:
+        _matmul_backward(g, x, W, need_x, need_W)
+        if need_b:
             _reduce_into(b, g)
     return Tensor._make(data, (x, W) + ((b,) if b is not None else ()), backward)
 
@@ -607,9 +617,11 @@ def einsum(subscripts, *operands):
     except ValueError as e:
         raise ValueError(f"einsum {subscripts!r}: shapes {[t.shape for t in operands]}: {e}") from None
 
+    needs = [t.requires_grad for t in operands]
+
     def backward(g):
         for i, (s, t) in enumerate(zip(inputs, operands)):
-            if not t.requires_grad:
+            if not needs[i]:
                 continue
             others = [(inputs[j], operands[j].data) for j in range(len(operands)) if j != i]
             present = set(output).union(*[set(o) for o, _ in others])
@@ -656,14 +668,16 @@ def layer_norm(x, gamma, beta, eps=1e-5):
     data = xhat * g3
     data += b3
 
+    need_x, need_gamma, need_beta = x.requires_grad, gamma.requires_grad, beta.requires_grad
+
     def backward(g):
         g = g.reshape(xhat.shape)
-        if gamma.requires_grad:
+        if need_gamma:
             _set_or_add(gamma, lambda out: np.einsum("erd,erd->ed", g, xhat,
                                                      out=None if out is None else out.reshape(-1, D), casting="same_kind"))
-        if beta.requires_grad:
+        if need_beta:
             _set_or_add(beta, lambda out: np.einsum("erd->ed", g, out=None if out is None else out.reshape(-1, D), casting="same_kind"))
-        if x.requires_grad:
+        if need_x:
             gh = g * g3  # (E, R, D)
             b = np.einsum("erd,erd->er", gh, xhat)[..., None]  # (E, R, 1)
             b *= 1.0 / D
@@ -756,14 +770,16 @@ def conv2d(x, W, b=None, stride=1, padding=0):
     if b is not None:
         data += b.data
 
+    need_x, need_W, need_b = x.requires_grad, W.requires_grad, b is not None and b.requires_grad
+
     def backward(g):
         g2 = g.reshape(-1, cout)
-        if W.requires_grad:
+        if need_W:
             _set_or_add(W, lambda out: np.matmul(cols.T, g2, out=None if out is None else out.reshape(-1, cout))
                         .reshape(W.shape))
-        if b is not None and b.requires_grad:
+        if need_b:
             _reduce_into(b, g2)
-        if x.requires_grad:
+        if need_x:
             dwin = (g2 @ W.data.reshape(-1, cout).T).reshape(B, Ho, Wo, kh, kw, cin)
             x._accum(_col2im(dwin, xp.shape, stride, Ho, Wo, padding))
     return Tensor._make(data, (x, W) + ((b,) if b is not None else ()), backward)

@@ -276,3 +276,22 @@ def test_float32_by_default_float64_kept():
     assert nn.Tensor([1, 2]).dtype == np.float32
     assert nn.Tensor(np.zeros(2)).dtype == np.float64
     assert (nn.Tensor(np.zeros(2, np.float32)) * 2.0).dtype == np.float32
+
+
+def test_requires_grad_is_decided_when_the_graph_is_built():
+    w = nn.Parameter(np.ones(3, np.float32))
+    x = nn.Tensor(np.full(3, 2.0, np.float32), requires_grad=True)
+    w.requires_grad = False  # frozen while the graph is built (as the critic in the actor loss)
+    y = (w * x).sum()
+    w.requires_grad = True  # unfrozen before backward: w must still get nothing
+    y.backward()
+    assert w.grad is None and np.allclose(x.grad, 1.0)
+
+
+def test_float32_graph_keeps_float32_gradients():
+    net = nn.EnsembleMLP(2, [3, 4, 1], np.random.default_rng(0))
+    x = nn.Tensor(np.ones((5, 3), np.float32), requires_grad=True)
+    h = net(x)
+    loss = nn.square(h - 1.0).mean() + h.max() * 0.5 + nn.log_softmax(h, axis=1).sum() * 1e-3
+    loss.backward()
+    assert loss.dtype == np.float32 and x.grad.dtype == np.float32 and h.grad.dtype == np.float32
