@@ -8,8 +8,17 @@ see) plays that person. Like a person it is imperfect, and its ``skill`` in (0, 
 - it misjudges: each episode it sees the target with a small bias (insert) or throws with
   noisy strength (flip), so it sometimes fails (RL can beat its success rate).
 
-Measured success rates at the default skill are in the docstrings of :class:`FlipExpert` and
-:class:`InsertExpert` (and in ``tests/test_human.py``, which checks them).
+Measured with ``python -m minihil.human --episodes 100`` (state mode, reset seeds 0-99, expert
+rng default_rng(0); December 2026)::
+
+    task    skill  success  mean cycle time (successes)
+    flip    0.5    0.67     1.24 s
+    flip    1.0    1.00     0.88 s
+    insert  0.5    0.79     4.06 s
+    insert  1.0    1.00     0.96 s
+
+``tests/test_human.py`` checks that the default expert's success over 50 episodes stays in the
+band flip 0.55-0.90, insert 0.60-0.95.
 """
 import numpy as np
 
@@ -60,7 +69,8 @@ class FlipExpert:
     (fz, tau) about (0.6-0.8, 0.4-0.6) a toss flips the object, weaker ones leave it unflipped
     (the expert tries again) and stronger ones throw it out of the pan. The expert waits for the
     object to rest, hesitates a few steps like a person, and throws with per-toss noise whose
-    size shrinks with skill. Measured at the default skill (0.5): see tests/test_human.py.
+    size shrinks with skill. At the default skill (0.5) it succeeds in about 2 of 3 episodes,
+    failing by throwing the object out of the pan.
     """
 
     NOMINAL = (0.7, 0.5)   # (fz, tau) at the middle of the band that flips
@@ -105,8 +115,8 @@ class InsertExpert:
     Each episode the expert sees the slot with a small position bias (as a person misjudges by a
     millimetre) and moves at a fraction of the robot's top speed. Off course (low but not
     aligned, or jammed) it lifts the peg above the slot and starts over, re-judging the slot, so
-    it can take over from any state a policy leaves it in. Measured at the default skill (0.5):
-    see tests/test_human.py.
+    it can take over from any state a policy leaves it in. At the default skill (0.5) it succeeds
+    in about 4 of 5 episodes and fails by running out of time on a misjudged slot.
     """
 
     def __init__(self, skill, rng):
@@ -158,3 +168,37 @@ class InsertExpert:
         a *= self.speed
         a += self.noise * self.rng.standard_normal(6) * (np.abs(a) > 0)
         return np.clip(a, -1, 1).astype(np.float32)
+
+
+def evaluate(task, episodes=50, skill=DEFAULT_SKILL, seed=0):
+    """Success rate and mean cycle time (s, successful episodes) of the expert from state.
+
+    Episode i starts from env.reset(seed=seed + i); the expert's rng is default_rng(seed).
+    """
+    import minihil.env as E
+
+    env = E.make(task)
+    expert = make_expert(task, skill=skill, rng=np.random.default_rng(seed))
+    wins, times = [], []
+    for i in range(episodes):
+        episode = run_episode(env, expert, seed=seed + i)
+        wins.append(episode[-1][5]["success"])
+        if wins[-1]:
+            times.append(len(episode) * env.dt)
+    return float(np.mean(wins)), float(np.mean(times)) if times else float("nan")
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Measure the scripted experts (state mode).")
+    parser.add_argument("--episodes", type=int, default=50, help="episodes per task (default 50)")
+    parser.add_argument("--seed", type=int, default=0, help="first reset seed and expert seed (default 0)")
+    parser.add_argument("--skill", type=float, nargs="+", default=[DEFAULT_SKILL, 1.0],
+                        help="skills to measure (default 0.5 1.0)")
+    args = parser.parse_args()
+    for task in ("flip", "insert"):
+        for skill in args.skill:
+            rate, cycle = evaluate(task, args.episodes, skill, args.seed)
+            print(f"{task} skill {skill}: success {rate:.2f}, mean cycle time {cycle:.2f} s "
+                  f"over {args.episodes} episodes (seed {args.seed})")

@@ -7,33 +7,22 @@ import pytest
 from minihil import human
 
 # Documented in minihil/human.py: success at the default skill over 50 episodes (seeds 0-49,
-# expert rng default_rng(0)). The ranges are the "succeeds often but not always" band.
+# expert rng default_rng(0)) measured 0.68 (flip) and 0.76 (insert). The ranges are the
+# "succeeds often but not always" band.
 SUCCESS_RANGE = {"flip": (0.55, 0.90), "insert": (0.60, 0.95)}
-
-
-def success_and_steps(task, n, skill=human.DEFAULT_SKILL, seed0=0):
-    env = E.make(task)
-    expert = human.make_expert(task, skill=skill, rng=np.random.default_rng(0))
-    wins, steps = [], []
-    for ep in range(n):
-        episode = human.run_episode(env, expert, seed=seed0 + ep)
-        wins.append(episode[-1][5]["success"])
-        if wins[-1]:
-            steps.append(len(episode))
-    return float(np.mean(wins)), float(np.mean(steps))
 
 
 @pytest.mark.parametrize("task", E.TASKS)
 def test_default_expert_succeeds_often_but_not_always(task):
-    rate, _ = success_and_steps(task, 50)
+    rate, _ = human.evaluate(task, episodes=50)
     lo, hi = SUCCESS_RANGE[task]
     assert lo <= rate <= hi, f"{task} expert success {rate:.2f} outside [{lo}, {hi}]"
 
 
 def test_skilled_insert_expert_is_faster_than_the_default():
     """The default expert is slower than it could be: room for RL on cycle time."""
-    _, slow = success_and_steps("insert", 8)
-    _, fast = success_and_steps("insert", 8, skill=1.0)
+    _, slow = human.evaluate("insert", episodes=8)
+    _, fast = human.evaluate("insert", episodes=8, skill=1.0)
     assert fast < 0.6 * slow
 
 
