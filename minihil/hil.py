@@ -66,7 +66,7 @@ class InterventionSchedule:
     """N: the longest single takeover, in env steps (1 s at 10 Hz)"""
     max_per_episode: int = 20
     """cap on intervened steps per episode, so the human never solves the task for the policy"""
-    off_course: float = 0.5
+    off_course: float = 0.25
     """RMS distance between policy and expert actions (normalised units) that counts as off course"""
     window: int = 20
     """episodes in the running success rate the human watches (the paper's curves use 20)"""

@@ -85,7 +85,7 @@ class TrainConfig:
     """scripted human: N, the longest takeover in steps"""
     itv_max_per_episode: int = 20
     """scripted human: cap on intervened steps per episode"""
-    itv_off_course: float = 0.5
+    itv_off_course: float = 0.25
     """scripted human: RMS action gap to the expert that counts as off course"""
     bc_steps: int = 2000
     """--algo bc: gradient steps on the demos"""
