@@ -601,24 +601,23 @@ class Env:
         self.controller.run(20)   # 20 ms so that the wrist sensor reads the held peg's weight
 
     def _apply_insert(self, a):
-        """Action = body twist (v, w) in the current tcp frame, normalised. It moves the impedance
-        reference for dt: V_s = [Ad_{T_bt}] V_b in the base frame (HIL-SERL appendix), then the
-        reference point moves with that twist's velocity field, v_s + w_s x p_ref (for p_ref at
-        the tcp this is R v_b), and the reference frame turns by w_s dt. That is exp([V_s] dt) T_ref
-        exactly in rotation and to first order in position (under 0.2 mm per step at full speed)."""
+        """Action = body twist V_b = (v, w) in the current tcp frame, normalised. It moves the
+        impedance reference for dt with the same rigid motion: in the base frame that motion is
+        V_s = [Ad_T] V_b (HIL-SERL appendix; se3.adjoint), i.e. w_s = R w, v_s = R v + p x w_s.
+        The reference point moves with that twist's velocity field, v_s + w_s x p_ref =
+        R v + w_s x (p_ref - p), and the reference frame turns by w_s dt. That is
+        exp([V_s] dt) T_ref exactly in rotation and to first order in position (under 0.2 mm per
+        step at full speed); tests/test_env.py checks it against se3."""
         p, R = self.tcp_pose_world()
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, p
-        V_b = np.concatenate([a[:3] * INSERT_V_MAX, a[3:] * INSERT_W_MAX])   # (6,) m/s, rad/s
-        V_s = se3.adjoint(T) @ V_b                                          # (6,) base frame
-        w_x_p = np.empty(3)
-        mujoco.mju_cross(w_x_p, V_s[3:], self._ref_pos)
-        ref_pos = self._ref_pos + (V_s[:3] + w_x_p) * self.dt
+        v_b, w_b = a[:3] * INSERT_V_MAX, a[3:] * INSERT_W_MAX      # m/s, rad/s, tcp frame
+        w_s, w_x_r = R @ w_b, np.empty(3)                          # rad/s, base frame
+        mujoco.mju_cross(w_x_r, w_s, self._ref_pos - p)
+        ref_pos = self._ref_pos + (R @ v_b + w_x_r) * self.dt
         # exp(w_s dt) * q_ref == q_ref * exp(R_ref^T w_s dt); MuJoCo integrates the local form.
         R_ref = np.empty(9)
         mujoco.mju_quat2Mat(R_ref, self._ref_quat)
         ref_quat = self._ref_quat.copy()
-        mujoco.mju_quatIntegrate(ref_quat, R_ref.reshape(3, 3).T @ V_s[3:], self.dt)
+        mujoco.mju_quatIntegrate(ref_quat, R_ref.reshape(3, 3).T @ w_s, self.dt)
         # Anti-windup: a reference pushed into a wall stops a leash's length from the tcp, so
         # the policy need not undo seconds of pushing (the controller's own limit bounds force).
         lin, ang = INSERT_REF_LEASH
