@@ -21,6 +21,8 @@ import contextlib
 
 import numpy as np
 
+from minihil.optim import split_work
+
 
 _GRAD_ENABLED = True
 
@@ -326,13 +328,23 @@ def log(x):
 
 
 def tanh(x):
+    """tanh, with forward and backward split over threads (it sits in every hidden layer)."""
     x = _tensor(x)
+    xf = x.data.reshape(-1)
+    y = np.empty_like(xf)
+    split_work(lambda lo, hi: np.tanh(xf[lo:hi], out=y[lo:hi]), xf.size)
 
-    def dtanh(xd, y):
-        d = np.square(y, out=np.empty_like(y))
-        np.subtract(1.0, d, out=d)
-        return d
-    return _unary(x, np.tanh(x.data), dtanh)
+    def backward(g):
+        gf = g.reshape(-1)
+        d = np.empty(y.shape, np.result_type(y, g))
+
+        def rows(lo, hi):  # d = g * (1 - y^2)
+            np.multiply(y[lo:hi], y[lo:hi], out=d[lo:hi])
+            np.subtract(1.0, d[lo:hi], out=d[lo:hi])
+            d[lo:hi] *= gf[lo:hi]
+        split_work(rows, y.size)
+        x._accum(d.reshape(x.shape))
+    return Tensor._make(y.reshape(x.shape), (x,), backward)
 
 
 def relu(x):
@@ -644,8 +656,8 @@ def layer_norm(x, gamma, beta, eps=1e-5):
     Forward:  xhat = (x - mean(x)) / sqrt(var(x) + eps),  y = gamma * xhat + beta.
     Backward (per row, with gh = g * gamma):
         dx = (gh - mean(gh) - xhat * mean(gh * xhat)) / sqrt(var + eps)
-    Row sums go through einsum and matmul with a ones vector, which read the data once and
-    allocate nothing of size (E, B, D) (measured about 1.5x faster than np.mean / np.sum here)."""
+    Row sums go through einsum, which reads the data once and allocates nothing of size (E, B, D)
+    (measured about 1.5x faster than np.mean / np.sum here); the rows are split over two threads."""
     x = _tensor(x)
     D = x.shape[-1]
     if gamma.ndim == 1 and gamma.shape == (D,):
@@ -657,34 +669,47 @@ def layer_norm(x, gamma, beta, eps=1e-5):
                          f"expected (..., D) with (D,), or (E, B, D) with (E, 1, D)")
     if beta.shape != gamma.shape:
         raise ValueError(f"layer_norm: shift shape {beta.shape} differs from scale shape {gamma.shape}")
-    mean_vector = np.full((D, 1), 1.0 / D, rows.dtype)  # rows @ mean_vector = row means
     g3, b3 = gamma.data.reshape(-1, 1, D), beta.data.reshape(-1, 1, D)
-    xhat = rows - rows @ mean_vector  # (E, R, D); scaled to x-hat in place below
-    var = np.einsum("erd,erd->er", xhat, xhat)[..., None]  # (E, R, 1), D * variance
-    var *= 1.0 / D
-    var += eps
-    rstd = 1.0 / np.sqrt(var)
-    xhat *= rstd
-    data = xhat * g3
-    data += b3
+    xhat, data = np.empty_like(rows), np.empty_like(rows)  # (E, R, D)
+    rstd = np.empty(rows.shape[:2] + (1,), rows.dtype)  # (E, R, 1)
 
+    def forward_rows(lo, hi):  # rows lo:hi of every member (the work is split over two threads)
+        r, xh, sd = rows[:, lo:hi], xhat[:, lo:hi], rstd[:, lo:hi]
+        np.einsum("erd->er", r, out=sd[..., 0])
+        sd *= 1.0 / D  # the row means, for now
+        np.subtract(r, sd, out=xh)
+        np.einsum("erd,erd->er", xh, xh, out=sd[..., 0])
+        sd *= 1.0 / D
+        sd += eps
+        np.sqrt(sd, out=sd)
+        np.divide(1.0, sd, out=sd)  # 1 / sqrt(var + eps)
+        xh *= sd
+        np.multiply(xh, g3, out=data[:, lo:hi])
+        data[:, lo:hi] += b3
+    split_work(forward_rows, rows.shape[1], rows.size)
     need_x, need_gamma, need_beta = x.requires_grad, gamma.requires_grad, beta.requires_grad
 
     def backward(g):
         g = g.reshape(xhat.shape)
         if need_gamma:
-            _set_or_add(gamma, lambda out: np.einsum("erd,erd->ed", g, xhat,
-                                                     out=None if out is None else out.reshape(-1, D), casting="same_kind"))
+            _set_or_add(gamma, lambda out: np.einsum("erd,erd->ed", g, xhat, casting="same_kind",
+                                                     out=None if out is None else out.reshape(-1, D)))
         if need_beta:
-            _set_or_add(beta, lambda out: np.einsum("erd->ed", g, out=None if out is None else out.reshape(-1, D), casting="same_kind"))
+            _set_or_add(beta, lambda out: np.einsum("erd->ed", g, casting="same_kind",
+                                                    out=None if out is None else out.reshape(-1, D)))
         if need_x:
-            gh = g * g3  # (E, R, D)
-            b = np.einsum("erd,erd->er", gh, xhat)[..., None]  # (E, R, 1)
-            b *= 1.0 / D
-            dx = xhat * b
-            np.subtract(gh, dx, out=dx)
-            dx -= gh @ mean_vector
-            dx *= rstd
+            dx = np.empty(xhat.shape, np.result_type(g, xhat))
+
+            def backward_rows(lo, hi):
+                gr, xh, d = g[:, lo:hi], xhat[:, lo:hi], dx[:, lo:hi]
+                gh = gr * g3  # (E, r, D)
+                a = np.einsum("erd->er", gh)[..., None] * (1.0 / D)  # mean(gh)
+                b = np.einsum("erd,erd->er", gh, xh)[..., None] * (1.0 / D)  # mean(gh * xhat)
+                np.multiply(xh, b, out=d)
+                np.subtract(gh, d, out=d)
+                d -= a
+                d *= rstd[:, lo:hi]
+            split_work(backward_rows, xhat.shape[1], xhat.size)
             x._accum(dx.reshape(x.shape))
     return Tensor._make(data.reshape(x.shape), (x, gamma, beta), backward)
 

@@ -11,7 +11,35 @@ the optimizer.
 This file knows nothing about the autodiff: parameters are objects with ``.data`` (ndarray),
 ``._gbuf`` (ndarray of the same shape), ``._has_grad`` (bool) and ``.name``.
 """
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
+
+# ------------------------------------------------------------------ two cores for vector work
+# NumPy runs elementwise operations on one core (BLAS uses all of them for matmuls). NumPy
+# releases the GIL inside its loops, so cutting a big vector operation into pieces and running
+# them on threads uses the other cores too. MINIHIL_THREADS=1 turns this off.
+THREADS = max(1, int(os.environ.get("MINIHIL_THREADS", min(2, os.cpu_count() or 1))))
+MIN_PARALLEL_SIZE = 65536  # elements; below this a thread hand-off costs more than it saves
+_pool = None
+
+
+def split_work(fn, n, size=None):
+    """Call fn(lo, hi) on THREADS consecutive pieces of range(n), in parallel; returns when all
+    are done. size: the number of elements involved (run serially when it is small)."""
+    global _pool
+    parts = min(THREADS, n)
+    if parts < 2 or (size if size is not None else n) < MIN_PARALLEL_SIZE:
+        fn(0, n)
+        return
+    if _pool is None:
+        _pool = ThreadPoolExecutor(THREADS - 1, thread_name_prefix="minihil")
+    cuts = [n * k // parts for k in range(parts + 1)]
+    futures = [_pool.submit(fn, lo, hi) for lo, hi in zip(cuts[1:-1], cuts[2:])]
+    fn(cuts[0], cuts[1])  # this thread does the first piece
+    for f in futures:
+        f.result()
 
 
 def pack_parameters(params):
@@ -77,7 +105,11 @@ class Adam:
     def step(self):
         self._check()
         self.t += 1
-        g, m, v, tmp = self._grad, self.m, self.v, self._tmp
+        split_work(self._step_slice, self._data.size)
+
+    def _step_slice(self, lo, hi):
+        """The Adam update of elements lo:hi of the flat buffers, in place."""
+        g, m, v, w, tmp = (a[lo:hi] for a in (self._grad, self.m, self.v, self._data, self._tmp))
         np.subtract(g, m, out=tmp)          # m += (1 - b1) (g - m)
         tmp *= 1 - self.b1
         m += tmp
@@ -90,7 +122,7 @@ class Adam:
         tmp += self.eps
         np.divide(m, tmp, out=tmp)          # tmp = m / (sqrt(v_hat) + eps)
         tmp *= -self.lr / (1 - self.b1 ** self.t)
-        self._data += tmp
+        w += tmp
 
     def state_dict(self):
         """Adam's moments and step count, e.g. for checkpoints: dict of arrays."""

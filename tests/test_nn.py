@@ -295,3 +295,17 @@ def test_float32_graph_keeps_float32_gradients():
     loss = nn.square(h - 1.0).mean() + h.max() * 0.5 + nn.log_softmax(h, axis=1).sum() * 1e-3
     loss.backward()
     assert loss.dtype == np.float32 and x.grad.dtype == np.float32 and h.grad.dtype == np.float32
+
+
+def test_threaded_paths_match_and_gradcheck(monkeypatch):
+    from minihil import optim
+    monkeypatch.setattr(optim, "MIN_PARALLEL_SIZE", 0)  # split even tiny arrays over threads
+    monkeypatch.setattr(optim, "THREADS", 3)
+    assert nn.gradcheck(nn.tanh, [T((5, 7), 1)])
+    assert nn.gradcheck(nn.layer_norm, [T((3, 5, 6), 1), T((3, 1, 6), 2), T((3, 1, 6), 3)])
+    assert nn.gradcheck(nn.layer_norm, [T((5, 6), 1), T((6,), 2), T((6,), 3)])
+    x = nn.Tensor(np.random.default_rng(0).standard_normal((4, 9, 8)).astype(np.float32))
+    g, b = nn.Tensor(np.ones((4, 1, 8), np.float32)), nn.Tensor(np.zeros((4, 1, 8), np.float32))
+    threaded = nn.layer_norm(x, g, b).data
+    monkeypatch.setattr(optim, "THREADS", 1)
+    assert np.allclose(threaded, nn.layer_norm(x, g, b).data, atol=1e-6)

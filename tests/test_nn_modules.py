@@ -241,3 +241,20 @@ def test_load_rejects_mismatches_and_changes_nothing(tmp_path):
 def test_constructors_need_a_generator():
     with pytest.raises(ValueError, match="Generator"):
         nn.Linear(2, 3, 0)
+
+
+def test_threaded_adam_equals_serial_adam(monkeypatch):
+    from minihil import optim
+    monkeypatch.setattr(optim, "MIN_PARALLEL_SIZE", 0)
+    results = []
+    for threads in (1, 3):
+        monkeypatch.setattr(optim, "THREADS", threads)
+        net = nn.MLP([3, 8, 2], rng(1))
+        opt = nn.Adam(net.parameters(), lr=0.01)
+        for _ in range(3):
+            opt.zero_grad()
+            nn.square(net(X((4, 3)))).mean().backward()
+            opt.step()
+        results.append(net.state_dict())
+    for k in results[0]:
+        assert np.array_equal(results[0][k], results[1][k]), k
