@@ -245,7 +245,7 @@ run_dir = os.path.abspath(os.path.join(OUT, "rlpd_insert_run"))
 if QUICK:  # seconds: tiny networks, a few hundred steps, 2 evaluation episodes
     args = ["--steps", "300", "--demos", "2", "--eval-trials", "2", "--num-qs", "2", "--hidden", "32",
             "--batch-size", "32", "--log-every", "100", "--no-gif"]
-else:      # a few minutes with the paper's networks
+else:      # about ten minutes on 2 cores with the paper's networks (10 critics, 256x256)
     args = ["--steps", "3000", "--eval-trials", "20", "--log-every", "500"]
 cmd = [sys.executable, "-m", "minihil.train", "--task", "insert", "--obs", "state", "--seed", "0",
        "--out", run_dir, *args]
