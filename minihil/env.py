@@ -96,11 +96,10 @@ def _tool_xml(task):
         """
     if task == "flip":
         h = PAN_HALF
-        wall = f'type="box" rgba="0.3 0.3 0.35 1" mass="0.02"'
+        wall = 'type="box" rgba="0.3 0.3 0.35 1" mass="0.02"'
         # Flange z points forward (world +x); the tcp frame sits at the pan centre with its z axis
         # along the pan normal (world up at home) and its x axis forward.
         return f"""
-          <site name="ft_site" pos="0 0 0" size="0.005" group="3"/>
           <geom name="handle" type="capsule" fromto="0 0 0 0 0 {PAN_HANDLE - h}" size="0.012"
                 rgba="0.2 0.2 0.2 1" mass="0.2" contype="0" conaffinity="0"/>
           <!-- pan frame: x = flange z (forward), z = pan normal (world up at home) -->
