@@ -425,7 +425,10 @@ class Env:
         """Apply one action for 0.1 s: (obs, reward, terminated, truncated, info).
 
         reward is 1.0 on the step that succeeds, else 0.0. terminated: success, or (flip only)
-        the object fell off the pan (info["dropped"]). truncated: max_steps reached.
+        the object fell off the pan (info["dropped"]); both are true terminal states (a learner's
+        mask is 0). truncated: max_steps reached without terminating (a time limit: bootstrap).
+        A bad action (wrong shape, NaN/inf) raises ValueError before anything changes; actions
+        outside [-1, 1] are clipped.
         """
         if self._t is None:
             raise RuntimeError("call reset() before step()")
@@ -445,7 +448,7 @@ class Env:
         self._t += 1
         success = self._success()
         dropped = self.task == "flip" and self._dropped()
-        truncated = self._t >= self.max_steps and not success
+        truncated = self._t >= self.max_steps and not (success or dropped)   # time limit only
         info = {"success": success}
         if self.task == "flip":
             info["dropped"] = dropped
