@@ -311,3 +311,44 @@ def test_insert_reference_update_is_the_adjoint_motion():
     env._apply_insert(a)
     np.testing.assert_allclose(env._ref_pos, expected[:3, 3], atol=2e-4)
     np.testing.assert_allclose(se3.quat_to_mat(env._ref_quat), expected[:3, :3], atol=1e-9)
+
+
+@pytest.mark.parametrize("task", E.TASKS)
+def test_arm_model_is_as_documented(task):
+    m = E.build_model(task)
+    assert m.opt.timestep == 0.001 and m.nu == 7 and m.vis.quality.shadowsize == 0
+    for i in range(7):
+        assert m.jnt_type[i] == mujoco.mjtJoint.mjJNT_HINGE and m.actuator_gear[i, 0] == 1.0
+        assert m.actuator_trnid[i, 0] == i and m.dof_damping[i] > 0 and m.dof_armature[i] > 0
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp") >= 0
+    for cam in ("wrist", "side"):
+        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, cam) >= 0
+    has_ft = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force") >= 0
+    assert has_ft == (task == "insert")
+    # the home posture is well conditioned: no small singular value of the tcp Jacobian
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 0)
+    mujoco.mj_forward(m, d)
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jacp, jacr, mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp"))
+    assert np.linalg.svd(np.vstack([jacp, jacr])[:, :7], compute_uv=False).min() > 0.1
+
+
+def test_box_space():
+    from minihil.spaces import Box
+
+    box = Box((2, 3), np.float32, -1.0, np.array([1.0, 2.0, 3.0]))
+    rng = np.random.default_rng(0)
+    x = box.sample(rng)
+    assert x.shape == (2, 3) and x.dtype == np.float32 and box.contains(x)
+    np.testing.assert_array_equal(x, Box((2, 3), np.float32, -1.0, [1.0, 2.0, 3.0]).sample(np.random.default_rng(0)))
+    assert not box.contains(np.full((2, 3), 2.5, np.float32))      # above high[0]
+    assert not box.contains(np.zeros((3, 2), np.float32))           # wrong shape
+    img = Box((4, 4, 3), np.uint8, 0, 255)
+    assert img.contains(img.sample(rng)) and not img.contains(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match="Generator"):
+        box.sample(np.random.RandomState(0))
+    with pytest.raises(ValueError, match="low"):
+        Box((2,), np.float32, 1.0, 0.0)
+    with pytest.raises(ValueError, match="finite"):
+        Box((2,), np.float32, -np.inf, np.inf).sample(rng)
