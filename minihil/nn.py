@@ -18,24 +18,29 @@ Speed: the critic update is dominated by stacked matmuls, LayerNorm and Adam, so
 written straight into their (flat-buffer) gradient storage with ``out=`` where possible.
 """
 import contextlib
+import threading
 
 import numpy as np
 
 from minihil.optim import split_work
 
+# Whether ops record a graph. Per thread, so that an actor thread acting under no_grad() cannot
+# switch off graph building in a learner thread of the same process.
+_mode = threading.local()
 
-_GRAD_ENABLED = True
+
+def _grad_enabled():
+    return getattr(_mode, "enabled", True)
 
 
 @contextlib.contextmanager
 def no_grad():
-    """Inside this context, operations build no graph (use it for targets and acting)."""
-    global _GRAD_ENABLED
-    previous, _GRAD_ENABLED = _GRAD_ENABLED, False
+    """Inside this context (in this thread), operations build no graph: for targets and acting."""
+    previous, _mode.enabled = _grad_enabled(), False
     try:
         yield
     finally:
-        _GRAD_ENABLED = previous
+        _mode.enabled = previous
 
 
 def _as_array(x, like=None):
@@ -80,7 +85,7 @@ class Tensor:
         if not isinstance(data, np.ndarray):  # NumPy turns 0-d results into scalars
             data = np.asarray(data)
         out.data, out.grad, out._owned, out.name = data, None, False, None
-        if _GRAD_ENABLED and any(p.requires_grad for p in parents):
+        if any(p.requires_grad for p in parents) and _grad_enabled():
             # Which inputs get a gradient is decided here, when the graph is built (each op's
             # backward captured the same flags), even if requires_grad changes before backward().
             out.requires_grad, out._backward = True, backward

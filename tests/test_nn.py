@@ -309,3 +309,19 @@ def test_threaded_paths_match_and_gradcheck(monkeypatch):
     threaded = nn.layer_norm(x, g, b).data
     monkeypatch.setattr(optim, "THREADS", 1)
     assert np.allclose(threaded, nn.layer_norm(x, g, b).data, atol=1e-6)
+
+
+def test_no_grad_is_per_thread():
+    import threading
+    x = nn.Tensor(np.ones(2), requires_grad=True)
+    inside, other = threading.Event(), {}
+
+    def learner():
+        inside.wait()
+        other["y"] = x * 2.0  # built while the main thread is inside no_grad()
+    t = threading.Thread(target=learner)
+    t.start()
+    with nn.no_grad():
+        inside.set()
+        t.join()
+    assert other["y"].requires_grad
