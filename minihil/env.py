@@ -25,7 +25,8 @@ Observations (a dict; vectors float32, images uint8 (H, W, 3)):
                        end-effector frame (continuous, unlike a quaternion near a 180 deg flip)
     target_pose  (7,)  insert, state mode: the seated pose of the tcp (slot bottom centre, tool
                        axes) in the end-effector frame: position (m), quaternion w-x-y-z, w >= 0
-    wrist, side        pixel mode: camera images (``cameras=`` picks which)
+    wrist, side        pixel mode: camera images (``cameras=`` picks which; insert also has
+                       "wrist2", a second wrist view, like the paper's wrist_1, wrist_2)
 
 Tasks:
 
@@ -93,6 +94,8 @@ def _tool_xml(task):
                 rgba="0.1 0.5 0.1 1" mass="0.05" friction="0.3 0.005 0.0001"/>
           <site name="tcp" pos="0 0 {0.04 + 2 * pz}" size="0.004" group="3"/>
           <camera name="wrist" pos="0.09 0 0.03" xyaxes="0 -1 0 -0.614 0 -0.789" fovy="55"/>
+          <!-- a second wrist view from the other side (the paper's RAM task uses two) -->
+          <camera name="wrist2" pos="-0.09 0 0.03" xyaxes="0 1 0 0.614 0 -0.789" fovy="55"/>
         """
     if task == "flip":
         h = PAN_HALF
@@ -160,7 +163,8 @@ def arm_xml(task: str = "insert") -> str:
     Seven revolute joints j1..j7 (yaw, pitch, roll, pitch, roll, pitch, roll), each driven by a
     motor with gear 1 (ctrl = joint torque in N m). The end-effector site is "tcp"; insert also
     has a force/torque sensor pair ("ft_force", "ft_torque") at the wrist site "ft_site".
-    Cameras: "wrist" (on the hand) and "side" (fixed). Shadows, reflections and skybox are off so
+    Cameras: "wrist" (on the hand), "side" (fixed) and, for insert, "wrist2" (the hand's other
+    side). Shadows, reflections and skybox are off so
     that software rendering stays cheap.
     """
     if task not in TASKS:
@@ -367,7 +371,8 @@ class Env:
         if obs == "pixels":
             ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras]
             if not self.cameras or min(ids) < 0:
-                raise ValueError(f"cameras must be a non-empty subset of ('wrist', 'side'), "
+                known = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)]
+                raise ValueError(f"cameras must be a non-empty subset of {tuple(known)}, "
                                  f"got {cameras!r}")
             self._cam_ids = tuple(ids)
             self._renderer = mujoco.Renderer(m, self.image_size, self.image_size)

@@ -78,8 +78,13 @@ def test_pixel_observations(task):
     env = E.make(task, obs="pixels", image_size=16, cameras=("wrist",))
     assert set(env.reset(seed=0)[0]) >= {"wrist"} and "side" not in env.observation_space
     env.close()
-    with pytest.raises(ValueError, match="cameras"):
+    with pytest.raises(ValueError, match="cameras.*wrist"):
         E.make(task, obs="pixels", cameras=("top",))
+    if task == "insert":   # the paper's two wrist views
+        env = E.make(task, obs="pixels", image_size=16, cameras=("wrist", "wrist2"))
+        obs, _ = env.reset(seed=0)
+        assert not np.array_equal(obs["wrist"], obs["wrist2"])
+        env.close()
 
 
 def test_state_mode_renders_nothing():
