@@ -140,7 +140,8 @@ class Actor:
             a_rl = self.policy_action(obs)
             a_itv = self.human.intervene(self.env, obs, a_rl)
             intervened = a_itv is not None
-            action = np.asarray(a_itv if intervened else a_rl, dtype=np.float32)  # executed
+            action = np.clip(np.asarray(a_itv if intervened else a_rl, dtype=np.float32),
+                             self.env.action_space.low, self.env.action_space.high)  # executed
             # ---------------------------------------------------------------------------------
             next_obs, reward, terminated, truncated, info = self.env.step(action)
             obs_l.append({k: obs[k] for k in self.keys})

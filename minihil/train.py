@@ -28,7 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Paper budgets (HIL-SERL Table of task settings / Fig. 5): online transitions per task.
+# "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
+# the object flipping task" / "... for the RAM insertion task"): the online budget per task.
 PAPER_STEPS = {"flip": 25_000, "insert": 32_000}
 # Section 3.4 and the task descriptions: the toss cannot be corrected mid-air, so flip learns
 # from the 20 demonstrations alone; insert gets scripted interventions as well.
@@ -251,6 +252,11 @@ def only(obs: dict, keys: list) -> dict:
     return {k: obs[k] for k in keys}
 
 
+class TrainingStopped(RuntimeError):
+    """The run stopped for a stated reason (a non-finite loss, an expert that cannot demonstrate);
+    the run folder keeps the last good checkpoint."""
+
+
 # ----------------------------------------------------------------------------------------------
 # Demonstrations: the scripted expert until ``n`` successful episodes (failures are dropped).
 
@@ -263,14 +269,16 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
     episodes, attempts = [], 0
     while len(episodes) < n:
         if attempts >= max_attempts:
-            raise RuntimeError(f"the scripted expert succeeded in only {len(episodes)} of {attempts} "
+            raise TrainingStopped(f"the scripted expert succeeded in only {len(episodes)} of {attempts} "
                                f"episodes; cannot collect {n} demonstrations")
         attempts += 1
         obs, _ = env.reset(seed=int(rng.integers(0, EVAL_SEED_BASE)))
         expert.reset()
         steps = []
         while True:
-            action = np.asarray(expert.act(env, obs), dtype=np.float32)
+            # store what the env executes: actions are clipped to the action space
+            action = np.clip(np.asarray(expert.act(env, obs), dtype=np.float32),
+                             env.action_space.low, env.action_space.high)
             next_obs, reward, terminated, truncated, info = env.step(action)
             steps.append((only(obs, keys), action, reward, only(next_obs, keys),
                           0.0 if terminated else 1.0, float(terminated or truncated)))
@@ -291,10 +299,6 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
 # saving leaves the previous one intact.
 
 CHECKPOINT = "checkpoint"
-
-
-class TrainingStopped(RuntimeError):
-    """Training stopped early (a non-finite loss); the run folder keeps the last good checkpoint."""
 
 
 def save_checkpoint(run_dir, learner, actor, snapshot, rngs, counters: dict) -> None:
