@@ -161,6 +161,8 @@ def test_bad_settings_are_refused_with_a_clear_message(tmp_path, capsys):
     assert "--steps" in capsys.readouterr().err
     assert train.main(["--resume", str(tmp_path / "nowhere")]) == 1
     assert "config.json" in capsys.readouterr().err
+    assert train.main(["--task", "flip", "--obs", "pixels", "--out", str(tmp_path / "p")]) == 1
+    assert "--obs state" in capsys.readouterr().err  # pixels arrive with the vision issue
 
 
 def test_bc_baseline_uses_the_same_demos_and_the_same_eval_format(smoke, tmp_path):
