@@ -22,6 +22,8 @@ band flip 0.55-0.90, insert 0.60-0.95.
 """
 import numpy as np
 
+from minihil import env as E
+
 DEFAULT_SKILL = 0.5
 
 
@@ -133,8 +135,6 @@ class InsertExpert:
         self._last_depth = None
 
     def act(self, env, obs):
-        import minihil.env as E
-
         s = env.expert_state()
         e = s["slot_bottom_in_tcp"].copy()            # slot bottom in the tcp frame (z: down)
         e[:2] += self._bias
@@ -144,7 +144,8 @@ class InsertExpert:
         lateral = np.linalg.norm(e[:2])
         aligned = lateral < 0.0007 and abs(yaw) < np.deg2rad(0.8)
         # Stuck: pressing down near the opening without getting deeper.
-        if self._last_depth is not None and height < 0.002 and e[2] > self._last_depth - 2e-4 and e[2] > E.INSERT_SEAT_TOL:
+        pressing = self._last_depth is not None and height < 0.002 and e[2] > E.INSERT_SEAT_TOL
+        if pressing and e[2] > self._last_depth - 2e-4:
             self._stuck += 1
         else:
             self._stuck = 0
@@ -175,8 +176,6 @@ def evaluate(task, episodes=50, skill=DEFAULT_SKILL, seed=0):
 
     Episode i starts from env.reset(seed=seed + i); the expert's rng is default_rng(seed).
     """
-    import minihil.env as E
-
     env = E.make(task)
     expert = make_expert(task, skill=skill, rng=np.random.default_rng(seed))
     wins, times = [], []
