@@ -30,7 +30,7 @@ DEFAULT_SKILL = 0.5
 def make_expert(task: str, skill: float = DEFAULT_SKILL, rng=None):
     """A scripted expert for one task, with ``.reset()`` and ``.act(env, obs) -> action``.
 
-    task: "flip" or "insert"; skill: in (0, 1], 1 = steady and fast (but still not perfect);
+    task: "flip" or "insert"; skill: in (0, 1], 1 = steady and fast, lower = noisier and slower;
     rng: np.random.Generator for the expert's own mistakes (None: np.random.default_rng(0)).
     """
     if not 0.0 < float(skill) <= 1.0:
