@@ -18,6 +18,7 @@ Speed: the critic update is dominated by stacked matmuls, LayerNorm and Adam, so
 written straight into their (flat-buffer) gradient storage with ``out=`` where possible.
 """
 import contextlib
+import os
 import threading
 
 import numpy as np
@@ -108,6 +109,7 @@ class Tensor:
         return None
 
     shape = property(lambda self: self.data.shape)
+    size = property(lambda self: self.data.size)
     ndim = property(lambda self: self.data.ndim)
     dtype = property(lambda self: self.data.dtype)
     T = property(lambda self: self.transpose())
@@ -1046,8 +1048,13 @@ class EnsembleMLP(MLP):
 # ===================================== saving and loading =======================================
 
 def save(path, module):
-    """Write module.state_dict() to an .npz file (plain arrays, no pickle)."""
-    np.savez(path, **module.state_dict())
+    """Write module.state_dict() to the .npz file path (plain arrays, no pickle). The file is
+    written next to path and then renamed, so a crash mid-save leaves any older file intact."""
+    path = os.fspath(path)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        np.savez(f, **module.state_dict())
+    os.replace(tmp, path)
 
 
 def load(path, module):

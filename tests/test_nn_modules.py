@@ -226,6 +226,13 @@ def test_save_load_round_trip_without_pickle(tmp_path):
     assert all(p.data.base is opt._data for p in net.parameters())
 
 
+def test_save_writes_exactly_the_given_path(tmp_path):
+    net = nn.MLP([2, 3, 1], rng())
+    nn.save(tmp_path / "checkpoint", net)  # no .npz suffix added behind the caller's back
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint"]
+    nn.load(tmp_path / "checkpoint", nn.MLP([2, 3, 1], rng(1)))
+
+
 def test_load_rejects_mismatches_and_changes_nothing(tmp_path):
     path = tmp_path / "small.npz"
     nn.save(path, nn.MLP([3, 4, 1], rng(1)))
