@@ -25,6 +25,7 @@ are multiples of 4 pixels, approximate in between, and at the borders where zero
 the convs sees edge pixels). The faithful pixel crop stays available: give the encoder raw images
 and it crops them and runs the backbone itself (``random_crop`` below).
 """
+import hashlib
 import json
 import os
 import zipfile
@@ -183,13 +184,25 @@ class FrozenBackbone:
         """uint8 images (B, S, S, 3) -> uint8 codes (B, C, S/4, S/4)."""
         return self.encode(self.features(images))
 
+    def fingerprint(self):
+        """A short hash of the weights and code scale: models trained on these features (the
+        reward classifier) record it, so that loading them on another backbone fails clearly."""
+        h = hashlib.sha256()
+        for k, v in sorted(self.net.state_dict().items()):
+            h.update(k.encode())
+            h.update(np.ascontiguousarray(v, np.float32).tobytes())
+        h.update(self.code_scale.tobytes())
+        return h.hexdigest()[:16]
+
 
 def save_backbone(path, backbone, provenance=None):
-    """Write a FrozenBackbone to .npz: its weights, code_scale and a JSON metadata string."""
+    """Write a FrozenBackbone to .npz: its weights, code_scale and a JSON metadata string.
+    Returns the metadata (a dict)."""
     meta = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "image_size": backbone.image_size,
             "channels": list(backbone.net.channels), "provenance": provenance or {}}
     arrays = {f"net/{k}": v for k, v in backbone.net.state_dict().items()}
     np.savez(path, meta=np.array(json.dumps(meta)), code_scale=backbone.code_scale, **arrays)
+    return meta
 
 
 def load_backbone(path=None):

@@ -1,0 +1,118 @@
+"""Vision costs and the augmentation choice, measured (run by hand; prints figures).
+
+    python benchmarks/bench_vision.py                     # costs and memory (~1 min)
+    python benchmarks/bench_vision.py --augmentation      # + classifier trained with each crop (~10 min)
+
+1. Backbone cost per image (batch 1, 2 = one env step with two cameras, 256).
+2. Encoder cost per learner update (batch 256, two cameras, obs with gradient + next obs without):
+   from cached codes with the feature-cell crop, and the faithful way (pixel crop, then the
+   backbone on every image of the batch).
+3. Memory per stored transition: raw images against codes, and ReplayBuffer's own figure.
+4. (--augmentation) The cheap crop against the paper's: reward classifiers trained on the same
+   frames with augment = codes / pixels / none, held-out accuracy, FP/FN and wall time.
+"""
+import argparse
+import time
+
+import numpy as np
+
+from minihil import nn, vision
+from minihil.spaces import Box
+
+
+def timeit(fn, repeat):
+    fn()
+    t = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - t) / repeat * 1e3  # ms
+
+
+def costs(bb, rng):
+    S = bb.image_size
+    images = rng.integers(0, 256, (256, S, S, 3), dtype=np.uint8)
+    print("1. backbone (frozen, no graph)")
+    for B, rep in ((1, 50), (2, 50), (256, 3)):
+        ms = timeit(lambda: bb.features(images[:B]), rep)
+        print(f"   batch {B:3d}: {ms:8.2f} ms  ({ms / B:.3f} ms per image)")
+    ms = timeit(lambda: bb.codes(images[:2]), 50)
+    print(f"   CachedFeaturesEnv per env step (2 cameras -> codes): {ms:.2f} ms")
+
+    space = {c: Box(bb.code_shape, np.uint8, 0, 255) for c in ("side", "wrist")}
+    space["tcp_pose"] = Box((7,), np.float32, -np.inf, np.inf)
+    space["tcp_vel"] = Box((6,), np.float32, -np.inf, np.inf)
+    enc = vision.PixelEncoder(space, rng, backbone=bb)
+    codes = {c: bb.codes(images) for c in ("side", "wrist")}
+    prop = {"tcp_pose": rng.standard_normal((256, 7)).astype(np.float32),
+            "tcp_vel": rng.standard_normal((256, 6)).astype(np.float32)}
+    obs_codes, obs_images = {**codes, **prop}, {"side": images, "wrist": images[::-1].copy(), **prop}
+
+    def update(obs, next_obs):
+        y = enc(obs, rng)  # (256, 576), cropped, with graph
+        with nn.no_grad():
+            enc(next_obs, rng)  # target side: cropped independently, no graph
+        (y * y).sum().backward()
+
+    print(f"2. encoder per learner update (batch 256, 2 cameras, obs + next obs), feature_dim {enc.feature_dim}")
+    print(f"   crop of one camera's codes (256, {bb.code_shape}): "
+          f"{timeit(lambda: vision.random_crop_codes(codes['side'], 1, rng), 10):.2f} ms; "
+          f"pixel crop of 256 images: {timeit(lambda: vision.random_crop(images, 4, rng), 10):.2f} ms")
+    ms_codes = timeit(lambda: update(obs_codes, obs_codes), 10)
+    print(f"   from cached codes, feature-cell crop:  {ms_codes:8.1f} ms")
+    ms_pix = timeit(lambda: update(obs_images, obs_images), 2)
+    print(f"   faithful (pixel crop + backbone):       {ms_pix:8.1f} ms  ({ms_pix / ms_codes:.0f}x)")
+    return enc
+
+
+def memory(bb):
+    from minihil.buffers import ReplayBuffer
+    S = bb.image_size
+    raw = 2 * S * S * 3
+    code = 2 * int(np.prod(bb.code_shape))
+    print("3. memory per stored transition (two cameras)")
+    print(f"   raw uint8 images: {raw} B; cached codes: {code} B ({code / raw:.2f} of raw)")
+    for name, shape in (("images", (S, S, 3)), ("codes", bb.code_shape)):
+        space = {c: Box(shape, np.uint8, 0, 255) for c in ("side", "wrist")}
+        space["tcp_pose"] = Box((7,), np.float32, -np.inf, np.inf)
+        space["tcp_vel"] = Box((6,), np.float32, -np.inf, np.inf)
+        space["q"] = Box((7,), np.float32, -np.inf, np.inf)
+        space["dq"] = Box((7,), np.float32, -np.inf, np.inf)
+        buf = ReplayBuffer(10_000, space, action_dim=3)
+        print(f"   ReplayBuffer with {name:6s} (flip obs): {buf.nbytes_per_transition:8.0f} B per transition "
+              f"(frames shared between obs and next obs)")
+
+
+def augmentation(task, seed):
+    from minihil import classifier
+    print(f"4. augmentation: reward classifiers for {task} on the same frames (seed {seed})")
+    rng = np.random.default_rng(seed)
+    bb = vision.load_backbone()
+    views = classifier.DEFAULT_VIEWS[task]
+    data = classifier.collect(task, views, 200, 1000, rng, bb, noise=0.15, log=print)
+    train, held = classifier.holdout_split(data, 0.2, rng)
+    for augment in ("codes", "pixels", "none"):
+        r = np.random.default_rng(seed + 1)
+        clf = classifier.RewardClassifier(views, r, backbone=bb)
+        t = time.perf_counter()
+        classifier.train_classifier(clf, train, 500, 64, 3e-4, r, augment)
+        dt = time.perf_counter() - t
+        c = classifier.confusion(clf, held)
+        print(f"   augment={augment:6s}: held-out accuracy {c['accuracy']:.3f}  FP {c['fp']} ({c['fp_rate']:.3f})  "
+              f"FN {c['fn']} ({c['fn_rate']:.3f})  of {c['frames']} frames; training {dt:.0f} s")
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--augmentation", action="store_true", help="also compare the crops on the classifier")
+    p.add_argument("--task", default="flip")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    bb = vision.load_backbone()
+    costs(bb, np.random.default_rng(args.seed))
+    memory(bb)
+    if args.augmentation:
+        augmentation(args.task, args.seed)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,85 @@
+"""The learned reward (HIL-SERL Sections 3.3, 3.5): the classifier learns, saves, loads and refuses bad files."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from minihil import classifier, vision
+
+
+def _backbone(seed=0):
+    net = vision.Backbone(np.random.default_rng(seed), channels=(4, 8))
+    bb = vision.FrozenBackbone(net, 16, np.ones(8, np.float32))
+    feats = bb.features(np.random.default_rng(1).integers(0, 256, (64, 16, 16, 3), dtype=np.uint8))
+    bb.code_scale = np.maximum(np.percentile(feats.reshape(-1, 8), 99.9, axis=0), 1e-3).astype(np.float32)
+    return bb
+
+
+def _synthetic(bb, n, rng):
+    """Gray noise images; positives carry a bright 6x6 square in the top-left corner."""
+    images = rng.integers(60, 120, (n, 16, 16, 3), dtype=np.uint8)
+    label = (np.arange(n) % 4 == 0).astype(np.float32)  # 1 in 4 positive, like 200 vs 1000
+    images[label > 0, 1:7, 1:7] = 250
+    return {"label": label, "images/wrist": images, "codes/wrist": bb.codes(images)}
+
+
+def test_classifier_learns_a_small_synthetic_problem_quickly():
+    bb, rng = _backbone(), np.random.default_rng(0)
+    clf = classifier.RewardClassifier(("wrist",), rng, backbone=bb, hidden=32, bottleneck_dim=32)
+    train, held = _synthetic(bb, 200, rng), _synthetic(bb, 100, rng)
+    before = classifier.confusion(clf, held)["accuracy"]
+    losses = classifier.train_classifier(clf, train, steps=150, batch_size=32, lr=3e-3, rng=rng)
+    after = classifier.confusion(clf, held)
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+    assert after["accuracy"] >= 0.95 and after["accuracy"] > before
+    assert after["tp"] + after["fp"] + after["tn"] + after["fn"] == 100
+
+
+def test_probabilities_reward_threshold_and_single_observations():
+    bb, rng = _backbone(), np.random.default_rng(0)
+    clf = classifier.RewardClassifier(("wrist",), rng, backbone=bb, hidden=16, bottleneck_dim=16, threshold=0.8)
+    data = _synthetic(bb, 6, rng)
+    batch = {"wrist": data["codes/wrist"], "tcp_pose": np.zeros((6, 7), np.float32)}  # extra keys are ignored
+    p = clf.predict_proba(batch)
+    assert p.shape == (6,) and np.all((p > 0) & (p < 1))
+    np.testing.assert_array_equal(clf.reward(batch), (p >= 0.8).astype(np.float32))
+    one = clf.predict_proba({"wrist": data["codes/wrist"][2]})
+    assert isinstance(one, float) and abs(one - p[2]) < 1e-6
+    # Raw images give the same answer as their codes (up to quantisation).
+    np.testing.assert_allclose(clf.predict_proba({"wrist": data["images/wrist"]}), p, atol=0.02)
+    with pytest.raises(ValueError, match="threshold"):
+        classifier.RewardClassifier(("wrist",), rng, backbone=bb, threshold=1.5)
+
+
+def test_save_load_roundtrip_and_clear_errors(tmp_path):
+    bb, rng = _backbone(), np.random.default_rng(0)
+    clf = classifier.RewardClassifier(("wrist",), rng, backbone=bb, hidden=16, bottleneck_dim=16, threshold=0.7)
+    path = tmp_path / "clf.npz"
+    classifier.save_classifier(path, clf)
+    again = classifier.load_classifier(path, backbone=bb)
+    obs = {"wrist": _synthetic(bb, 4, rng)["codes/wrist"]}
+    np.testing.assert_allclose(again.predict_proba(obs), clf.predict_proba(obs), rtol=1e-6)
+    assert again.threshold == 0.7 and again.views == ("wrist",)
+    with pytest.raises(ValueError, match="another backbone"):
+        classifier.load_classifier(path, backbone=_backbone(seed=5))
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="not a readable"):
+        classifier.load_classifier(bad, backbone=bb)
+    with pytest.raises(ValueError, match="not found"):
+        classifier.load_classifier(tmp_path / "none.npz", backbone=bb)
+
+
+@pytest.mark.skipif(not os.path.exists(vision.DEFAULT_WEIGHTS), reason="shipped backbone weights missing")
+def test_classifier_command_smoke(tmp_path):
+    out = tmp_path / "clf.npz"
+    cmd = [sys.executable, "-m", "minihil.classifier", "--task", "insert", "--positives", "4",
+           "--negatives", "30", "--steps", "5", "--hard-examples", "--hard-episodes", "1",
+           "--out", str(out)]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    assert "held-out accuracy" in result.stdout
+    clf = classifier.load_classifier(out)
+    assert clf.meta["task"] == "insert" and "held_out" in clf.meta["report"]
