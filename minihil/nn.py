@@ -59,7 +59,8 @@ def _unbroadcast(g, shape):
     if g.shape == shape:
         return g
     extra = g.ndim - len(shape)
-    axes = tuple(range(extra)) + tuple(i + extra for i, n in enumerate(shape) if n == 1 and g.shape[i + extra] != 1)
+    stretched = tuple(i + extra for i, n in enumerate(shape) if n == 1 and g.shape[i + extra] != 1)
+    axes = tuple(range(extra)) + stretched
     g = g.sum(axis=axes, keepdims=True) if axes else g
     return g.reshape(shape)
 
@@ -447,7 +448,8 @@ def reshape(x, shape):
     try:
         data = x.data.reshape(shape)
     except ValueError:
-        raise ValueError(f"reshape: cannot reshape shape {x.shape} into {tuple(np.atleast_1d(shape))}") from None
+        raise ValueError(f"reshape: cannot reshape shape {x.shape} into {tuple(np.atleast_1d(shape))}") \
+            from None
     return Tensor._make(data, (x,), lambda g: x._accum(g.reshape(x.shape)))
 
 
@@ -492,7 +494,8 @@ def gather(x, index, axis):
     x = _tensor(x)
     index = np.asarray(index.data if isinstance(index, Tensor) else index).astype(np.int64)
     if index.ndim != x.ndim:
-        raise ValueError(f"gather: index must have as many axes as x: index shape {index.shape}, x shape {x.shape}")
+        raise ValueError(f"gather: index must have as many axes as x: "
+                         f"index shape {index.shape}, x shape {x.shape}")
     data = np.take_along_axis(x.data, index, axis=axis)
 
     def backward(g):
@@ -508,7 +511,8 @@ def concat(tensors, axis=0):
     try:
         data = np.concatenate([t.data for t in tensors], axis=axis)
     except ValueError:
-        raise ValueError(f"concat: shapes {[t.shape for t in tensors]} do not match outside axis {axis}") from None
+        shapes = [t.shape for t in tensors]
+        raise ValueError(f"concat: shapes {shapes} do not match outside axis {axis}") from None
     edges = np.cumsum([0] + [t.shape[axis] for t in tensors])
     needs = [t.requires_grad for t in tensors]
 
@@ -546,7 +550,8 @@ def _bmm(a, b, out=None):
     NumPy's stacked matmul hands a slice to BLAS only when it is contiguous, and otherwise runs a
     slow generic loop: measured here, (10,256,256) @ (10,256,70)-transposed took 136 ms that way
     against 0.8 ms as ten 2-D matmuls (2-D matmul passes transposes to BLAS as flags)."""
-    if a.ndim == 2 and b.ndim == 2 or a.ndim > 3 or b.ndim > 3 or (a.ndim == b.ndim == 3 and a.shape[0] != b.shape[0]):
+    plain = a.ndim == 2 and b.ndim == 2 or a.ndim > 3 or b.ndim > 3
+    if plain or (a.ndim == b.ndim == 3 and a.shape[0] != b.shape[0]):
         return np.matmul(a, b, out=out)
     if a.shape[-1] == 1:  # an outer product (the backward of a 1-unit output layer)
         return np.multiply(a, b, out=out)
@@ -648,7 +653,8 @@ def einsum(subscripts, *operands):
             spec = ",".join([output] + [o for o, _ in others]) + "->" + kept
             gi = np.einsum(spec, g, *[d for _, d in others], optimize=len(others) > 1)
             if kept != s:  # an index summed inside this operand alone: broadcast back over it
-                gi = np.broadcast_to(np.expand_dims(gi, [k for k, c in enumerate(s) if c not in present]), t.shape)
+                lost = [k for k, c in enumerate(s) if c not in present]
+                gi = np.broadcast_to(np.expand_dims(gi, lost), t.shape)
             t._accum(gi)
     return Tensor._make(data, tuple(operands), backward)
 
@@ -807,8 +813,8 @@ def conv2d(x, W, b=None, stride=1, padding=0):
     def backward(g):
         g2 = g.reshape(-1, cout)
         if need_W:
-            _set_or_add(W, lambda out: np.matmul(cols.T, g2, out=None if out is None else out.reshape(-1, cout))
-                        .reshape(W.shape))
+            _set_or_add(W, lambda out: np.matmul(  # (kh*kw*C_in, C_out), viewed as W's shape
+                cols.T, g2, out=None if out is None else out.reshape(-1, cout)).reshape(W.shape))
         if need_b:
             _reduce_into(b, g2)
         if need_x:
@@ -823,7 +829,8 @@ def max_pool2d(x, kernel, stride=None, padding=0):
     x = _tensor(x)
     stride = stride or kernel
     B, H, Wd, C = x.shape
-    Ho, Wo = _out_size(H, kernel, stride, padding, "max_pool2d"), _out_size(Wd, kernel, stride, padding, "max_pool2d")
+    Ho = _out_size(H, kernel, stride, padding, "max_pool2d")
+    Wo = _out_size(Wd, kernel, stride, padding, "max_pool2d")
     xp = _pad(x.data, padding, value=-np.inf)
     win = _windows(xp, kernel, kernel, stride, Ho, Wo).reshape(B, Ho, Wo, kernel * kernel, C)
     arg = np.argmax(win, axis=3)  # (B, Ho, Wo, C)
@@ -845,7 +852,8 @@ def avg_pool2d(x, kernel, stride=None):
     data = _windows(x.data, kernel, kernel, stride, Ho, Wo).mean(axis=(3, 4))
 
     def backward(g):
-        dwin = np.broadcast_to((g / (kernel * kernel))[:, :, :, None, None, :], (B, Ho, Wo, kernel, kernel, C))
+        share = (g * (1.0 / (kernel * kernel)))[:, :, :, None, None, :]  # (B, Ho, Wo, 1, 1, C)
+        dwin = np.broadcast_to(share, (B, Ho, Wo, kernel, kernel, C))
         x._accum(_col2im(dwin, x.shape, stride, Ho, Wo, 0))
     return Tensor._make(data, (x,), backward)
 
@@ -911,7 +919,8 @@ class Module:
             if np.shape(state[k]) != p.shape:
                 raise ValueError(f"load_state_dict: {k} has shape {np.shape(state[k])}, expected {p.shape}")
             if not np.issubdtype(np.asarray(state[k]).dtype, np.number):
-                raise ValueError(f"load_state_dict: {k} has dtype {np.asarray(state[k]).dtype}, expected numbers")
+                raise ValueError(f"load_state_dict: {k} has dtype {np.asarray(state[k]).dtype}, "
+                                 f"expected numbers")
         for k, p in params.items():
             np.copyto(p.data, state[k], casting="unsafe")
 
@@ -953,7 +962,8 @@ class EnsembleLinear(Module):
 
     def forward(self, x):
         if x.ndim == 3 and x.shape[0] != self.E:
-            raise ValueError(f"EnsembleLinear: input shape {x.shape} has {x.shape[0]} members, expected {self.E}")
+            raise ValueError(f"EnsembleLinear: input shape {x.shape} has {x.shape[0]} members, "
+                             f"expected {self.E}")
         return linear(x, self.W, self.b)
 
 
@@ -1088,7 +1098,8 @@ def gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4, seed=0):
         t.data = np.ascontiguousarray(t.data)  # so that reshape(-1) below is a view
     for i, t in enumerate(inputs):
         if t.dtype != np.float64:
-            raise ValueError(f"gradcheck: input {i} has dtype {t.dtype}; use float64 (e.g. Tensor(x.astype(np.float64)))")
+            raise ValueError(f"gradcheck: input {i} has dtype {t.dtype}; use float64 "
+                             f"(e.g. Tensor(x.astype(np.float64)))")
     with_grad = [t for t in inputs if t.requires_grad]
     w = np.random.default_rng(seed).standard_normal(np.shape(fn(*inputs).data))
 
@@ -1116,7 +1127,8 @@ def gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4, seed=0):
             a = analytic.reshape(-1)[k]
             if not abs(a - numeric) <= atol + rtol * abs(numeric):
                 label = t.name or f"input {i}"
-                raise GradcheckError(f"gradcheck: {label} element {tuple(int(j) for j in np.unravel_index(k, t.shape))}: "
+                where = tuple(int(j) for j in np.unravel_index(k, t.shape))
+                raise GradcheckError(f"gradcheck: {label} element {where}: "
                                      f"backward gives {a:.8g}, finite differences give {numeric:.8g}")
     return True
 

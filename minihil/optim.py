@@ -130,7 +130,8 @@ class Adam:
 
     def load_state_dict(self, state):
         if state["m"].shape != self.m.shape or state["v"].shape != self.v.shape:
-            raise ValueError(f"Adam.load_state_dict: moments of shape {state['m'].shape}, expected {self.m.shape}")
+            raise ValueError(f"Adam.load_state_dict: moments of shape {state['m'].shape}, "
+                             f"expected {self.m.shape}")
         self.m[...], self.v[...], self.t = state["m"], state["v"], int(state["t"])
 
 
@@ -142,10 +143,12 @@ def polyak_update(target, source, tau):
     t_params = target.named_parameters() if hasattr(target, "named_parameters") else dict(enumerate(target))
     s_params = source.named_parameters() if hasattr(source, "named_parameters") else dict(enumerate(source))
     if list(t_params) != list(s_params):
-        raise ValueError(f"polyak_update: target parameters {list(t_params)} differ from source {list(s_params)}")
+        raise ValueError(f"polyak_update: target parameters {list(t_params)} differ from "
+                         f"source {list(s_params)}")
     for k, t in t_params.items():
         s = s_params[k]
         if t.data.shape != s.data.shape:
-            raise ValueError(f"polyak_update: {k} has shape {t.data.shape} in target, {s.data.shape} in source")
+            raise ValueError(f"polyak_update: {k} has shape {t.data.shape} in target, "
+                             f"{s.data.shape} in source")
         t.data *= 1.0 - tau
         t.data += tau * s.data
