@@ -361,7 +361,8 @@ class Env:
                         m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")])
             self._ft_bias = np.zeros(6)
             self._ref_pos, self._ref_quat = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])
-            self._slot_top = np.array(SLOT_POS)
+            self._box_lo = np.array(SLOT_POS) + [-INSERT_BOX_XY, -INSERT_BOX_XY, INSERT_BOX_Z[0]]
+            self._box_hi = np.array(SLOT_POS) + [INSERT_BOX_XY, INSERT_BOX_XY, INSERT_BOX_Z[1]]
             self._down = np.array([0.0, 0.0, 1.0, 0.0])      # tool pointing down: R = diag(-1, 1, -1)
             self._down_inv = np.array([0.0, 0.0, -1.0, 0.0])
             self.action_space = Box((6,), np.float32, -1.0, 1.0)
@@ -441,9 +442,9 @@ class Env:
         if a.shape != self.action_space.shape:
             raise ValueError(f"{self.task} action must have shape {self.action_space.shape}, "
                              f"got {a.shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a}")
-        a = np.clip(a, -1.0, 1.0)
+        a = a.clip(-1.0, 1.0)
         if self.task == "flip":
             self._apply_flip(a)
         else:
@@ -502,24 +503,22 @@ class Env:
         # MuJoCo gives (angular, linear) in the site frame; we use (v, w) like the twists.
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self._site, self._vel6, 1)
         obs = {"tcp_pose": np.concatenate([rel_p, rel_q]).astype(np.float32),
-               "tcp_vel": np.concatenate([self._vel6[3:], self._vel6[:3]]).astype(np.float32)}
+               "tcp_vel": self._vel6[[3, 4, 5, 0, 1, 2]].astype(np.float32)}
         if self.task == "flip":
             obs["q"] = d.qpos[:N_ARM].astype(np.float32)
             obs["dq"] = d.qvel[:N_ARM].astype(np.float32)
             if self.obs_mode == "state":
                 # Position, then the object's x and z axes, all in the tcp frame: a continuous
                 # rotation representation (a quaternion's sign jumps near the 180 deg of a flip).
-                p, R = self.tcp_pose_world()
                 obj_p, obj_R = self._obj_world()
                 obj_R = R.T @ obj_R
                 obs["object_pose"] = np.concatenate([R.T @ (obj_p - p), obj_R[:, 0], obj_R[:, 2]]).astype(np.float32)
         else:
-            ft = self._raw_ft() - self._ft_bias
-            obs["tcp_force"] = ft[:3].astype(np.float32)
-            obs["tcp_torque"] = ft[3:].astype(np.float32)
+            ft = (self._raw_ft() - self._ft_bias).astype(np.float32)
+            obs["tcp_force"], obs["tcp_torque"] = ft[:3], ft[3:]
             if self.obs_mode == "state":
-                tp, tq = self._in_tcp_frame(d.site_xpos[self._slot_bottom],
-                                            d.site_xmat[self._slot_bottom].reshape(3, 3))
+                b = self._slot_bottom
+                tp, tq = R.T @ (d.site_xpos[b] - p), _quat(R.T @ d.site_xmat[b].reshape(3, 3))
                 obs["target_pose"] = np.concatenate([tp, tq]).astype(np.float32)
         for name, cam in zip(self.cameras if self._renderer else (), self._cam_ids):
             self._renderer.update_scene(d, camera=cam)
@@ -638,9 +637,7 @@ class Env:
             mujoco.mju_axisAngle2Quat(q_err, e / n, ang)
             mujoco.mju_mulQuat(ref_quat, q_err, q)
         # Safety box around the slot (position, and tilt/yaw from pointing straight down).
-        lo = self._slot_top + np.array([-INSERT_BOX_XY, -INSERT_BOX_XY, INSERT_BOX_Z[0]])
-        hi = self._slot_top + np.array([INSERT_BOX_XY, INSERT_BOX_XY, INSERT_BOX_Z[1]])
-        self._ref_pos = np.minimum(np.maximum(self._ref_pos, lo), hi)
+        self._ref_pos = np.minimum(np.maximum(self._ref_pos, self._box_lo), self._box_hi)
         mujoco.mju_mulQuat(q_err, ref_quat, self._down_inv)  # reference relative to "down"
         mujoco.mju_quat2Vel(e, q_err, 1.0)
         n = math.sqrt(e @ e)
