@@ -559,10 +559,10 @@ class Env:
         """Object position in the tcp frame (3,), cos(normal angle), relative speed m/s."""
         p, R = self.tcp_pose_world()
         obj_p, obj_R = self._obj_world()
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._site,
-                                 self._vel6, 0)
+        vel = np.empty(6)   # (angular, linear), world frame
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._site, vel, 0)
         v_obj = self.data.qvel[self._obj_dof:self._obj_dof + 3]
-        return R.T @ (obj_p - p), float(obj_R[:, 2] @ R[:, 2]), float(np.linalg.norm(v_obj - self._vel6[3:]))
+        return R.T @ (obj_p - p), float(obj_R[:, 2] @ R[:, 2]), float(np.linalg.norm(v_obj - vel[3:]))
 
     def _dropped(self):
         rel, _, _ = self._flip_relative()
