@@ -1,6 +1,6 @@
 """Time one RLPD-sized critic update and one actor update of minihil.nn, next to PyTorch.
 
-    python benchmarks/bench_nn.py [--iters 30] [--rounds 5] [--seed 0]
+    python benchmarks/bench_nn.py [--iters 5] [--rounds 12] [--seed 0]
 
 Networks (the RLPD / HIL-SERL state-based sizes):
 - critic: an ensemble of 10 independent critics, Q(s, a) = MLP(concat(s, a)), input 64 + 6,
@@ -139,6 +139,11 @@ def blas_threads():
     return pools[0]["num_threads"] if pools else None
 
 
+def nn_threads():
+    from minihil import optim
+    return optim.THREADS
+
+
 def time_updates(fn, n):
     times = []
     for _ in range(n):
@@ -150,8 +155,8 @@ def time_updates(fn, n):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--iters", type=int, default=30, help="updates per round and framework")
-    parser.add_argument("--rounds", type=int, default=5, help="alternating rounds (NumPy, torch)")
+    parser.add_argument("--iters", type=int, default=5, help="updates per round and framework")
+    parser.add_argument("--rounds", type=int, default=12, help="alternating rounds (NumPy, torch)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
@@ -163,6 +168,7 @@ def main():
     sac = NumpySAC(rng)
 
     threads = blas_threads()
+    print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
     print(f"numpy {np.__version__}, BLAS threads: {threads if threads else 'unknown (no threadpoolctl)'}; "
           f"OPENBLAS_CORETYPE={os.environ.get('OPENBLAS_CORETYPE')}")
     print(f"critic: {E} x MLP[{OBS}+{ACT}, {HID}, {HID}, 1] LayerNorm+tanh, batch {BATCH}, Adam; "
@@ -177,7 +183,8 @@ def main():
     if torch is not None:
         ts = build_torch(sac, threads or os.cpu_count())
         t_obs, t_act, t_y, t_noise = (torch.tensor(v) for v in (obs, act, y, noise))
-        print(f"torch {torch.__version__}, threads: {torch.get_num_threads()}")
+        print(f"torch {torch.__version__}, threads: {torch.get_num_threads()}; "
+          f"minihil elementwise threads: {nn_threads()}")
         lc_np, lc_t = sac.critic_update(np_obs, np_act, np_y), ts.critic_update(t_obs, t_act, t_y)
         la_np, la_t = sac.actor_update(np_obs, np_noise), ts.actor_update(t_obs, t_noise)
         print(f"same computation check: critic loss numpy {lc_np:.6f} torch {lc_t:.6f}; "
@@ -199,6 +206,8 @@ def main():
     for _ in range(args.rounds):
         for k, fn in jobs.items():
             times[k] += time_updates(fn, args.iters)
+    print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())} "
+          f"(other work on the machine slows both frameworks; compare the ratio)")
     med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
     for (fw, what), ms in med.items():
         print(f"{fw:5s} {what:6s} update: {ms:7.2f} ms (median of {len(times[(fw, what)])})")

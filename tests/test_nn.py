@@ -325,3 +325,13 @@ def test_no_grad_is_per_thread():
         inside.set()
         t.join()
     assert other["y"].requires_grad
+
+
+def test_conv_and_layer_norm_shape_errors_name_the_op_and_shapes():
+    x = nn.Tensor(np.ones((1, 5, 5, 3)))
+    with pytest.raises(ValueError, match=r"conv2d.*\(1, 5, 5, 3\).*\(3, 3, 2, 4\)"):
+        nn.conv2d(x, nn.Tensor(np.ones((3, 3, 2, 4))))
+    with pytest.raises(ValueError, match="too small"):
+        nn.conv2d(x, nn.Tensor(np.ones((7, 7, 3, 4))))
+    with pytest.raises(ValueError, match=r"layer_norm.*\(2, 6\).*\(5,\)"):
+        nn.layer_norm(nn.Tensor(np.ones((2, 6))), nn.Tensor(np.ones(5)), nn.Tensor(np.zeros(5)))

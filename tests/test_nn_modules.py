@@ -265,3 +265,12 @@ def test_threaded_adam_equals_serial_adam(monkeypatch):
         results.append(net.state_dict())
     for k in results[0]:
         assert np.array_equal(results[0][k], results[1][k]), k
+
+
+def test_adam_refuses_infinite_gradient_too():
+    p = nn.Parameter(np.ones(3, np.float32), name="log_alpha")
+    opt = nn.Adam([p])
+    (p * np.array([1.0, np.inf, 1.0], np.float32)).sum().backward()
+    with pytest.raises(ValueError, match="log_alpha"):
+        opt.step()
+    assert np.array_equal(p.data, np.ones(3))
