@@ -43,7 +43,8 @@ class RunningAverage:
 
 
 class EpisodeLog:
-    """Turns finished episodes into ``metrics.csv`` rows (see the module docstring)."""
+    """Turns finished episodes into ``metrics.csv`` rows (see the module docstring), appending
+    each row to the file as it is added."""
 
     def __init__(self, path, dt: float, window: int = 20):
         self.path, self.dt = path, dt
@@ -66,7 +67,17 @@ class EpisodeLog:
                "avg20/success": self.success.mean(), "avg20/cycle_time_s": self.cycle_time.mean(),
                "avg20/intervention_rate": self.intervention.mean()}
         self.rows.append(row)
+        self._append(row)
         return row
+
+    def _append(self, row):
+        """Add one line to the CSV as each episode ends, so the file can be watched live."""
+        new_file = not os.path.exists(self.path) or len(self.rows) == 1
+        with open(self.path, "w" if new_file else "a", newline="") as f:
+            writer = csv.writer(f)
+            if new_file:
+                writer.writerow(EPISODE_COLUMNS)
+            writer.writerow([_fmt(row.get(c)) for c in EPISODE_COLUMNS])
 
     def restore(self, rows: list) -> None:
         """Continue a log from rows read back from its CSV (``read_csv``), e.g. on resume."""
@@ -79,6 +90,7 @@ class EpisodeLog:
         for row in self.rows:  # counters are integers in the CSV
             row["episode"], row["step"] = int(row["episode"]), int(row["step"])
             row["episode/success"] = int(row["episode/success"])
+        self.write()  # drop rows past the checkpoint; later episodes are appended again
 
     def write(self):
         """(Re)write the whole CSV atomically, so an interrupted run never leaves half a file."""
