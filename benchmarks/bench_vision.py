@@ -2,6 +2,7 @@
 
     python benchmarks/bench_vision.py                     # costs and memory (~1 min)
     python benchmarks/bench_vision.py --augmentation      # + classifier trained with each crop (~10 min)
+    python benchmarks/bench_vision.py --classifiers       # + shipped classifiers on fresh rollouts (~2 min)
 
 1. Backbone cost per image (batch 1, 2 = one env step with two cameras, 256).
 2. Encoder cost per learner update (batch 256, two cameras, obs with gradient + next obs without):
@@ -10,6 +11,8 @@
 3. Memory per stored transition: raw images against codes, and ReplayBuffer's own figure.
 4. (--augmentation) The cheap crop against the paper's: reward classifiers trained on the same
    frames with augment = codes / pixels / none, held-out accuracy, FP/FN and wall time.
+5. (--classifiers) The shipped reward classifiers judged against the simulator on fresh episodes
+   (seeds never used to train them; the expert with action noise 0.3 in every other episode).
 """
 import argparse
 import time
@@ -101,9 +104,42 @@ def augmentation(task, seed):
               f"FN {c['fn']} ({c['fn_rate']:.3f})  of {c['frames']} frames; training {dt:.0f} s")
 
 
+def shipped_classifiers(episodes, seed):
+    from minihil import classifier, human
+    from minihil import env as envs
+    print(f"5. shipped classifiers on {episodes} fresh episodes per task (seed {seed})")
+    for task in ("flip", "insert"):
+        clf = classifier.load_classifier(task)
+        env = envs.make(task, obs="pixels", image_size=clf.backbone.image_size, cameras=clf.views)
+        expert = human.make_expert(task, rng=np.random.default_rng(seed))
+        rng = np.random.default_rng(seed + 1)
+        y, p = [], []
+        for ep in range(episodes):
+            obs, info = env.reset(seed=10_000 + seed * 1000 + ep)
+            expert.reset()
+            noise, held = (0.3 if ep % 2 else 0.0), 0
+            for _ in range(env.max_steps):
+                if info["success"]:
+                    action, held = 0.02 * rng.standard_normal(env.action_space.shape), held + 1
+                else:
+                    action = expert.act(env, obs) + noise * rng.standard_normal(env.action_space.shape)
+                obs, _, terminated, truncated, info = env.step(np.clip(action, -1, 1))
+                y.append(info["success"])
+                p.append(clf.reward(obs) > 0.5)
+                if truncated or held >= 5 or (terminated and not info["success"]):
+                    break
+        y, p = np.array(y), np.array(p)
+        fp, fn = int(np.sum(p & ~y)), int(np.sum(~p & y))
+        print(f"   {task:6s} (views {','.join(clf.views)}, threshold {clf.threshold}): {len(y)} frames, "
+              f"{int(y.sum())} successes; accuracy {np.mean(p == y):.3f}, FP {fp} ({fp / max((~y).sum(), 1):.3f} of "
+              f"negatives), FN {fn} ({fn / max(y.sum(), 1):.3f} of positives)")
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--augmentation", action="store_true", help="also compare the crops on the classifier")
+    p.add_argument("--classifiers", action="store_true", help="also test the shipped classifiers on fresh episodes")
+    p.add_argument("--episodes", type=int, default=30, help="fresh episodes per task for --classifiers")
     p.add_argument("--task", default="flip")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
@@ -112,6 +148,8 @@ def main():
     memory(bb)
     if args.augmentation:
         augmentation(args.task, args.seed)
+    if args.classifiers:
+        shipped_classifiers(args.episodes, args.seed)
 
 
 if __name__ == "__main__":

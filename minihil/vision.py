@@ -24,7 +24,18 @@ pixels, so a 4-pixel crop of the image is a 1-cell crop of the feature map (exac
 are multiples of 4 pixels, approximate in between, and at the borders where zero padding inside
 the convs sees edge pixels). The faithful pixel crop stays available: give the encoder raw images
 and it crops them and runs the backbone itself (``random_crop`` below).
+
+Using it in a training loop (what ``python -m minihil.train --obs pixels`` wires)::
+
+    backbone = vision.load_backbone()                       # the shipped, frozen weights
+    env = vision.CachedFeaturesEnv(minihil.env.make(task, obs="pixels", image_size=backbone.image_size), backbone)
+    # buffers store env.observation_space as is: codes (32, 16, 16) uint8 per camera + float vectors
+    encoder = vision.PixelEncoder(env.observation_space, init_rng, backbone=backbone, augment_rng=crop_rng)
+    agent = RLPDAgent(encoder.feature_dim, act_dim, config, rng, encoder=encoder)   # learner side
+    # actor side: the same PixelEncoder without augment_rng, loaded from the learner's snapshots
+    # evaluating with the learner's encoder: ``with encoder.no_crop(): ...``
 """
+import contextlib
 import hashlib
 import json
 import os
@@ -177,8 +188,8 @@ class FrozenBackbone:
 
     def decode(self, codes_cb):
         """uint8 codes with the channel axis first, (C, ...) -> float32 features (C, ...)."""
-        scale = (self.code_scale / 255.0).reshape((-1,) + (1,) * (codes_cb.ndim - 1))
-        return codes_cb.astype(np.float32) * scale
+        scale = (self.code_scale / np.float32(255)).reshape((-1,) + (1,) * (codes_cb.ndim - 1))
+        return np.multiply(codes_cb, scale, dtype=np.float32)  # one pass: cast and scale
 
     def codes(self, images):
         """uint8 images (B, S, S, 3) -> uint8 codes (B, C, S/4, S/4)."""
@@ -359,6 +370,15 @@ class PixelEncoder(nn.Module):
             s = np.concatenate([np.asarray(obs[k], np.float32).reshape(B, -1) for k in self.proprio_keys], axis=1)
             parts.append(nn.tanh(self.proprio_norm(self.proprio_dense(s))))  # (B, 64)
         return nn.concat(parts, axis=1) if len(parts) > 1 else parts[0]  # (B, feature_dim)
+
+    @contextlib.contextmanager
+    def no_crop(self):
+        """Inside this context calls do not crop (e.g. evaluating with the learner's encoder)."""
+        saved, self.augment_rng = self.augment_rng, None
+        try:
+            yield self
+        finally:
+            self.augment_rng = saved
 
     def featurize(self, obs):
         """One observation dict (unbatched arrays) -> (feature_dim,) float32, no crop, no graph

@@ -130,6 +130,9 @@ def test_encoder_crops_obs_and_next_obs_independently():
     obs["tcp_pose"] = np.zeros((8, 7), np.float32)
     a, b = enc(obs).data, enc(obs).data
     assert not np.allclose(a, b), "two calls on the same batch should draw different crops"
+    with enc.no_crop():
+        np.testing.assert_array_equal(enc(obs).data, enc(obs).data)
+    assert enc.augment_rng is not None
     np.testing.assert_allclose(enc.featurize({k: v[0] for k, v in obs.items()}),
                                enc.encode(obs, None).data[0], rtol=1e-5, atol=1e-6)
 
