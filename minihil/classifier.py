@@ -376,7 +376,7 @@ def parse_args(argv=None):
             parser.add_argument(flag, action="store_true", help=helps.get(f.name, ""))
         else:
             parser.add_argument(flag, type=type(f.default), default=f.default, help=helps.get(f.name, ""),
-                                choices=list(DEFAULT_VIEWS) if f.name == "task" else None)
+                                choices={"task": list(DEFAULT_VIEWS), "augment": ["codes", "pixels", "none"]}.get(f.name))
     return ClassifierConfig(**vars(parser.parse_args(argv)))
 
 

@@ -208,3 +208,30 @@ def test_cached_features_env_refuses_images_of_the_wrong_size():
         observation_space = {"wrist": Box((32, 32, 3), np.uint8, 0, 255)}
     with pytest.raises(ValueError, match="image_size=16"):
         vision.CachedFeaturesEnv(FakeEnv(), backbone=bb)
+
+
+def test_rlpd_agent_trains_the_encoder_through_the_critic_loss_only():
+    from minihil import rlpd
+    bb = _frozen()
+    space = _space(bb)
+    rng = np.random.default_rng(0)
+    enc = vision.PixelEncoder(space, rng, backbone=bb, bottleneck_dim=16, proprio_dim=8,
+                              augment_rng=np.random.default_rng(1))
+    cfg = rlpd.RLPDConfig(num_qs=2, hidden_dims=(16, 16), batch_size=8)
+    agent = rlpd.RLPDAgent(enc.feature_dim, 3, cfg, rng, encoder=enc)
+    B = agent.rows_per_update
+
+    def obs():
+        o = {c: bb.codes(rng.integers(0, 256, (B, 16, 16, 3), dtype=np.uint8)) for c in ("side", "wrist")}
+        o["tcp_pose"] = rng.standard_normal((B, 7)).astype(np.float32)
+        return o
+    batch = {"obs": obs(), "next_obs": obs(), "action": rng.uniform(-1, 1, (B, 3)).astype(np.float32),
+             "reward": (rng.random(B) < 0.5).astype(np.float32), "mask": np.ones(B, np.float32)}
+    before = {k: v.copy() for k, v in enc.state_dict().items()}
+    backbone_before = bb.net.state_dict()
+    agent.update(batch)
+    assert any(not np.array_equal(before[k], v) for k, v in enc.state_dict().items()), "encoder not trained"
+    assert all(np.array_equal(backbone_before[k], v) for k, v in bb.net.state_dict().items()), "backbone changed"
+    with enc.no_crop():
+        a = agent.act({k: v[:1] for k, v in batch["obs"].items()}, None, True)
+    assert a.shape == (1, 3) and np.all(np.abs(a) <= 1)
