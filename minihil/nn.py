@@ -289,18 +289,23 @@ def div(a, b):
     return _binary("div", a, b, np.divide, lambda g, x, y, z: g / y, lambda g, x, y, z: -g * z / y)
 
 
+def _share(wins, ties, like):
+    """1 where an input won a min/max, 1/2 where it tied, 0 elsewhere (in like's dtype)."""
+    return wins.astype(like.dtype) + ties.astype(like.dtype) * like.dtype.type(0.5)
+
+
 def minimum(a, b):
     """Elementwise min; at ties the gradient is split equally between a and b."""
     return _binary("minimum", a, b, np.minimum,
-                   lambda g, x, y, z: g * ((x < y) + 0.5 * (x == y)),
-                   lambda g, x, y, z: g * ((y < x) + 0.5 * (x == y)))
+                   lambda g, x, y, z: g * _share(x < y, x == y, g),
+                   lambda g, x, y, z: g * _share(y < x, x == y, g))
 
 
 def maximum(a, b):
     """Elementwise max; at ties the gradient is split equally between a and b."""
     return _binary("maximum", a, b, np.maximum,
-                   lambda g, x, y, z: g * ((x > y) + 0.5 * (x == y)),
-                   lambda g, x, y, z: g * ((y > x) + 0.5 * (x == y)))
+                   lambda g, x, y, z: g * _share(x > y, x == y, g),
+                   lambda g, x, y, z: g * _share(y > x, x == y, g))
 
 
 def power(a, p):

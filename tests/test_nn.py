@@ -292,9 +292,14 @@ def test_float32_graph_keeps_float32_gradients():
     net = nn.EnsembleMLP(2, [3, 4, 1], np.random.default_rng(0))
     x = nn.Tensor(np.ones((5, 3), np.float32), requires_grad=True)
     h = net(x)
-    loss = nn.square(h - 1.0).mean() + h.max() * 0.5 + nn.log_softmax(h, axis=1).sum() * 1e-3
+    loss = (nn.square(h - 1.0).mean() + h.max() * 0.5 + nn.log_softmax(h, axis=1).sum() * 1e-3
+            + nn.minimum(h, h * 0.5).sum() + nn.maximum(h, 0.0).mean() + nn.clip(h, -1, 1).sum())
     loss.backward()
     assert loss.dtype == np.float32 and x.grad.dtype == np.float32 and h.grad.dtype == np.float32
+    assert all(p.grad.dtype == np.float32 for p in net.parameters())
+    minimum_ties = nn.Tensor(np.ones(2, np.float32), requires_grad=True)
+    nn.minimum(minimum_ties, np.ones(2, np.float32)).sum().backward()
+    assert minimum_ties.grad.dtype == np.float32 and np.allclose(minimum_ties.grad, 0.5)
 
 
 def test_threaded_paths_match_and_gradcheck(monkeypatch):
