@@ -23,7 +23,7 @@ import threading
 
 import numpy as np
 
-from minihil.optim import split_work
+from minihil.optim import Adam, pack_parameters, polyak_update, split_work  # noqa: F401 (nn.Adam, ...)
 
 # Whether ops record a graph. Per thread, so that an actor thread acting under no_grad() cannot
 # switch off graph building in a learner thread of the same process.
@@ -1137,5 +1137,3 @@ def gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4, seed=0):
                                      f"backward gives {a:.8g}, finite differences give {numeric:.8g}")
     return True
 
-
-from minihil.optim import Adam, polyak_update  # noqa: E402,F401  (re-exported: nn.Adam, nn.polyak_update)
