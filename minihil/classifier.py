@@ -132,6 +132,62 @@ def load_classifier(task_or_path, backbone=None):
     return clf
 
 
+# ================================ the classifier as the reward ==================================
+
+class ClassifierRewardEnv:
+    """Wraps an env so that its reward is the classifier's, as in HIL-SERL training.
+
+    ``step`` returns reward = ``clf.reward(next_obs)`` (0.0 or 1.0); a classifier reward of 1 ends
+    the episode (terminated), as does the env's own failure termination (flip: the object fell,
+    ``info["dropped"]``); the env's ground-truth success no longer ends it. ``truncated`` comes
+    at ``max_steps``. ``info["success"]`` stays the simulator's ground truth (for metrics and
+    evaluation only), ``info["env_reward"]`` the env's reward, ``info["classifier_p"]`` the
+    probability. Evaluate success rates on an env without this wrapper.
+    """
+
+    def __init__(self, env, clf):
+        self.env, self.clf = env, clf
+        self._t = None
+
+    def reset(self, *args, **kwargs):
+        self._t = 0
+        return self.env.reset(*args, **kwargs)
+
+    def step(self, action):
+        if self._t is None:
+            raise RuntimeError("call reset() before step()")
+        obs, env_reward, _, _, info = self.env.step(action)
+        self._t += 1
+        p = self.clf.predict_proba(obs)
+        reward = float(p >= self.clf.threshold)
+        terminated = reward == 1.0 or bool(info.get("dropped", False))
+        truncated = self._t >= self.env.max_steps and not terminated
+        info = dict(info, env_reward=env_reward, classifier_p=p)
+        return obs, reward, terminated, truncated, info
+
+    def __getattr__(self, name):  # everything else (spaces, render, expert_state, dt, ...) as the env's
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+
+def make_pixel_env(task, reward="classifier", log=print, **env_options):
+    """The paper's pixel setup for one task: wrist and side cameras at the backbone's image size,
+    images cached as backbone codes (``vision.CachedFeaturesEnv``) and, with reward="classifier",
+    the task's reward classifier as the reward (``load_or_train``: trains one first if none
+    exists). reward="env" keeps the simulator's reward (use it for evaluation).
+    env_options go to ``minihil.env.make`` (cameras, max_steps, seed, ...)."""
+    from minihil import env as envs
+    if reward not in ("classifier", "env"):
+        raise ValueError(f"reward must be 'classifier' or 'env', got {reward!r}")
+    backbone = vision.load_backbone()
+    env = vision.CachedFeaturesEnv(envs.make(task, obs="pixels", image_size=backbone.image_size, **env_options),
+                                   backbone)
+    if reward == "classifier":
+        env = ClassifierRewardEnv(env, load_or_train(task, log=log))
+    return env
+
+
 # ========================================= training =============================================
 
 def classifier_loss(clf, obs, labels, rng):

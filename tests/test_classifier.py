@@ -83,3 +83,40 @@ def test_classifier_command_smoke(tmp_path):
     assert "held-out accuracy" in result.stdout
     clf = classifier.load_classifier(out)
     assert clf.meta["task"] == "insert" and "held_out" in clf.meta["report"]
+
+
+def test_classifier_reward_env_ends_the_episode_on_its_own_reward():
+    bb, rng = _backbone(), np.random.default_rng(0)
+    clf = classifier.RewardClassifier(("wrist",), rng, backbone=bb, hidden=16, bottleneck_dim=16)
+    data = _synthetic(bb, 8, rng)
+    clf.predict_proba = lambda obs: 0.9 if obs["wrist"].max() > 200 else 0.1  # a stand-in decision
+
+    class FakeEnv:
+        max_steps = 3
+
+        def __init__(self):
+            self.frames = []
+
+        def reset(self, seed=None):
+            return {"wrist": self.frames[0]}, {"success": False}
+
+        def step(self, action):
+            f = self.frames.pop(0)
+            return {"wrist": f}, 1.0, True, False, {"success": True}  # the env thinks: success
+
+    env = FakeEnv()
+    env.frames = [data["images/wrist"][1], data["images/wrist"][2], data["images/wrist"][0]]  # neg, neg, pos
+    wrapped = classifier.ClassifierRewardEnv(env, clf)
+    wrapped.reset()
+    _, r, term, trunc, info = wrapped.step(None)
+    assert (r, term, trunc) == (0.0, False, False), "the env's own success must not end the episode"
+    assert info["success"] and info["env_reward"] == 1.0 and info["classifier_p"] == 0.1
+    _, r, term, trunc, _ = wrapped.step(None)
+    assert (r, term, trunc) == (0.0, False, False)
+    _, r, term, trunc, _ = wrapped.step(None)
+    assert (r, term, trunc) == (1.0, True, False)
+    env.frames = [data["images/wrist"][1]] * 4
+    wrapped.reset()
+    for _ in range(3):
+        _, r, term, trunc, _ = wrapped.step(None)
+    assert (r, term, trunc) == (0.0, False, True), "max_steps truncates"
