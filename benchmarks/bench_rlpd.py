@@ -7,7 +7,8 @@ the same run, interleaved -- the time of the bare NumPy matmuls that such an upd
 (the "BLAS floor": forward, weight-gradient and input-gradient GEMMs of the critics, the two
 target critics, the actor). ``update / floor`` is then the cost of everything else: autodiff
 bookkeeping, LayerNorm, tanh, Adam, Polyak. The machine is shared and noisy: read the ratio.
-"cpu" is the process CPU time of one update summed over BLAS threads (at most 2x wall here).
+"cpu" is the process CPU time of one update summed over BLAS threads (at most 2x wall here);
+"min" is the least disturbed of the timed updates, the best guess for an idle machine.
 
 Configurations: the RLPD defaults (10 critics, ratio 2), the official HIL-SERL code's 2 critics,
 then cheaper variants (ratio 1, hidden 128) for tight wall-clock budgets; batch 256.
@@ -107,8 +108,9 @@ def main():
             floor()
             t_floor.append(time.perf_counter() - t)
         u, f, c = (1e3 * np.median(x) for x in (t_update, t_floor, cpu_update))
-        print(f"{name:40s} update {u:7.1f} ms (cpu {c:7.1f} ms, all threads)   "
-              f"BLAS floor {f:7.1f} ms   update/floor {u / f:4.2f}")
+        u_min, f_min = 1e3 * min(t_update), 1e3 * min(t_floor)
+        print(f"{name:40s} update median {u:6.1f} ms, min {u_min:6.1f} ms (cpu {c:6.1f} ms)   "
+              f"BLAS floor median {f:6.1f}, min {f_min:6.1f} ms   update/floor {u / f:4.2f}")
 
 
 if __name__ == "__main__":
