@@ -10,7 +10,8 @@
    backbone on every image of the batch).
 3. Memory per stored transition: raw images against codes, and ReplayBuffer's own figure.
 4. (--augmentation) The cheap crop against the paper's: reward classifiers trained on the same
-   frames with augment = codes / pixels / none, held-out accuracy, FP/FN and wall time.
+   frames with augment = codes / pixels / none (1000 Adam steps each), held-out accuracy, FP/FN
+   and wall time, also on fresh episodes with more action noise.
 5. (--classifiers) The shipped reward classifiers judged against the simulator on fresh episodes
    (seeds never used to train them; the expert with action noise 0.3 in every other episode).
 """
@@ -93,15 +94,17 @@ def augmentation(task, seed):
     views = classifier.DEFAULT_VIEWS[task]
     data = classifier.collect(task, views, 200, 1000, rng, bb, noise=0.15, log=print)
     train, held = classifier.holdout_split(data, 0.2, rng)
+    fresh = classifier.collect(task, views, 100, 500, np.random.default_rng(seed + 100), bb, noise=0.3, log=print)
     for augment in ("codes", "pixels", "none"):
         r = np.random.default_rng(seed + 1)
         clf = classifier.RewardClassifier(views, r, backbone=bb)
         t = time.perf_counter()
-        classifier.train_classifier(clf, train, 500, 64, 3e-4, r, augment)
+        classifier.train_classifier(clf, train, 1000, 64, 3e-4, r, augment)
         dt = time.perf_counter() - t
-        c = classifier.confusion(clf, held)
-        print(f"   augment={augment:6s}: held-out accuracy {c['accuracy']:.3f}  FP {c['fp']} ({c['fp_rate']:.3f})  "
-              f"FN {c['fn']} ({c['fn_rate']:.3f})  of {c['frames']} frames; training {dt:.0f} s")
+        for name, d in (("held-out", held), ("fresh", fresh)):
+            c = classifier.confusion(clf, d)
+            print(f"   augment={augment:6s} {name:8s}: accuracy {c['accuracy']:.3f}  FP {c['fp']} ({c['fp_rate']:.3f})  "
+                  f"FN {c['fn']} ({c['fn_rate']:.3f})  of {c['frames']} frames; training {dt:.0f} s")
 
 
 def shipped_classifiers(episodes, seed):
