@@ -666,18 +666,23 @@ def einsum(subscripts, *operands):
 
 # ================================ normalisation and losses ======================================
 
-def layer_norm(x, gamma, beta, eps=1e-5):
-    """Normalise over the last axis, then scale and shift, as one node with its analytic backward.
-    x: (..., D) with gamma, beta: (D,) shared; or x: (E, B, D) with gamma, beta: (E, 1, D), one
-    scale/shift per ensemble member. Returns the shape of x.
+def layer_norm(x, gamma, beta, eps=1e-5, activation=None):
+    """Normalise over the last axis, scale and shift, then (optionally) tanh or relu: one node
+    with its analytic backward. x: (..., D) with gamma, beta: (D,) shared; or x: (E, B, D) with
+    gamma, beta: (E, 1, D), one scale/shift per ensemble member. Returns the shape of x.
 
-    Forward:  xhat = (x - mean(x)) / sqrt(var(x) + eps),  y = gamma * xhat + beta.
-    Backward (per row, with gh = g * gamma):
+    Forward:  xhat = (x - mean(x)) / sqrt(var(x) + eps),  z = gamma * xhat + beta,  y = act(z).
+    Backward (per row, with gz = g * act'(z) and gh = gz * gamma):
+        dgamma = sum_rows gz * xhat,  dbeta = sum_rows gz,
         dx = (gh - mean(gh) - xhat * mean(gh * xhat)) / sqrt(var + eps)
-    Row sums go through einsum, which reads the data once and allocates nothing of size (E, B, D)
-    (measured about 1.5x faster than np.mean / np.sum here); the rows are split over two threads."""
+    Why fused: every (E, B, D) array this node allocates is fresh memory, and on this machine the
+    page faults of fresh memory cost as much as the arithmetic (a separate tanh node measured
+    about 1.6x slower for the pair). Row sums go through einsum (one read, no temporary), and
+    the rows are split over two threads."""
     x = _tensor(x)
     D = x.shape[-1]
+    if activation not in (None, "tanh", "relu"):
+        raise ValueError(f"layer_norm: activation must be None, 'tanh' or 'relu', got {activation!r}")
     if gamma.ndim == 1 and gamma.shape == (D,):
         rows = x.data.reshape(1, -1, D)  # (1, R, D): every row shares one gamma
     elif gamma.ndim == 3 and x.ndim == 3 and gamma.shape == (x.shape[0], 1, D):
@@ -688,11 +693,11 @@ def layer_norm(x, gamma, beta, eps=1e-5):
     if beta.shape != gamma.shape:
         raise ValueError(f"layer_norm: shift shape {beta.shape} differs from scale shape {gamma.shape}")
     g3, b3 = gamma.data.reshape(-1, 1, D), beta.data.reshape(-1, 1, D)
-    xhat, data = np.empty_like(rows), np.empty_like(rows)  # (E, R, D)
+    xhat, y = np.empty_like(rows), np.empty_like(rows)  # (E, R, D)
     rstd = np.empty(rows.shape[:2] + (1,), rows.dtype)  # (E, R, 1)
 
     def forward_rows(lo, hi):  # rows lo:hi of every member (the work is split over two threads)
-        r, xh, sd = rows[:, lo:hi], xhat[:, lo:hi], rstd[:, lo:hi]
+        r, xh, sd, z = rows[:, lo:hi], xhat[:, lo:hi], rstd[:, lo:hi], y[:, lo:hi]
         np.einsum("erd->er", r, out=sd[..., 0])
         sd *= 1.0 / D  # the row means, for now
         np.subtract(r, sd, out=xh)
@@ -702,25 +707,47 @@ def layer_norm(x, gamma, beta, eps=1e-5):
         np.sqrt(sd, out=sd)
         np.divide(1.0, sd, out=sd)  # 1 / sqrt(var + eps)
         xh *= sd
-        np.multiply(xh, g3, out=data[:, lo:hi])
-        data[:, lo:hi] += b3
+        np.multiply(xh, g3, out=z)
+        z += b3
+        if activation == "tanh":
+            np.tanh(z, out=z)
+        elif activation == "relu":
+            np.maximum(z, 0, out=z)
     split_work(forward_rows, rows.shape[1], rows.size)
     need_x, need_gamma, need_beta = x.requires_grad, gamma.requires_grad, beta.requires_grad
 
     def backward(g):
         g = g.reshape(xhat.shape)
+        if activation is not None:  # gz = g * act'(z), a fresh array this node may reuse
+            gz = np.empty(xhat.shape, np.result_type(g, y))
+
+            def activation_rows(lo, hi):
+                d, yr = gz[:, lo:hi], y[:, lo:hi]
+                if activation == "tanh":
+                    np.multiply(yr, yr, out=d)
+                    np.subtract(1.0, d, out=d)  # tanh' = 1 - y^2
+                    d *= g[:, lo:hi]
+                else:
+                    np.multiply(g[:, lo:hi], yr > 0, out=d)
+            split_work(activation_rows, xhat.shape[1], xhat.size)
+        else:
+            gz = g
         if need_gamma:
-            _set_or_add(gamma, lambda out: np.einsum("erd,erd->ed", g, xhat, casting="same_kind",
+            _set_or_add(gamma, lambda out: np.einsum("erd,erd->ed", gz, xhat, casting="same_kind",
                                                      out=None if out is None else out.reshape(-1, D)))
         if need_beta:
-            _set_or_add(beta, lambda out: np.einsum("erd->ed", g, casting="same_kind",
+            _set_or_add(beta, lambda out: np.einsum("erd->ed", gz, casting="same_kind",
                                                     out=None if out is None else out.reshape(-1, D)))
         if need_x:
-            dx = np.empty(xhat.shape, np.result_type(g, xhat))
+            dx = np.empty(xhat.shape, np.result_type(gz, xhat))
 
             def backward_rows(lo, hi):
-                gr, xh, d = g[:, lo:hi], xhat[:, lo:hi], dx[:, lo:hi]
-                gh = gr * g3  # (E, r, D)
+                xh, d = xhat[:, lo:hi], dx[:, lo:hi]
+                if gz is g:  # the upstream gradient: never modified in place
+                    gh = g[:, lo:hi] * g3  # (E, r, D)
+                else:
+                    gh = gz[:, lo:hi]
+                    gh *= g3
                 a = np.einsum("erd->er", gh)[..., None] * (1.0 / D)  # mean(gh)
                 b = np.einsum("erd,erd->er", gh, xh)[..., None] * (1.0 / D)  # mean(gh * xhat)
                 np.multiply(xh, b, out=d)
@@ -729,7 +756,7 @@ def layer_norm(x, gamma, beta, eps=1e-5):
                 d *= rstd[:, lo:hi]
             split_work(backward_rows, xhat.shape[1], xhat.size)
             x._accum(dx.reshape(x.shape))
-    return Tensor._make(data.reshape(x.shape), (x, gamma, beta), backward)
+    return Tensor._make(y.reshape(x.shape), (x, gamma, beta), backward)
 
 
 def log_softmax(x, axis=-1):
@@ -1027,6 +1054,7 @@ class MLP(Module):
         if len(sizes) < 2:
             raise ValueError(f"MLP: sizes must list at least [in, out], got {sizes}")
         self.act, self.final_act = _activation(activation), _activation(final_activation)
+        self.activation = activation
         self.layers = [self._linear(i, o, rng) for i, o in zip(sizes[:-1], sizes[1:])]
         self.norms = [self._norm(h) for h in sizes[1:-1]] if layer_norm else []
 
@@ -1039,9 +1067,13 @@ class MLP(Module):
     def forward(self, x):
         for k, layer in enumerate(self.layers[:-1]):
             x = layer(x)
-            if self.norms:
-                x = self.norms[k](x)
-            x = self.act(x)
+            if self.norms and self.activation in ("tanh", "relu"):
+                norm = self.norms[k]  # LayerNorm and activation as one fused node (same math)
+                x = layer_norm(x, norm.gamma, norm.beta, norm.eps, activation=self.activation)
+            elif self.norms:
+                x = self.act(self.norms[k](x))
+            else:
+                x = self.act(x)
         return self.final_act(self.layers[-1](x))
 
 

@@ -187,6 +187,27 @@ def test_layer_norm_gradcheck(sx, sg):
     assert nn.gradcheck(nn.layer_norm, [T(sx, 1), T(sg, 2), T(sg, 3)])
 
 
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+@pytest.mark.parametrize("sx,sg", [((4, 6), (6,)), ((3, 4, 6), (3, 1, 6))])
+def test_fused_layer_norm_activation_gradcheck_and_matches_separate_ops(sx, sg, activation):
+    x, g, b = T(sx, 1), T(sg, 2, 0.5, 1.5), T(sg, 3)
+    assert nn.gradcheck(lambda x, g, b: nn.layer_norm(x, g, b, activation=activation), [x, g, b])
+    act = nn.tanh if activation == "tanh" else nn.relu
+    fused, separate = nn.layer_norm(x, g, b, activation=activation), act(nn.layer_norm(x, g, b))
+    assert np.allclose(fused.data, separate.data)
+    w = np.random.default_rng(0).standard_normal(sx)
+    grads = []
+    for y in (fused, separate):
+        for t in (x, g, b):
+            t.grad = None
+        y.backward(w)
+        grads.append([t.grad.copy() for t in (x, g, b)])
+    for a, c in zip(*grads):
+        assert np.allclose(a, c)
+    with pytest.raises(ValueError, match="activation"):
+        nn.layer_norm(x, g, b, activation="gelu")
+
+
 def test_layer_norm_normalises():
     y = nn.layer_norm(T((5, 8), 1, -3, 9), nn.Tensor(np.ones(8)), nn.Tensor(np.zeros(8))).data
     assert np.allclose(y.mean(-1), 0) and np.allclose(y.std(-1), 1, atol=1e-4)
@@ -309,6 +330,8 @@ def test_threaded_paths_match_and_gradcheck(monkeypatch):
     assert nn.gradcheck(nn.tanh, [T((5, 7), 1)])
     assert nn.gradcheck(nn.layer_norm, [T((3, 5, 6), 1), T((3, 1, 6), 2), T((3, 1, 6), 3)])
     assert nn.gradcheck(nn.layer_norm, [T((5, 6), 1), T((6,), 2), T((6,), 3)])
+    assert nn.gradcheck(lambda x, g, b: nn.layer_norm(x, g, b, activation="tanh"),
+                        [T((3, 5, 6), 1), T((3, 1, 6), 2), T((3, 1, 6), 3)])
     x = nn.Tensor(np.random.default_rng(0).standard_normal((4, 9, 8)).astype(np.float32))
     g, b = nn.Tensor(np.ones((4, 1, 8), np.float32)), nn.Tensor(np.zeros((4, 1, 8), np.float32))
     threaded = nn.layer_norm(x, g, b).data
