@@ -101,15 +101,13 @@ def random_crop_codes(codes, pad=1, rng=None):
     if codes.ndim != 4:
         raise ValueError(f"random_crop_codes: expected codes of shape (B, C, h, w), got {codes.shape}")
     B, C, h, w = codes.shape
-    pad = int(pad)
-    dy, dx = _crop_offsets(B, pad, rng)
-    # Channel-major first (a fast copy: rows of h*w bytes), so that the gather below reads whole
-    # windows and writes a contiguous (C*B, h, w) array that the embedding's matmul likes.
-    cb = np.ascontiguousarray(codes.transpose(1, 0, 2, 3)).reshape(C * B, h, w)
-    padded = np.pad(cb, ((0, 0), (pad, pad), (pad, pad)), mode="edge")  # (C*B, h+2p, w+2p)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, (h, w), axis=(1, 2))  # (C*B, 2p+1, 2p+1, h, w)
-    out = windows[np.arange(C * B), np.tile(dy + pad, C), np.tile(dx + pad, C)]  # (C*B, h, w)
-    return out.reshape(C, B, h, w)
+    dy, dx = _crop_offsets(B, int(pad), rng)
+    rows, cols = _clamped_indices(dy, h), _clamped_indices(dx, w)  # (B, h), (B, w)
+    src = rows[:, :, None] * w + cols[:, None, :] + (np.arange(B) * (h * w))[:, None, None]  # (B, h, w)
+    # Channel-major first (a fast copy: rows of h*w bytes), then every channel gathers the same
+    # B*h*w cells: the result is contiguous (C, B, h, w), what the embedding's matmul wants.
+    cb = np.ascontiguousarray(codes.reshape(B, C, h * w).transpose(1, 0, 2)).reshape(C, B * h * w)
+    return np.take(cb, src.reshape(-1), axis=1).reshape(C, B, h, w)
 
 
 # ======================================= backbone ===============================================
