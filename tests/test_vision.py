@@ -235,3 +235,16 @@ def test_rlpd_agent_trains_the_encoder_through_the_critic_loss_only():
     with enc.no_crop():
         a = agent.act({k: v[:1] for k, v in batch["obs"].items()}, None, True)
     assert a.shape == (1, 3) and np.all(np.abs(a) <= 1)
+
+
+def test_pretrain_command_smoke(tmp_path):
+    import subprocess
+    import sys
+    out = tmp_path / "bb.npz"
+    cmd = [sys.executable, "-m", "minihil.pretrain", "--expert-episodes", "1", "--random-episodes", "0",
+           "--steps", "2", "--batch-size", "8", "--out", str(out)]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    bb = vision.load_backbone(out)
+    assert bb.meta["provenance"]["config"]["steps"] == 2 and (tmp_path / "bb.json").exists()
+    assert bb.codes(np.zeros((1, 64, 64, 3), np.uint8)).shape == (1,) + bb.code_shape
