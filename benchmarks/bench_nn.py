@@ -1,6 +1,6 @@
 """Time one RLPD-sized critic update and one actor update of minihil.nn, next to PyTorch.
 
-    python benchmarks/bench_nn.py [--iters 5] [--rounds 12] [--seed 0]
+    python benchmarks/bench_nn.py [--iters 1] [--rounds 60] [--seed 0]
 
 Networks (the RLPD / HIL-SERL state-based sizes):
 - critic: an ensemble of 10 independent critics, Q(s, a) = MLP(concat(s, a)), input 64 + 6,
@@ -15,7 +15,8 @@ Networks (the RLPD / HIL-SERL state-based sizes):
 
 Both frameworks start from the same weights and the same noise; the first losses are compared to
 check that they compute the same thing. Timings: warm-up, then `rounds` rounds that alternate
-NumPy and PyTorch (`iters` updates each), and the median over all updates. Both run on the same
+NumPy and PyTorch (`iters` updates each, so both see the same load on a shared machine), and the
+median over all updates; also the median over rounds of each round's own ratio. Both run on the same
 number of threads (NumPy's BLAS pool, read with threadpoolctl; torch.set_num_threads to match).
 The last line is `numpy/torch time ratio: X.XX` for critic + actor update time.
 """
@@ -155,8 +156,8 @@ def time_updates(fn, n):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--iters", type=int, default=5, help="updates per round and framework")
-    parser.add_argument("--rounds", type=int, default=12, help="alternating rounds (NumPy, torch)")
+    parser.add_argument("--iters", type=int, default=1, help="updates per round and framework")
+    parser.add_argument("--rounds", type=int, default=60, help="alternating rounds (NumPy, torch)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
@@ -216,6 +217,10 @@ def main():
         print(f"numpy critic+actor: {np_total:.2f} ms; torch is not installed, no ratio")
         return
     t_total = med[("torch", "critic")] + med[("torch", "actor")]
+    n = len(times[("numpy", "critic")])
+    per_round = [(times[("numpy", "critic")][r] + times[("numpy", "actor")][r])
+                 / (times[("torch", "critic")][r] + times[("torch", "actor")][r]) for r in range(n)]
+    print(f"median of per-update paired ratios (critic+actor): {np.median(per_round):.2f}")
     print(f"critic ratio {med[('numpy', 'critic')] / med[('torch', 'critic')]:.2f}, "
           f"actor ratio {med[('numpy', 'actor')] / med[('torch', 'actor')]:.2f}")
     print(f"numpy/torch time ratio: {np_total / t_total:.2f}")
