@@ -25,6 +25,14 @@ MIN_PARALLEL_SIZE = 65536  # elements; below this a thread hand-off costs more t
 _pool = None
 
 
+def _forget_pool_after_fork():
+    global _pool
+    _pool = None  # a forked child has no copy of the pool's threads: it must start its own
+
+
+os.register_at_fork(after_in_child=_forget_pool_after_fork)
+
+
 def split_work(fn, n, size=None):
     """Call fn(lo, hi) on THREADS consecutive pieces of range(n), in parallel; returns when all
     are done. size: the number of elements involved (run serially when it is small)."""

@@ -274,3 +274,19 @@ def test_adam_refuses_infinite_gradient_too():
     with pytest.raises(ValueError, match="log_alpha"):
         opt.step()
     assert np.array_equal(p.data, np.ones(3))
+
+
+def test_threaded_work_still_runs_in_a_forked_child(monkeypatch):
+    import multiprocessing
+    from minihil import optim
+    monkeypatch.setattr(optim, "MIN_PARALLEL_SIZE", 0)
+    monkeypatch.setattr(optim, "THREADS", 2)
+    optim.split_work(lambda lo, hi: None, 4)  # the parent's pool exists now
+    ctx = multiprocessing.get_context("fork")
+    child = ctx.Process(target=optim.split_work, args=(lambda lo, hi: None, 4))
+    child.start()
+    child.join(timeout=10)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and child.exitcode == 0
