@@ -1,6 +1,6 @@
 """Time one RLPD-sized critic update and one actor update of minihil.nn, next to PyTorch.
 
-    python benchmarks/bench_nn.py [--iters 1] [--rounds 60] [--seed 0]
+    python benchmarks/bench_nn.py [--iters 1] [--rounds 60] [--seed 0] [--threads N]
 
 Networks (the RLPD / HIL-SERL state-based sizes):
 - critic: an ensemble of 10 independent critics, Q(s, a) = MLP(concat(s, a)), input 64 + 6,
@@ -159,7 +159,15 @@ def main():
     parser.add_argument("--iters", type=int, default=1, help="updates per round and framework")
     parser.add_argument("--rounds", type=int, default=60, help="alternating rounds (NumPy, torch)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="threads for both frameworks (NumPy's BLAS via threadpoolctl, minihil's "
+                             "elementwise threads, torch); default: NumPy's BLAS pool as it is")
     args = parser.parse_args()
+    if args.threads is not None:
+        from threadpoolctl import threadpool_limits
+        from minihil import optim
+        threadpool_limits(args.threads, user_api="blas")
+        optim.THREADS = args.threads
 
     rng = np.random.default_rng(args.seed)
     obs = rng.standard_normal((BATCH, OBS)).astype(np.float32)
