@@ -25,6 +25,10 @@ import io
 
 import numpy as np
 
+# Training episodes (and demos) draw env seeds below this; evaluation uses EVAL_SEED_BASE + i,
+# so a policy is never evaluated on a start state it was trained from.
+EVAL_SEED_BASE = 2 ** 31
+
 
 # ----------------------------------------------------------------------------------------------
 # Messages
@@ -107,8 +111,7 @@ class Actor:
         self.version = version
 
     def _start_episode(self):
-        # Training seeds are drawn in [0, 2**31); evaluation uses seeds >= 2**31 (never trained on).
-        seed = int(self.rngs["env"].integers(0, 2 ** 31))
+        seed = int(self.rngs["env"].integers(0, EVAL_SEED_BASE))  # training seeds only
         self._obs, _ = self.env.reset(seed=seed)
         self.human.reset(self.rngs["human"])
         self._length = 0

@@ -28,13 +28,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from minihil.actor import EVAL_SEED_BASE  # evaluation seeds are EVAL_SEED_BASE + i
+
 # "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
 # the object flipping task" / "... for the RAM insertion task"): the online budget per task.
 PAPER_STEPS = {"flip": 25_000, "insert": 32_000}
 # Section 3.4 and the task descriptions: the toss cannot be corrected mid-air, so flip learns
 # from the 20 demonstrations alone; insert gets scripted interventions as well.
 PAPER_HUMAN = {"flip": "none", "insert": "scripted"}
-EVAL_SEED_BASE = 2 ** 31  # evaluation seeds are EVAL_SEED_BASE + i; training draws below it
 
 
 @dataclass
