@@ -22,15 +22,17 @@ The paper's random crop (4-pixel edge padding, crop back, independently for obs 
 every update) then becomes the same operation on the feature map: the backbone's stride is 4
 pixels, so a 4-pixel crop of the image is a 1-cell crop of the feature map (exact for shifts that
 are multiples of 4 pixels, approximate in between, and at the borders where zero padding inside
-the convs sees edge pixels). The faithful pixel crop stays available: give the encoder raw images
-and it crops them and runs the backbone itself (``random_crop`` below).
+the convs sees edge pixels). Measured on the reward classifier (``benchmarks/bench_vision.py
+--augmentation``) it generalises as well as the pixel crop, at a tenth of the training time. The
+faithful pixel crop stays available: give the encoder raw images and it crops them and runs the
+backbone itself (``random_crop`` below).
 
 Using it in a training loop (what ``python -m minihil.train --obs pixels`` wires)::
 
-    backbone = vision.load_backbone()                       # the shipped, frozen weights
-    env = vision.CachedFeaturesEnv(minihil.env.make(task, obs="pixels", image_size=backbone.image_size), backbone)
+    env = classifier.make_pixel_env(task)   # CachedFeaturesEnv + the classifier reward (ClassifierRewardEnv)
+    eval_env = classifier.make_pixel_env(task, reward="env")   # success judged by the simulator
     # buffers store env.observation_space as is: codes (32, 16, 16) uint8 per camera + float vectors
-    encoder = vision.PixelEncoder(env.observation_space, init_rng, backbone=backbone, augment_rng=crop_rng)
+    encoder = vision.PixelEncoder(env.observation_space, init_rng, augment_rng=crop_rng)
     agent = RLPDAgent(encoder.feature_dim, act_dim, config, rng, encoder=encoder)   # learner side
     # actor side: the same PixelEncoder without augment_rng, loaded from the learner's snapshots
     # evaluating with the learner's encoder: ``with encoder.no_crop(): ...``
