@@ -584,7 +584,11 @@ def _matmul_backward(g, a, b, need_a, need_b):
     """Add the gradients of a @ b (a: (..., n, k), b: (..., k, m), g: (..., n, m)) into a and b
     (into those of them that needed a gradient when the graph was built)."""
     if need_a:
-        if a.ndim == 2 and b.ndim == 3:  # a shared by every member of b
+        if b.ndim == 2:  # one shared matrix: fold every leading axis of g into the rows (one GEMM)
+            g2 = g.reshape(-1, g.shape[-1])
+            _set_or_add(a, lambda out: np.matmul(g2, b.data.T, out=None if out is None else out.reshape(
+                -1, a.shape[-1])).reshape(a.shape))
+        elif a.ndim == 2 and b.ndim == 3:  # a shared by every member of b
             _set_or_add(a, lambda out: _bmm_summed(g, _swap(b.data), out=out))
         elif a.shape == g.shape[:-1] + (b.shape[-2],) and (a.ndim <= 3 and b.ndim <= 3):
             _set_or_add(a, lambda out: _bmm(g, _swap(b.data), out=out))

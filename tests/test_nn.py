@@ -149,7 +149,8 @@ def test_bce_with_logits_gradcheck_matches_formula_and_is_stable():
 # ---------------------------------------------------------------- matmul, linear, einsum
 
 @pytest.mark.parametrize("sa,sb", [((3, 4), (4, 5)), ((2, 3, 4), (2, 4, 5)), ((3, 4), (2, 4, 5)),
-                                   ((2, 3, 4), (4, 5)), ((1, 3, 4), (2, 4, 5))])
+                                   ((2, 3, 4), (4, 5)), ((1, 3, 4), (2, 4, 5)), ((2, 2, 3, 4), (4, 5)),
+                                   ((2, 2, 3, 4), (2, 2, 4, 5))])
 def test_matmul_gradcheck_plain_stacked_and_broadcast(sa, sb):
     assert nn.gradcheck(lambda a, b: a @ b, [T(sa, 1), T(sb, 2)])
 
