@@ -84,7 +84,7 @@ class RewardClassifier(nn.Module):
         batch, single = self._batched(obs)
         with nn.no_grad():
             z = self.logits(batch).data
-        p = 1.0 / (1.0 + np.exp(-z))
+        p = 0.5 * (1.0 + np.tanh(0.5 * z))  # sigmoid(z), without overflow for large |z|
         return float(p[0]) if single else p.astype(np.float32)
 
     def reward(self, obs):
@@ -98,7 +98,7 @@ def save_classifier(path, clf):
     meta = dict(clf.meta, format=CLASSIFIER_FORMAT, views=list(clf.views), threshold=clf.threshold,
                 hidden=clf.hidden, bottleneck_dim=clf.encoder.bottlenecks[0].W.shape[1],
                 backbone_fingerprint=clf.backbone.fingerprint())
-    np.savez(path, meta=np.array(json.dumps(meta)), **clf.state_dict())
+    vision.write_npz(path, meta=np.array(json.dumps(meta)), **clf.state_dict())
 
 
 def load_classifier(task_or_path, backbone=None):

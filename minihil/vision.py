@@ -206,13 +206,23 @@ class FrozenBackbone:
         return h.hexdigest()[:16]
 
 
+def write_npz(path, **arrays):
+    """np.savez to exactly ``path`` (no ".npz" appended), atomically: a crash mid-write leaves the
+    old file, never half a file."""
+    path = os.fspath(path)
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
 def save_backbone(path, backbone, provenance=None):
     """Write a FrozenBackbone to .npz: its weights, code_scale and a JSON metadata string.
     Returns the metadata (a dict)."""
     meta = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "image_size": backbone.image_size,
             "channels": list(backbone.net.channels), "provenance": provenance or {}}
     arrays = {f"net/{k}": v for k, v in backbone.net.state_dict().items()}
-    np.savez(path, meta=np.array(json.dumps(meta)), code_scale=backbone.code_scale, **arrays)
+    write_npz(path, meta=np.array(json.dumps(meta)), code_scale=backbone.code_scale, **arrays)
     return meta
 
 

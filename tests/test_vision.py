@@ -145,6 +145,9 @@ def test_weights_roundtrip(tmp_path):
     images = np.random.default_rng(0).integers(0, 256, (2, 16, 16, 3), dtype=np.uint8)
     np.testing.assert_array_equal(again.features(images), bb.features(images))
     assert again.meta["provenance"] == {"command": "test"}
+    odd = tmp_path / "backbone.weights"  # written to exactly this path, no ".npz" appended
+    vision.save_backbone(odd, bb)
+    assert odd.exists() and vision.load_backbone(odd).fingerprint() == bb.fingerprint()
 
 
 def test_corrupt_or_mismatched_weights_give_a_clear_error(tmp_path):
