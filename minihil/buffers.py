@@ -294,7 +294,8 @@ class ReplayBuffer:
                           reward=self._reward[slots], mask=self._mask[slots], done=self._done[slots])
             meta = self._meta()
         arrays["meta"] = np.array([json.dumps(meta)])
-        np.savez(path, **arrays)
+        with open(path, "wb") as f:  # exactly this path (np.savez on a name would append ".npz")
+            np.savez(f, **arrays)
 
     def load(self, path):
         """Replace this buffer's contents with those saved in ``path`` by ``save``.
@@ -321,6 +322,18 @@ class ReplayBuffer:
         if n_trans > self.capacity or n_frames > self.frame_capacity:
             raise ValueError(f"ReplayBuffer.load: {path} holds {n_trans} transitions / {n_frames} frames, "
                              f"more than this buffer's capacity {self.capacity} / {self.frame_capacity}")
+        # Check every array against the metadata before copying, so a damaged file changes nothing.
+        want = {f"frames/{k}": ((n_frames, *self.shapes[k]), self.dtypes[k]) for k in self.keys}
+        want.update(obs_idx=((n_trans,), None), next_idx=((n_trans,), None),
+                    action=((n_trans, self.action_dim), None), reward=((n_trans,), None),
+                    mask=((n_trans,), None), done=((n_trans,), None))
+        for name, (shape, dtype) in want.items():
+            if data[name].shape != shape or (dtype is not None and data[name].dtype != dtype):
+                raise ValueError(f"ReplayBuffer.load: {path}: {name} has shape {data[name].shape} and dtype "
+                                 f"{data[name].dtype}, expected shape {shape}" + (f" and dtype {dtype}" if dtype else ""))
+        for name in ("obs_idx", "next_idx"):
+            if n_trans and (data[name].min() < 0 or data[name].max() >= n_frames):
+                raise ValueError(f"ReplayBuffer.load: {path}: {name} points outside the {n_frames} saved frames")
         with self._lock:
             for k in self.keys:
                 self._frames[k][:n_frames] = data[f"frames/{k}"]

@@ -144,6 +144,35 @@ def test_load_rejects_mismatched_buffer(tmp_path):
     assert len(small) == 0
 
 
+def test_save_writes_exactly_the_given_path(tmp_path):
+    buf = ReplayBuffer(9, SPACE, A)
+    fill(buf, [4])
+    buf.save(tmp_path / "buf")              # no ".npz" appended
+    other = ReplayBuffer(9, SPACE, A)
+    other.load(tmp_path / "buf")
+    assert len(other) == len(buf)
+
+
+def test_load_rejects_a_damaged_file_and_changes_nothing(tmp_path):
+    buf = ReplayBuffer(9, SPACE, A)
+    fill(buf, [4])
+    buf.save(tmp_path / "buf.npz")
+    with np.load(tmp_path / "buf.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    target = ReplayBuffer(9, SPACE, A)
+    fill(target, [3], start=500)
+    before = target.transitions()
+    for name, value in (("frames/image", arrays["frames/image"][:, :2]),       # wrong frame shape
+                        ("next_idx", arrays["next_idx"] + 100),                 # points past the frames
+                        ("reward", arrays["reward"][:-1])):                     # wrong length
+        np.savez(tmp_path / "bad.npz", **{**arrays, name: value})
+        with pytest.raises(ValueError, match=name):
+            target.load(tmp_path / "bad.npz")
+        after = target.transitions()
+        np.testing.assert_array_equal(after["action"], before["action"])
+        np.testing.assert_array_equal(after["next_obs"]["image"], before["next_obs"]["image"])
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(obs={"state": np.zeros(3, np.float32)}), "keys"),
     (dict(obs={"state": np.zeros(4, np.float32), "image": np.zeros((4, 4, 3), np.uint8)}), "shape"),
