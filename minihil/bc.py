@@ -100,7 +100,8 @@ class BCPolicy:
         self.obs_keys = meta.get("obs_keys", self.obs_keys)
 
     def save(self, path):
-        np.savez(path, **self.state_dict())
+        """Write ``state_dict()`` to the .npz file ``path`` exactly, atomically (no pickle)."""
+        nn.write_npz(path, self.state_dict())
 
     @classmethod
     def load(cls, path):

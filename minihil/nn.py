@@ -1098,14 +1098,20 @@ class EnsembleMLP(MLP):
 
 # ===================================== saving and loading =======================================
 
-def save(path, module):
-    """Write module.state_dict() to the .npz file path (plain arrays, no pickle). The file is
-    written next to path and then renamed, so a crash mid-save leaves any older file intact."""
+def write_npz(path, arrays):
+    """np.savez of the dict ``arrays`` to exactly ``path`` (np.savez on a name would append
+    ".npz"), plain arrays only, no pickle. The file is written next to path and then renamed,
+    so a crash mid-write leaves any older file intact."""
     path = os.fspath(path)
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "wb") as f:
-        np.savez(f, **module.state_dict())
+        np.savez(f, **arrays)
     os.replace(tmp, path)
+
+
+def save(path, module):
+    """Write module.state_dict() to the .npz file path (see write_npz: exact path, atomic)."""
+    write_npz(path, module.state_dict())
 
 
 def load(path, module):

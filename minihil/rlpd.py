@@ -524,8 +524,8 @@ class RLPDAgent:
         self.rng.bit_generator.state = json.loads(str(d["rng_state"][0]))
 
     def save(self, path):
-        """Write ``state_dict()`` to an .npz (no pickle)."""
-        np.savez(path, **self.state_dict())
+        """Write ``state_dict()`` to the .npz file ``path`` exactly, atomically (no pickle)."""
+        nn.write_npz(path, self.state_dict())
 
     def load(self, path):
         """Load a file written by ``save``."""

@@ -57,6 +57,8 @@ def test_same_seed_same_policy_and_save_load_round_trip(tmp_path):
     np.testing.assert_array_equal(p1.act(x), p3.act(x))
     with pytest.raises(ValueError, match="dims"):
         bc.BCPolicy(4, 2, SMALL, np.random.default_rng(0)).load_state_dict(p1.state_dict())
+    p1.save(tmp_path / "policy")  # exactly this path: no ".npz" appended
+    np.testing.assert_array_equal(p1.act(x), bc.BCPolicy.load(tmp_path / "policy").act(x))
 
 
 @pytest.mark.parametrize("x, a, match", [

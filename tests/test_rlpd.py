@@ -273,6 +273,13 @@ def test_state_dict_round_trip_continues_identically(tmp_path):
         RLPDAgent(D + 1, A, cfg, np.random.default_rng(0)).load(path)
 
 
+def test_save_writes_exactly_the_given_path(tmp_path):
+    agent = RLPDAgent(D, A, small_config(), np.random.default_rng(0))
+    agent.save(tmp_path / "agent")  # no ".npz" appended behind the caller's back
+    assert [p.name for p in tmp_path.iterdir()] == ["agent"]
+    RLPDAgent(D, A, small_config(), np.random.default_rng(1)).load(tmp_path / "agent")
+
+
 def test_actor_snapshot_reproduces_the_policy():
     learner = RLPDAgent(D, A, small_config(), np.random.default_rng(0))
     learner.update(random_batch(np.random.default_rng(1), 16))
