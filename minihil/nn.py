@@ -166,7 +166,8 @@ class Tensor:
     def max(self, axis=None, keepdims=False): return _extreme(self, axis, keepdims, np.max)
     def min(self, axis=None, keepdims=False): return _extreme(self, axis, keepdims, np.min)
     def reshape(self, *shape): return reshape(self, shape[0] if len(shape) == 1 else shape)
-    def transpose(self, *axes): return transpose(self, axes if axes else None)
+    def transpose(self, *axes):  # x.transpose(1, 0) or x.transpose((1, 0)), as NumPy allows
+        return transpose(self, axes[0] if len(axes) == 1 and not np.isscalar(axes[0]) else (axes or None))
 
 
 class Parameter(Tensor):

@@ -107,6 +107,7 @@ def test_shape_ops_gradcheck():
     assert nn.gradcheck(lambda x: x.reshape(6, 4), [x])
     assert nn.gradcheck(lambda x: x.reshape((4, 6)) * 1.0, [x])
     assert nn.gradcheck(lambda x: x.transpose(2, 0, 1), [x])
+    assert nn.gradcheck(lambda x: x.transpose((1, 2, 0)), [x])  # a tuple, as NumPy accepts
     assert nn.gradcheck(lambda x: x.T, [x])
     assert nn.gradcheck(lambda x: x[1, :, 1:3], [x])
     assert nn.gradcheck(lambda x: x[:, [0, 0, 2]], [x])  # repeated index: gradients add up
