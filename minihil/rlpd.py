@@ -502,7 +502,11 @@ class RLPDAgent:
     def load_state_dict(self, d):
         """Restore a ``state_dict``. Shapes are checked (nn's load_state_dict) before copying."""
         d = dict(d)
-        if "dims" not in d or tuple(np.asarray(d["dims"]).tolist()) != (self.obs_dim, self.act_dim):
+        missing = [k for k in ("dims", "log_alpha", "counters", "rng_state") if k not in d]
+        if missing:
+            raise ValueError(f"RLPDAgent.load_state_dict: the checkpoint lacks {missing}; "
+                             f"expected a file written by RLPDAgent.save")
+        if tuple(np.asarray(d["dims"]).tolist()) != (self.obs_dim, self.act_dim):
             raise ValueError(f"RLPDAgent.load_state_dict: checkpoint dims {d.get('dims')} differ from "
                              f"(obs_dim, act_dim) = {(self.obs_dim, self.act_dim)}")
         groups = {}
@@ -514,6 +518,12 @@ class RLPDAgent:
             if set(params) != set(groups[name]) or any(np.shape(groups[name][k]) != p.shape for k, p in params.items()):
                 raise ValueError(f"RLPDAgent.load_state_dict: the {name} weights do not match this agent "
                                  f"(different sizes or config?)")
+        for name, opt in self._optimizers().items():
+            saved, mine = groups[f"optim/{name}"], opt.state_dict()
+            if set(saved) != set(mine) or any(np.shape(saved[k]) != np.shape(v) for k, v in mine.items()):
+                raise ValueError(f"RLPDAgent.load_state_dict: the {name} optimizer state does not match "
+                                 f"this agent: {sorted(saved)} of shapes {[np.shape(v) for v in saved.values()]}, "
+                                 f"expected {sorted(mine)} of shapes {[np.shape(v) for v in mine.values()]}")
         # ... then copy.
         for name, m in self._modules().items():
             m.load_state_dict(groups[name])

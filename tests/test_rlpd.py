@@ -273,6 +273,21 @@ def test_state_dict_round_trip_continues_identically(tmp_path):
         RLPDAgent(D + 1, A, cfg, np.random.default_rng(0)).load(path)
 
 
+def test_load_state_dict_checks_everything_before_changing_anything():
+    source = RLPDAgent(D, A, small_config(), np.random.default_rng(0))
+    source.update(random_batch(np.random.default_rng(1), 16))
+    agent = RLPDAgent(D, A, small_config(), np.random.default_rng(5))
+    before = agent.state_dict()
+    good = source.state_dict()
+    for bad, match in (({k: v for k, v in good.items() if k != "log_alpha"}, "lacks"),
+                       ({k: v for k, v in good.items() if k != "optim/actor/v"}, "actor optimizer"),
+                       ({**good, "optim/critic/m": good["optim/critic/m"][:-1]}, "critic optimizer")):
+        with pytest.raises(ValueError, match=match):
+            agent.load_state_dict(bad)
+        for k, v in agent.state_dict().items():
+            np.testing.assert_array_equal(v, before[k], err_msg=k)
+
+
 def test_save_writes_exactly_the_given_path(tmp_path):
     agent = RLPDAgent(D, A, small_config(), np.random.default_rng(0))
     agent.save(tmp_path / "agent")  # no ".npz" appended behind the caller's back
