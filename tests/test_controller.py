@@ -3,7 +3,7 @@ contact safety with reference limiting, and the feedforward wrench law.
 
 Physics tests use TEST_ARM_XML below: a 7-dof torque arm over a table whose geometry the test
 controls (the table top is the plane z = 0). The C-vs-NumPy loop test also runs on the env's arm
-(minihil.env.build_model) when that module is importable.
+(minihil.env.build_model).
 """
 import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported anywhere)
 from minihil import controller as C
@@ -233,9 +233,8 @@ def test_c_loop_matches_numpy_loop_on_test_arm(arm_model, mode):
 
 @pytest.mark.parametrize("task", ["insert", "flip"])
 def test_c_loop_matches_numpy_loop_on_env_arm(task):
-    env = pytest.importorskip("minihil.env")
-    if not hasattr(env, "build_model"):
-        pytest.skip("minihil.env.build_model is not available")
+    from minihil import env  # the env exists now: a broken import must fail, not skip
+
     model = env.build_model(task)
     rng = np.random.default_rng(5)
     offset = np.concatenate([rng.uniform(-0.03, 0.03, 3), rng.uniform(-0.2, 0.2, 3)])
