@@ -195,6 +195,10 @@ def pack_gains(params: ControllerParams, f_ctrl: float) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # The C extension: load libmujoco globally, then minihil._controller, and check versions
 # ---------------------------------------------------------------------------------------------
+# Return codes of mh_run / mh_wrench_to_torque (controller.h), as messages.
+MH_RUN_ERRORS = {-1: f"n_arm must be in 1..min(nv, nu, {MAX_ARM_DOF})",
+                 -2: "J J^T + damping^2 I is not positive definite (a NaN in the state or Jacobian?)",
+                 -3: "the site id is out of range", -4: "mode must be 0 (impedance) or 1 (wrench)"}
 REBUILD_HINT = ("rebuild it with `pip install -e .` from the minihil repository (or "
                 "`pip install -e . --no-build-isolation` when cffi, setuptools and mujoco are "
                 "already installed), or use Controller(..., backend=\"numpy\")")
@@ -395,7 +399,7 @@ class Controller:
             rc = self._lib.mh_run(self._m_ptr, self._d_ptr, self.site_id, self.n_arm, self._mode,
                                   n_substeps, *self._c_bufs)
             if rc != 0:
-                raise RuntimeError(f"mh_run failed with code {rc} (n_arm > {MAX_ARM_DOF}?)")
+                raise RuntimeError(f"mh_run failed with code {rc}: {MH_RUN_ERRORS.get(rc, 'unknown code')}")
             return
         for _ in range(n_substeps):
             self._tick_numpy()

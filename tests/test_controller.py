@@ -385,6 +385,13 @@ def test_bad_inputs_raise_value_error(arm_model):
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_failing_c_loop_says_why(arm_model):
+    ctrl = C.Controller(arm_model, home_data(arm_model), "tcp", N_ARM)
+    ctrl._mode = 7  # bypasses set_params' check, as a corrupted call would
+    with pytest.raises(RuntimeError, match="code -4: mode must be"):
+        ctrl.run(1)
+
+
 def test_actuators_that_are_not_unit_torque_motors_are_rejected():
     xml = TEST_ARM_XML.replace('<motor joint="j4"/>', '<motor joint="j4" gear="2"/>')
     model = mujoco.MjModel.from_xml_string(xml)
