@@ -3,7 +3,9 @@
 #
 # Every network in HIL-SERL (the ensemble of critics, the actor, the grasp critic, the reward
 # classifier) is trained by gradient descent, so the first thing minihil needs is a way to get
-# gradients. `minihil/nn.py` is a small reverse-mode autodiff over NumPy arrays:
+# gradients. `minihil/autodiff.py` (the engine) is a small reverse-mode autodiff over NumPy
+# arrays, and `minihil/nn.py` builds the layers (Linear, LayerNorm, MLP, ...) on it; `nn` also
+# re-exports the engine, so this tutorial writes `nn.Tensor`, `nn.tanh`, `nn.gradcheck` throughout:
 #
 # * every operation computes its output *and* remembers a `backward(g)` function that, given the
 #   gradient `g = dL/d(output)`, adds `dL/d(input) = g * d(output)/d(input)` into each input;
@@ -157,8 +159,8 @@ for name, p in ens.named_parameters().items():
 # %% [markdown]
 # ## Questions for the reader
 #
-# 1. In section 1, `a` is used twice. Where in `minihil/nn.py` do its two contributions get
-#    added up, and why must that code never modify the incoming gradient array in place?
+# 1. In section 1, `a` is used twice. Where in `minihil/autodiff.py` do its two contributions
+#    get added up, and why must that code never modify the incoming gradient array in place?
 #    (Hint: `Tensor._accum`, and what `add`'s backward passes to both of its inputs.)
 # 2. Change `eps` in `nn.gradcheck` to 1e-2 and to 1e-10. Which one fails first, and which error
 #    term (truncation or rounding) is responsible?
