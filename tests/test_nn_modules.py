@@ -1,4 +1,4 @@
-"""Modules, Adam, Polyak updates and saving/loading of minihil.nn."""
+"""Modules, Adam, Polyak updates and saving/loading of minihil.nn (the ops are in test_autodiff.py)."""
 import numpy as np
 import pytest
 
@@ -126,6 +126,38 @@ def test_gradients_accumulate_across_backward_calls_into_owned_buffers():
     for k, p in net.named_parameters().items():
         assert np.allclose(p.grad, 2 * once[k], rtol=1e-5), k
     opt.zero_grad()
+
+
+def test_float32_graph_keeps_float32_gradients():
+    net = nn.EnsembleMLP(2, [3, 4, 1], np.random.default_rng(0))
+    x = nn.Tensor(np.ones((5, 3), np.float32), requires_grad=True)
+    h = net(x)
+    loss = (nn.square(h - 1.0).mean() + h.max() * 0.5 + nn.log_softmax(h, axis=1).sum() * 1e-3
+            + nn.minimum(h, h * 0.5).sum() + nn.maximum(h, 0.0).mean() + nn.clip(h, -1, 1).sum())
+    loss.backward()
+    assert loss.dtype == np.float32 and x.grad.dtype == np.float32 and h.grad.dtype == np.float32
+    assert all(p.grad.dtype == np.float32 for p in net.parameters())
+    minimum_ties = nn.Tensor(np.ones(2, np.float32), requires_grad=True)
+    nn.minimum(minimum_ties, np.ones(2, np.float32)).sum().backward()
+    assert minimum_ties.grad.dtype == np.float32 and np.allclose(minimum_ties.grad, 0.5)
+
+
+def test_nn_re_exports_the_engine_and_the_optimizer():
+    from minihil import autodiff, optim
+    engine = [k for k, v in vars(autodiff).items()
+              if not k.startswith("_") and getattr(v, "__module__", None) == autodiff.__name__]
+    assert "Tensor" in engine and "conv2d" in engine and "gradcheck" in engine
+    for k in engine:  # an op added to autodiff.py must be added to nn.py's import list too
+        assert getattr(nn, k, None) is getattr(autodiff, k), k
+    for k in ["Adam", "pack_parameters", "polyak_update", "split_work"]:
+        assert getattr(nn, k, None) is getattr(optim, k), k
+
+
+def test_the_engine_does_not_import_the_layers():
+    import subprocess
+    import sys
+    code = "import sys, minihil.autodiff; assert 'minihil.nn' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 # ---------------------------------------------------------------- Adam

@@ -1,37 +1,38 @@
-"""Gradient checks for every op and module of minihil.nn, plus the engine's edge cases."""
+"""Gradient checks for every op of the engine (minihil.autodiff), plus its edge cases.
+The modules built on it are tested in test_nn_modules.py."""
 import numpy as np
 import pytest
 
-from minihil import nn
+from minihil import autodiff as ad
 
 
 def T(shape, seed=0, low=None, high=None, grad=True):
     """A float64 tensor of the given shape (uniform in [low, high] if given, else standard normal)."""
     rng = np.random.default_rng(seed)
     data = rng.standard_normal(shape) if low is None else rng.uniform(low, high, size=shape)
-    return nn.Tensor(data.astype(np.float64), requires_grad=grad)
+    return ad.Tensor(data.astype(np.float64), requires_grad=grad)
 
 
 # ---------------------------------------------------------------- the checker itself can fail
 
 def test_gradcheck_catches_a_wrong_backward():
     def bad_square(x):  # forward x^2, backward claims 3x instead of 2x
-        return nn.Tensor._make(x.data ** 2, (x,), lambda g: x._accum(g * 3 * x.data))
-    with pytest.raises(nn.GradcheckError, match="backward gives"):
-        nn.gradcheck(bad_square, [T((3, 2))])
-    assert nn.gradcheck(nn.square, [T((3, 2))])
+        return ad.Tensor._make(x.data ** 2, (x,), lambda g: x._accum(g * 3 * x.data))
+    with pytest.raises(ad.GradcheckError, match="backward gives"):
+        ad.gradcheck(bad_square, [T((3, 2))])
+    assert ad.gradcheck(ad.square, [T((3, 2))])
 
 
 def test_gradcheck_catches_a_missing_gradient():
     def dropped(x, y):  # forgets the gradient of y
-        return nn.Tensor._make(x.data * y.data, (x, y), lambda g: x._accum(g * y.data))
-    with pytest.raises(nn.GradcheckError):
-        nn.gradcheck(dropped, [T((4,), 1), T((4,), 2)])
+        return ad.Tensor._make(x.data * y.data, (x, y), lambda g: x._accum(g * y.data))
+    with pytest.raises(ad.GradcheckError):
+        ad.gradcheck(dropped, [T((4,), 1), T((4,), 2)])
 
 
 def test_gradcheck_refuses_float32():
     with pytest.raises(ValueError, match="float64"):
-        nn.gradcheck(nn.exp, [nn.Tensor(np.ones(3, np.float32), requires_grad=True)])
+        ad.gradcheck(ad.exp, [ad.Tensor(np.ones(3, np.float32), requires_grad=True)])
 
 
 # ---------------------------------------------------------------- elementwise ops, with broadcasting
@@ -41,8 +42,8 @@ BINARY = {
     "sub": lambda a, b: a - b,
     "mul": lambda a, b: a * b,
     "div": lambda a, b: a / b,
-    "minimum": nn.minimum,
-    "maximum": nn.maximum,
+    "minimum": ad.minimum,
+    "maximum": ad.maximum,
 }
 
 
@@ -50,21 +51,21 @@ BINARY = {
 @pytest.mark.parametrize("shapes", [((3, 4), (3, 4)), ((2, 3, 4), (4,)), ((3, 1), (1, 4)), ((2, 1, 4), (3, 1))])
 def test_binary_ops_gradcheck_with_broadcasting(name, shapes):
     a, b = T(shapes[0], 1, 0.5, 2.0), T(shapes[1], 2, -2.0, -0.5)  # a > b: no ties for min/max
-    assert nn.gradcheck(BINARY[name], [a, b])
+    assert ad.gradcheck(BINARY[name], [a, b])
 
 
 def test_scalar_operands_and_reflected_operators():
     x = T((3,), 0, 0.5, 2.0)
-    assert nn.gradcheck(lambda x: 2.0 - x * 3.0 + 1.0 / x - x / 4.0 + (-x), [x])
-    assert nn.gradcheck(lambda x: x ** 3 + x ** 0.5, [x])
-    assert nn.gradcheck(lambda x: np.ones(3) * x + np.ones(3), [x])
+    assert ad.gradcheck(lambda x: 2.0 - x * 3.0 + 1.0 / x - x / 4.0 + (-x), [x])
+    assert ad.gradcheck(lambda x: x ** 3 + x ** 0.5, [x])
+    assert ad.gradcheck(lambda x: np.ones(3) * x + np.ones(3), [x])
 
 
 UNARY = {
-    "exp": (nn.exp, None), "log": (nn.log, (0.5, 3.0)), "tanh": (nn.tanh, None),
-    "relu": (nn.relu, "away"), "softplus": (nn.softplus, None), "sigmoid": (nn.sigmoid, None),
-    "square": (nn.square, None), "sqrt": (nn.sqrt, (0.5, 3.0)), "abs": (nn.abs_, "away"),
-    "clip": (lambda x: nn.clip(x, -0.5, 0.5), "away"), "neg": (lambda x: -x, None),
+    "exp": (ad.exp, None), "log": (ad.log, (0.5, 3.0)), "tanh": (ad.tanh, None),
+    "relu": (ad.relu, "away"), "softplus": (ad.softplus, None), "sigmoid": (ad.sigmoid, None),
+    "square": (ad.square, None), "sqrt": (ad.sqrt, (0.5, 3.0)), "abs": (ad.abs_, "away"),
+    "clip": (lambda x: ad.clip(x, -0.5, 0.5), "away"), "neg": (lambda x: -x, None),
 }
 
 
@@ -78,13 +79,13 @@ def test_unary_ops_gradcheck(name):
         x.data *= np.where(np.random.default_rng(4).random((4, 5)) < 0.5, -1, 1) * np.array([1, 2, 1, 2, 1])
     else:
         x = T((4, 5), 3, *domain)
-    assert nn.gradcheck(fn, [x])
+    assert ad.gradcheck(fn, [x])
 
 
 def test_softplus_and_sigmoid_do_not_overflow():
-    x = nn.Tensor(np.array([-1000.0, 0.0, 1000.0]))
-    assert np.allclose(nn.softplus(x).data, [0.0, np.log(2), 1000.0])
-    assert np.allclose(nn.sigmoid(x).data, [0.0, 0.5, 1.0])
+    x = ad.Tensor(np.array([-1000.0, 0.0, 1000.0]))
+    assert np.allclose(ad.softplus(x).data, [0.0, np.log(2), 1000.0])
+    assert np.allclose(ad.sigmoid(x).data, [0.0, 0.5, 1.0])
 
 
 # ---------------------------------------------------------------- reductions and shapes
@@ -93,58 +94,58 @@ def test_softplus_and_sigmoid_do_not_overflow():
 @pytest.mark.parametrize("op", ["sum", "mean", "max", "min"])
 def test_reductions_gradcheck(op, axis, keepdims):
     x = T((3, 4, 5), 5)
-    assert nn.gradcheck(lambda x: getattr(x, op)(axis=axis, keepdims=keepdims), [x])
+    assert ad.gradcheck(lambda x: getattr(x, op)(axis=axis, keepdims=keepdims), [x])
 
 
 def test_max_splits_gradient_between_ties():
-    x = nn.Tensor(np.array([1.0, 3.0, 3.0]), requires_grad=True)
+    x = ad.Tensor(np.array([1.0, 3.0, 3.0]), requires_grad=True)
     x.max().backward()
     assert np.allclose(x.grad, [0.0, 0.5, 0.5])
 
 
 def test_shape_ops_gradcheck():
     x = T((2, 3, 4), 6)
-    assert nn.gradcheck(lambda x: x.reshape(6, 4), [x])
-    assert nn.gradcheck(lambda x: x.reshape((4, 6)) * 1.0, [x])
-    assert nn.gradcheck(lambda x: x.transpose(2, 0, 1), [x])
-    assert nn.gradcheck(lambda x: x.transpose((1, 2, 0)), [x])  # a tuple, as NumPy accepts
-    assert nn.gradcheck(lambda x: x.T, [x])
-    assert nn.gradcheck(lambda x: x[1, :, 1:3], [x])
-    assert nn.gradcheck(lambda x: x[:, [0, 0, 2]], [x])  # repeated index: gradients add up
-    assert nn.gradcheck(lambda x: x[x.data > 0], [x])
+    assert ad.gradcheck(lambda x: x.reshape(6, 4), [x])
+    assert ad.gradcheck(lambda x: x.reshape((4, 6)) * 1.0, [x])
+    assert ad.gradcheck(lambda x: x.transpose(2, 0, 1), [x])
+    assert ad.gradcheck(lambda x: x.transpose((1, 2, 0)), [x])  # a tuple, as NumPy accepts
+    assert ad.gradcheck(lambda x: x.T, [x])
+    assert ad.gradcheck(lambda x: x[1, :, 1:3], [x])
+    assert ad.gradcheck(lambda x: x[:, [0, 0, 2]], [x])  # repeated index: gradients add up
+    assert ad.gradcheck(lambda x: x[x.data > 0], [x])
 
 
 def test_concat_stack_gather_gradcheck():
     a, b = T((2, 3), 7), T((2, 5), 8)
-    assert nn.gradcheck(lambda a, b: nn.concat([a, b], axis=-1), [a, b])
-    assert nn.gradcheck(lambda a, b: nn.concat([a, b[:, :3]], axis=0), [a, b])
-    assert nn.gradcheck(lambda a: nn.stack([a, a * 2.0], axis=1), [a])
+    assert ad.gradcheck(lambda a, b: ad.concat([a, b], axis=-1), [a, b])
+    assert ad.gradcheck(lambda a, b: ad.concat([a, b[:, :3]], axis=0), [a, b])
+    assert ad.gradcheck(lambda a: ad.stack([a, a * 2.0], axis=1), [a])
     q = T((4, 3), 9)
     actions = np.array([[2], [0], [0], [1]])
-    assert nn.gradcheck(lambda q: nn.gather(q, actions, axis=1), [q])
-    assert np.allclose(nn.gather(q, actions, axis=1).data[:, 0], q.data[np.arange(4), actions[:, 0]])
-    assert nn.gradcheck(lambda q: nn.gather(q, np.array([[0, 0, 1]]), axis=0), [q])  # repeats add
+    assert ad.gradcheck(lambda q: ad.gather(q, actions, axis=1), [q])
+    assert np.allclose(ad.gather(q, actions, axis=1).data[:, 0], q.data[np.arange(4), actions[:, 0]])
+    assert ad.gradcheck(lambda q: ad.gather(q, np.array([[0, 0, 1]]), axis=0), [q])  # repeats add
 
 
 def test_log_softmax_gradcheck_and_stability():
     x = T((4, 6), 10)
-    assert nn.gradcheck(lambda x: nn.log_softmax(x, axis=-1), [x])
-    assert nn.gradcheck(lambda x: nn.log_softmax(x, axis=0), [x])
-    big = nn.log_softmax(nn.Tensor(np.array([[1000.0, 0.0]])))
+    assert ad.gradcheck(lambda x: ad.log_softmax(x, axis=-1), [x])
+    assert ad.gradcheck(lambda x: ad.log_softmax(x, axis=0), [x])
+    big = ad.log_softmax(ad.Tensor(np.array([[1000.0, 0.0]])))
     assert np.allclose(big.data, [[0.0, -1000.0]])
 
 
 def test_bce_with_logits_gradcheck_matches_formula_and_is_stable():
     z, y = T((5, 1), 11), (np.random.default_rng(0).random((5, 1)) < 0.5).astype(np.float64)
     for reduction in ("mean", "sum", "none"):
-        assert nn.gradcheck(lambda z: nn.bce_with_logits(z, y, reduction=reduction), [z])
+        assert ad.gradcheck(lambda z: ad.bce_with_logits(z, y, reduction=reduction), [z])
     p = 1 / (1 + np.exp(-z.data))
     naive = -(y * np.log(p) + (1 - y) * np.log(1 - p)).mean()
-    assert np.isclose(nn.bce_with_logits(z, y).item(), naive)
-    extreme = nn.bce_with_logits(nn.Tensor(np.array([1000.0, -1000.0])), np.array([0.0, 1.0]), "none")
+    assert np.isclose(ad.bce_with_logits(z, y).item(), naive)
+    extreme = ad.bce_with_logits(ad.Tensor(np.array([1000.0, -1000.0])), np.array([0.0, 1.0]), "none")
     assert np.allclose(extreme.data, [1000.0, 1000.0])
     with pytest.raises(ValueError, match="bce_with_logits"):
-        nn.bce_with_logits(z, np.zeros(5))
+        ad.bce_with_logits(z, np.zeros(5))
 
 
 # ---------------------------------------------------------------- matmul, linear, einsum
@@ -153,30 +154,30 @@ def test_bce_with_logits_gradcheck_matches_formula_and_is_stable():
                                    ((2, 3, 4), (4, 5)), ((1, 3, 4), (2, 4, 5)), ((2, 2, 3, 4), (4, 5)),
                                    ((2, 2, 3, 4), (2, 2, 4, 5))])
 def test_matmul_gradcheck_plain_stacked_and_broadcast(sa, sb):
-    assert nn.gradcheck(lambda a, b: a @ b, [T(sa, 1), T(sb, 2)])
+    assert ad.gradcheck(lambda a, b: a @ b, [T(sa, 1), T(sb, 2)])
 
 
 @pytest.mark.parametrize("sx,sw,sb", [((5, 3), (3, 4), (4,)), ((2, 5, 3), (2, 3, 4), (2, 1, 4)),
                                       ((5, 3), (2, 3, 4), (2, 1, 4)), ((2, 5, 3), (3, 4), (4,))])
 def test_linear_gradcheck(sx, sw, sb):
-    assert nn.gradcheck(nn.linear, [T(sx, 1), T(sw, 2), T(sb, 3)])
-    assert nn.gradcheck(lambda x, w: nn.linear(x, w), [T(sx, 1), T(sw, 2)])
+    assert ad.gradcheck(ad.linear, [T(sx, 1), T(sw, 2), T(sb, 3)])
+    assert ad.gradcheck(lambda x, w: ad.linear(x, w), [T(sx, 1), T(sw, 2)])
 
 
 def test_einsum_gradcheck_including_spatial_embedding():
     f, k = T((2, 3, 4, 5), 1), T((3, 4, 5, 2), 2)  # features (B,H,W,C), kernel (H,W,C,K)
-    assert nn.gradcheck(lambda f, k: nn.einsum("bhwc,hwck->bck", f, k).reshape(2, 10), [f, k])
-    assert nn.gradcheck(lambda a, b: nn.einsum("ij,jk->ik", a, b), [T((3, 4), 3), T((4, 2), 4)])
-    assert nn.gradcheck(lambda a: nn.einsum("ij->i", a), [T((3, 4), 5)])
-    assert nn.gradcheck(lambda a, b: nn.einsum("ij,k->ik", a, b), [T((3, 4), 6), T((2,), 7)])
+    assert ad.gradcheck(lambda f, k: ad.einsum("bhwc,hwck->bck", f, k).reshape(2, 10), [f, k])
+    assert ad.gradcheck(lambda a, b: ad.einsum("ij,jk->ik", a, b), [T((3, 4), 3), T((4, 2), 4)])
+    assert ad.gradcheck(lambda a: ad.einsum("ij->i", a), [T((3, 4), 5)])
+    assert ad.gradcheck(lambda a, b: ad.einsum("ij,k->ik", a, b), [T((3, 4), 6), T((2,), 7)])
     with pytest.raises(ValueError, match="einsum"):
-        nn.einsum("ii->i", T((3, 3)))
+        ad.einsum("ii->i", T((3, 3)))
 
 
 def test_shape_mismatch_names_op_and_both_shapes():
-    a, b = nn.Tensor(np.ones((3, 4))), nn.Tensor(np.ones((5, 6)))
+    a, b = ad.Tensor(np.ones((3, 4))), ad.Tensor(np.ones((5, 6)))
     for fn, name in [(lambda: a + b, "add"), (lambda: a * b, "mul"), (lambda: a @ b, "matmul"),
-                     (lambda: nn.linear(a, b), "linear"), (lambda: a - b, "sub")]:
+                     (lambda: ad.linear(a, b), "linear"), (lambda: a - b, "sub")]:
         with pytest.raises(ValueError) as err:
             fn()
         assert name in str(err.value) and "(3, 4)" in str(err.value) and "(5, 6)" in str(err.value)
@@ -186,16 +187,16 @@ def test_shape_mismatch_names_op_and_both_shapes():
 
 @pytest.mark.parametrize("sx,sg", [((4, 6), (6,)), ((3, 4, 6), (3, 1, 6)), ((3, 4, 6), (6,))])
 def test_layer_norm_gradcheck(sx, sg):
-    assert nn.gradcheck(nn.layer_norm, [T(sx, 1), T(sg, 2), T(sg, 3)])
+    assert ad.gradcheck(ad.layer_norm, [T(sx, 1), T(sg, 2), T(sg, 3)])
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
 @pytest.mark.parametrize("sx,sg", [((4, 6), (6,)), ((3, 4, 6), (3, 1, 6))])
 def test_fused_layer_norm_activation_gradcheck_and_matches_separate_ops(sx, sg, activation):
     x, g, b = T(sx, 1), T(sg, 2, 0.5, 1.5), T(sg, 3)
-    assert nn.gradcheck(lambda x, g, b: nn.layer_norm(x, g, b, activation=activation), [x, g, b])
-    act = nn.tanh if activation == "tanh" else nn.relu
-    fused, separate = nn.layer_norm(x, g, b, activation=activation), act(nn.layer_norm(x, g, b))
+    assert ad.gradcheck(lambda x, g, b: ad.layer_norm(x, g, b, activation=activation), [x, g, b])
+    act = ad.tanh if activation == "tanh" else ad.relu
+    fused, separate = ad.layer_norm(x, g, b, activation=activation), act(ad.layer_norm(x, g, b))
     assert np.allclose(fused.data, separate.data)
     w = np.random.default_rng(0).standard_normal(sx)
     grads = []
@@ -207,23 +208,23 @@ def test_fused_layer_norm_activation_gradcheck_and_matches_separate_ops(sx, sg, 
     for a, c in zip(*grads):
         assert np.allclose(a, c)
     with pytest.raises(ValueError, match="activation"):
-        nn.layer_norm(x, g, b, activation="gelu")
+        ad.layer_norm(x, g, b, activation="gelu")
 
 
 def test_layer_norm_normalises():
-    y = nn.layer_norm(T((5, 8), 1, -3, 9), nn.Tensor(np.ones(8)), nn.Tensor(np.zeros(8))).data
+    y = ad.layer_norm(T((5, 8), 1, -3, 9), ad.Tensor(np.ones(8)), ad.Tensor(np.zeros(8))).data
     assert np.allclose(y.mean(-1), 0) and np.allclose(y.std(-1), 1, atol=1e-4)
 
 
 @pytest.mark.parametrize("k,stride,padding", [(3, 1, 0), (3, 2, 1), (1, 1, 0), (2, 2, 0)])
 def test_conv2d_gradcheck(k, stride, padding):
-    assert nn.gradcheck(lambda x, w, b: nn.conv2d(x, w, b, stride, padding),
+    assert ad.gradcheck(lambda x, w, b: ad.conv2d(x, w, b, stride, padding),
                         [T((2, 5, 5, 2), 1), T((k, k, 2, 3), 2), T((3,), 3)])
 
 
 def test_conv2d_matches_direct_loop():
     x, w = T((1, 4, 5, 2), 1, grad=False), T((3, 3, 2, 3), 2, grad=False)
-    y = nn.conv2d(x, w, stride=1, padding=1).data
+    y = ad.conv2d(x, w, stride=1, padding=1).data
     xp = np.pad(x.data, ((0, 0), (1, 1), (1, 1), (0, 0)))
     expect = np.zeros((1, 4, 5, 3))
     for i in range(4):
@@ -234,27 +235,27 @@ def test_conv2d_matches_direct_loop():
 
 def test_pooling_and_group_norm_gradcheck():
     x = T((2, 4, 4, 3), 1)
-    assert nn.gradcheck(lambda x: nn.max_pool2d(x, 2), [x])
-    assert nn.gradcheck(lambda x: nn.max_pool2d(x, 3, stride=2, padding=1), [x])
-    assert nn.gradcheck(lambda x: nn.avg_pool2d(x, 2), [x])
-    assert nn.gradcheck(lambda x, g, b: nn.group_norm(x, 3, g, b), [T((2, 3, 3, 6), 1), T((6,), 2), T((6,), 3)])
+    assert ad.gradcheck(lambda x: ad.max_pool2d(x, 2), [x])
+    assert ad.gradcheck(lambda x: ad.max_pool2d(x, 3, stride=2, padding=1), [x])
+    assert ad.gradcheck(lambda x: ad.avg_pool2d(x, 2), [x])
+    assert ad.gradcheck(lambda x, g, b: ad.group_norm(x, 3, g, b), [T((2, 3, 3, 6), 1), T((6,), 2), T((6,), 3)])
     with pytest.raises(ValueError, match="group_norm"):
-        nn.group_norm(T((1, 2, 2, 5)), 2, T((5,)), T((5,)))
+        ad.group_norm(T((1, 2, 2, 5)), 2, T((5,)), T((5,)))
 
 
 # ---------------------------------------------------------------- the engine
 
 def test_node_reuse_accumulates():
-    a = nn.Tensor(np.array([1.5, -2.0]), requires_grad=True)
+    a = ad.Tensor(np.array([1.5, -2.0]), requires_grad=True)
     b = a + a
     c = b * b  # c = 4 a^2, dc/da = 8 a
     c.sum().backward()
     assert np.allclose(a.grad, 8 * a.data)
-    assert nn.gradcheck(lambda a: (a + a) * (a + a), [T((3,))])
+    assert ad.gradcheck(lambda a: (a + a) * (a + a), [T((3,))])
 
 
 def test_upstream_gradient_is_not_mutated():
-    a, b = nn.Tensor(np.ones(3), requires_grad=True), nn.Tensor(np.ones(3), requires_grad=True)
+    a, b = ad.Tensor(np.ones(3), requires_grad=True), ad.Tensor(np.ones(3), requires_grad=True)
     s = a + b  # a and b receive the very same gradient array
     out = s * 1.0 + a * 2.0  # a then gets a second contribution
     out.sum().backward()
@@ -262,14 +263,14 @@ def test_upstream_gradient_is_not_mutated():
 
 
 def test_backward_twice_accumulates_without_corrupting_siblings():
-    a, b = nn.Tensor(np.ones(2), requires_grad=True), nn.Tensor(np.ones(2), requires_grad=True)
+    a, b = ad.Tensor(np.ones(2), requires_grad=True), ad.Tensor(np.ones(2), requires_grad=True)
     (a + b).sum().backward()
     (a * 3.0 + b).sum().backward()
     assert np.allclose(a.grad, 4.0) and np.allclose(b.grad, 2.0)
 
 
 def test_deep_chain_has_no_recursion_limit():
-    x = nn.Tensor(np.array([1.0]), requires_grad=True)
+    x = ad.Tensor(np.array([1.0]), requires_grad=True)
     y = x
     for _ in range(10_000):
         y = y * 1.0001
@@ -278,8 +279,8 @@ def test_deep_chain_has_no_recursion_limit():
 
 
 def test_no_grad_and_detach_build_no_graph():
-    x = nn.Tensor(np.ones(3), requires_grad=True)
-    with nn.no_grad():
+    x = ad.Tensor(np.ones(3), requires_grad=True)
+    with ad.no_grad():
         y = x * 2.0
     assert not y.requires_grad and y._parents == ()
     z = (x * 2.0).detach() * x
@@ -288,7 +289,7 @@ def test_no_grad_and_detach_build_no_graph():
 
 
 def test_backward_needs_scalar_or_grad():
-    x = nn.Tensor(np.ones(3), requires_grad=True)
+    x = ad.Tensor(np.ones(3), requires_grad=True)
     with pytest.raises(ValueError, match="scalar"):
         (x * 2.0).backward()
     with pytest.raises(ValueError, match="shape"):
@@ -296,14 +297,14 @@ def test_backward_needs_scalar_or_grad():
 
 
 def test_float32_by_default_float64_kept():
-    assert nn.Tensor([1, 2]).dtype == np.float32
-    assert nn.Tensor(np.zeros(2)).dtype == np.float64
-    assert (nn.Tensor(np.zeros(2, np.float32)) * 2.0).dtype == np.float32
+    assert ad.Tensor([1, 2]).dtype == np.float32
+    assert ad.Tensor(np.zeros(2)).dtype == np.float64
+    assert (ad.Tensor(np.zeros(2, np.float32)) * 2.0).dtype == np.float32
 
 
 def test_requires_grad_is_decided_when_the_graph_is_built():
-    w = nn.Parameter(np.ones(3, np.float32))
-    x = nn.Tensor(np.full(3, 2.0, np.float32), requires_grad=True)
+    w = ad.Parameter(np.ones(3, np.float32))
+    x = ad.Tensor(np.full(3, 2.0, np.float32), requires_grad=True)
     w.requires_grad = False  # frozen while the graph is built (as the critic in the actor loss)
     y = (w * x).sum()
     w.requires_grad = True  # unfrozen before backward: w must still get nothing
@@ -311,39 +312,25 @@ def test_requires_grad_is_decided_when_the_graph_is_built():
     assert w.grad is None and np.allclose(x.grad, 1.0)
 
 
-def test_float32_graph_keeps_float32_gradients():
-    net = nn.EnsembleMLP(2, [3, 4, 1], np.random.default_rng(0))
-    x = nn.Tensor(np.ones((5, 3), np.float32), requires_grad=True)
-    h = net(x)
-    loss = (nn.square(h - 1.0).mean() + h.max() * 0.5 + nn.log_softmax(h, axis=1).sum() * 1e-3
-            + nn.minimum(h, h * 0.5).sum() + nn.maximum(h, 0.0).mean() + nn.clip(h, -1, 1).sum())
-    loss.backward()
-    assert loss.dtype == np.float32 and x.grad.dtype == np.float32 and h.grad.dtype == np.float32
-    assert all(p.grad.dtype == np.float32 for p in net.parameters())
-    minimum_ties = nn.Tensor(np.ones(2, np.float32), requires_grad=True)
-    nn.minimum(minimum_ties, np.ones(2, np.float32)).sum().backward()
-    assert minimum_ties.grad.dtype == np.float32 and np.allclose(minimum_ties.grad, 0.5)
-
-
 def test_threaded_paths_match_and_gradcheck(monkeypatch):
     from minihil import optim
     monkeypatch.setattr(optim, "MIN_PARALLEL_SIZE", 0)  # split even tiny arrays over threads
     monkeypatch.setattr(optim, "THREADS", 3)
-    assert nn.gradcheck(nn.tanh, [T((5, 7), 1)])
-    assert nn.gradcheck(nn.layer_norm, [T((3, 5, 6), 1), T((3, 1, 6), 2), T((3, 1, 6), 3)])
-    assert nn.gradcheck(nn.layer_norm, [T((5, 6), 1), T((6,), 2), T((6,), 3)])
-    assert nn.gradcheck(lambda x, g, b: nn.layer_norm(x, g, b, activation="tanh"),
+    assert ad.gradcheck(ad.tanh, [T((5, 7), 1)])
+    assert ad.gradcheck(ad.layer_norm, [T((3, 5, 6), 1), T((3, 1, 6), 2), T((3, 1, 6), 3)])
+    assert ad.gradcheck(ad.layer_norm, [T((5, 6), 1), T((6,), 2), T((6,), 3)])
+    assert ad.gradcheck(lambda x, g, b: ad.layer_norm(x, g, b, activation="tanh"),
                         [T((3, 5, 6), 1), T((3, 1, 6), 2), T((3, 1, 6), 3)])
-    x = nn.Tensor(np.random.default_rng(0).standard_normal((4, 9, 8)).astype(np.float32))
-    g, b = nn.Tensor(np.ones((4, 1, 8), np.float32)), nn.Tensor(np.zeros((4, 1, 8), np.float32))
-    threaded = nn.layer_norm(x, g, b).data
+    x = ad.Tensor(np.random.default_rng(0).standard_normal((4, 9, 8)).astype(np.float32))
+    g, b = ad.Tensor(np.ones((4, 1, 8), np.float32)), ad.Tensor(np.zeros((4, 1, 8), np.float32))
+    threaded = ad.layer_norm(x, g, b).data
     monkeypatch.setattr(optim, "THREADS", 1)
-    assert np.allclose(threaded, nn.layer_norm(x, g, b).data, atol=1e-6)
+    assert np.allclose(threaded, ad.layer_norm(x, g, b).data, atol=1e-6)
 
 
 def test_no_grad_is_per_thread():
     import threading
-    x = nn.Tensor(np.ones(2), requires_grad=True)
+    x = ad.Tensor(np.ones(2), requires_grad=True)
     inside, other = threading.Event(), {}
 
     def learner():
@@ -351,17 +338,17 @@ def test_no_grad_is_per_thread():
         other["y"] = x * 2.0  # built while the main thread is inside no_grad()
     t = threading.Thread(target=learner)
     t.start()
-    with nn.no_grad():
+    with ad.no_grad():
         inside.set()
         t.join()
     assert other["y"].requires_grad
 
 
 def test_conv_and_layer_norm_shape_errors_name_the_op_and_shapes():
-    x = nn.Tensor(np.ones((1, 5, 5, 3)))
+    x = ad.Tensor(np.ones((1, 5, 5, 3)))
     with pytest.raises(ValueError, match=r"conv2d.*\(1, 5, 5, 3\).*\(3, 3, 2, 4\)"):
-        nn.conv2d(x, nn.Tensor(np.ones((3, 3, 2, 4))))
+        ad.conv2d(x, ad.Tensor(np.ones((3, 3, 2, 4))))
     with pytest.raises(ValueError, match="too small"):
-        nn.conv2d(x, nn.Tensor(np.ones((7, 7, 3, 4))))
+        ad.conv2d(x, ad.Tensor(np.ones((7, 7, 3, 4))))
     with pytest.raises(ValueError, match=r"layer_norm.*\(2, 6\).*\(5,\)"):
-        nn.layer_norm(nn.Tensor(np.ones((2, 6))), nn.Tensor(np.ones(5)), nn.Tensor(np.zeros(5)))
+        ad.layer_norm(ad.Tensor(np.ones((2, 6))), ad.Tensor(np.ones(5)), ad.Tensor(np.zeros(5)))
