@@ -26,7 +26,13 @@ import time
 import typing
 from dataclasses import dataclass
 
-import numpy as np
+# One BLAS thread unless the user chose: on this shared 2-core machine one RLPD update took
+# 148 ms with one OpenBLAS thread and 2453 ms with the default two (threads spin while the env
+# and other jobs hold the cores). Effective only when numpy is not imported yet, as with -m.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402  (after the thread setting)
 
 from minihil.actor import EVAL_SEED_BASE  # evaluation seeds are EVAL_SEED_BASE + i
 
