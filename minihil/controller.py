@@ -24,6 +24,7 @@ seconds. Twists and wrenches are ordered (linear, angular). Quaternions are w-x-
 import ctypes
 import glob
 import hashlib
+import math
 import os
 from dataclasses import dataclass
 from typing import Optional, Sequence, Union
@@ -361,6 +362,27 @@ class Controller:
         if w.shape != (6,) or not np.all(np.isfinite(w)):
             raise ValueError(f"set_wrench expects a finite (6,) array (force, torque), got shape {w.shape}")
         self._wrench_ff[:] = w
+
+    # Fast paths for the environment's own 10 Hz calls. The checks above (asarray, shapes,
+    # isfinite) cost more than the assignment itself, and Env.step already validated the user's
+    # action, from which it computes pos/quat/wrench with finite arithmetic. These two skip the
+    # checks but store exactly the same numbers as the checked setters.
+    def set_impedance_target_unchecked(self, pos: np.ndarray, quat: np.ndarray) -> None:
+        """:meth:`set_impedance_target` for trusted float64 arrays pos (3,), quat (4,): no shape
+        or finiteness checks, the same normalisation (a zero or NaN quat still raises)."""
+        n = math.sqrt(quat @ quat)     # == np.linalg.norm(quat), the same rounding
+        if not n >= se3._EPS:
+            self.set_impedance_target(pos, quat)   # raises the checked setter's ValueError
+            return
+        self._target[:3] = pos
+        self._target[3:] = quat
+        self._target[3:] /= n
+        if self._target[3] < 0:        # w >= 0, as se3.quat_normalize
+            self._target[3:] *= -1.0
+
+    def set_wrench_unchecked(self, wrench: np.ndarray) -> None:
+        """:meth:`set_wrench` for a trusted float64 (6,) array: no checks."""
+        self._wrench_ff[:] = wrench
 
     def hold_current_pose(self) -> None:
         """Target = the site's current pose (kinematics recomputed from qpos), and zero wrench."""
