@@ -283,8 +283,10 @@ def _quat(R):
     The same value as ``se3.mat_to_quat`` (tests check it) at a tenth of the cost; env.step
     calls it every step, so it matters here (see benchmarks/bench_env.py)."""
     q = np.empty(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R).ravel())
-    return q if q[0] >= 0 else -q
+    mujoco.mju_mat2Quat(q, R.reshape(9) if R.flags.c_contiguous else np.ascontiguousarray(R).reshape(9))
+    if q[0] < 0:
+        q *= -1.0
+    return q
 
 
 def _flip_params(q_home):
@@ -346,8 +348,13 @@ class Env:
         params = _flip_params(self.q_home) if task == "flip" else _insert_params(self.q_home)
         self.controller = Controller(m, self.data, "tcp", N_ARM, params, backend=backend)
         self._site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tcp")
+        # Views into data (they follow every mj_forward; never written here): the hot path of
+        # step() reads the tcp pose through them instead of copying it several times per step.
+        self._tcp_pos = self.data.site_xpos[self._site]               # (3,) m, world
+        self._tcp_R = self.data.site_xmat[self._site].reshape(3, 3)   # (3, 3), world
         self._rng = np.random.default_rng(seed)
         self._vel6 = np.zeros(6)
+        self._vel6_world = np.zeros(6)
         self._t = None                       # step counter; None until the first reset
         self._p0, self._R0 = np.zeros(3), np.eye(3)
         if task == "flip":
@@ -360,11 +367,16 @@ class Env:
             self._ft = (m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")],
                         m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_torque")])
             self._ft_bias = np.zeros(6)
+            # The force and torque sensors are declared together, so their 6 values are adjacent.
+            assert self._ft[1] == self._ft[0] + 3
             self._ref_pos, self._ref_quat = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])
             self._box_lo = np.array(SLOT_POS) + [-INSERT_BOX_XY, -INSERT_BOX_XY, INSERT_BOX_Z[0]]
             self._box_hi = np.array(SLOT_POS) + [INSERT_BOX_XY, INSERT_BOX_XY, INSERT_BOX_Z[1]]
             self._down = np.array([0.0, 0.0, 1.0, 0.0])      # tool pointing down: R = diag(-1, 1, -1)
             self._down_inv = np.array([0.0, 0.0, -1.0, 0.0])
+            # scratch for _apply_insert (MuJoCo's mju_* functions write into given arrays)
+            self._buf3, self._buf3b = np.empty(3), np.empty(3)
+            self._buf4a, self._buf4b, self._buf9 = np.empty(4), np.empty(4), np.empty(9)
             self.action_space = Box((6,), np.float32, -1.0, 1.0)
         # Cameras: one renderer, reused for every camera and step; none at all in state mode.
         self.cameras = tuple(cameras) if cameras is not None else ("wrist", "side")
@@ -452,8 +464,11 @@ class Env:
         self.controller.run(N_SUBSTEPS)
         mujoco.mj_forward(self.model, self.data)  # derived quantities for the state after the step
         self._t += 1
-        success = self._success()
-        dropped = self.task == "flip" and self._dropped()
+        if self.task == "flip":
+            rel = self._flip_relative()           # once per step, shared by both checks
+            success, dropped = self._success(rel), self._dropped(rel)
+        else:
+            success, dropped = self._success(), False
         truncated = self._t >= self.max_steps and not (success or dropped)   # time limit only
         info = {"success": success}
         if self.task == "flip":
@@ -496,30 +511,41 @@ class Env:
     # -- observations ----------------------------------------------------------------------------
     def _observe(self):
         m, d = self.model, self.data
-        p, R = self.tcp_pose_world()
+        p, R = self._tcp_pos, self._tcp_R        # views, read only
         # Ego-centric pose T_{b0}^{-1} T_{bt} (HIL-SERL appendix), written out for speed; it equals
         # se3.relative_transform(T_b0, T_bt) (tests/test_env.py checks).
-        rel_p, rel_q = self._R0.T @ (p - self._p0), _quat(self._R0.T @ R)
+        # Each entry is a fresh float32 array (the caller may keep it); assigning float64 into
+        # it rounds exactly like .astype(np.float32).
+        tcp_pose = np.empty(7, np.float32)
+        tcp_pose[:3] = self._R0.T @ (p - self._p0)
+        tcp_pose[3:] = _quat(self._R0.T @ R)
         # MuJoCo gives (angular, linear) in the site frame; we use (v, w) like the twists.
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self._site, self._vel6, 1)
-        obs = {"tcp_pose": np.concatenate([rel_p, rel_q]).astype(np.float32),
-               "tcp_vel": self._vel6[[3, 4, 5, 0, 1, 2]].astype(np.float32)}
+        tcp_vel = np.empty(6, np.float32)
+        tcp_vel[:3], tcp_vel[3:] = self._vel6[3:], self._vel6[:3]
+        obs = {"tcp_pose": tcp_pose, "tcp_vel": tcp_vel}
         if self.task == "flip":
             obs["q"] = d.qpos[:N_ARM].astype(np.float32)
             obs["dq"] = d.qvel[:N_ARM].astype(np.float32)
             if self.obs_mode == "state":
                 # Position, then the object's x and z axes, all in the tcp frame: a continuous
                 # rotation representation (a quaternion's sign jumps near the 180 deg of a flip).
-                obj_p, obj_R = self._obj_world()
+                obj_p, obj_R = d.xpos[self._obj], d.xmat[self._obj].reshape(3, 3)   # views
                 obj_R = R.T @ obj_R
-                obs["object_pose"] = np.concatenate([R.T @ (obj_p - p), obj_R[:, 0], obj_R[:, 2]]).astype(np.float32)
+                object_pose = np.empty(9, np.float32)
+                object_pose[:3] = R.T @ (obj_p - p)
+                object_pose[3:6], object_pose[6:] = obj_R[:, 0], obj_R[:, 2]
+                obs["object_pose"] = object_pose
         else:
-            ft = (self._raw_ft() - self._ft_bias).astype(np.float32)
+            f = self._ft[0]
+            ft = (d.sensordata[f:f + 6] - self._ft_bias).astype(np.float32)   # force, torque
             obs["tcp_force"], obs["tcp_torque"] = ft[:3], ft[3:]
             if self.obs_mode == "state":
                 b = self._slot_bottom
-                tp, tq = R.T @ (d.site_xpos[b] - p), _quat(R.T @ d.site_xmat[b].reshape(3, 3))
-                obs["target_pose"] = np.concatenate([tp, tq]).astype(np.float32)
+                target_pose = np.empty(7, np.float32)
+                target_pose[:3] = R.T @ (d.site_xpos[b] - p)
+                target_pose[3:] = _quat(R.T @ d.site_xmat[b].reshape(3, 3))
+                obs["target_pose"] = target_pose
         for name, cam in zip(self.cameras if self._renderer else (), self._cam_ids):
             self._renderer.update_scene(d, camera=cam)
             obs[name] = self._renderer.render()
@@ -546,27 +572,31 @@ class Env:
 
     def _apply_flip(self, a):
         """Action (F_x, F_z, tau_y) in the tcp frame, normalised -> world-frame feedforward wrench."""
-        p, R = self.tcp_pose_world()
+        p, R = self._tcp_pos, self._tcp_R        # views, read only
         f_b = np.array([a[0] * FLIP_F_MAX, 0.0, a[1] * FLIP_F_MAX])   # N, tcp frame
         tau_b = np.array([0.0, a[2] * FLIP_TAU_MAX, 0.0])              # N m, tcp frame
         f = R @ f_b                                                     # N, world frame
         # Safety box: outside it, a force that would push the pan further out is dropped.
         out = p - self._p0
         f[(out > FLIP_BOX) & (f > 0) | (out < -FLIP_BOX) & (f < 0)] = 0.0
-        self.controller.set_wrench(np.concatenate([f, R @ tau_b]))
+        # The action was validated in step(), so skip the setter's re-validation.
+        self.controller.set_wrench_unchecked(np.concatenate([f, R @ tau_b]))
 
     def _flip_relative(self):
         """Object position in the tcp frame (3,), cos(normal angle), relative speed m/s."""
-        p, R = self.tcp_pose_world()
-        obj_p, obj_R = self._obj_world()
-        vel = np.empty(6)   # (angular, linear), world frame
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._site, vel, 0)
-        v_obj = self.data.qvel[self._obj_dof:self._obj_dof + 3]
-        return R.T @ (obj_p - p), float(obj_R[:, 2] @ R[:, 2]), float(np.linalg.norm(v_obj - vel[3:]))
+        d = self.data
+        p, R = self._tcp_pos, self._tcp_R                                  # views, read only
+        obj_p, obj_R = d.xpos[self._obj], d.xmat[self._obj].reshape(3, 3)  # views, read only
+        vel = self._vel6_world   # (angular, linear), world frame
+        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._site, vel, 0)
+        dv = d.qvel[self._obj_dof:self._obj_dof + 3] - vel[3:]            # m/s
+        # sqrt(dv . dv) is np.linalg.norm(dv) (same rounding) without its overhead on 3 numbers
+        return R.T @ (obj_p - p), float(obj_R[:, 2] @ R[:, 2]), math.sqrt(dv @ dv)
 
-    def _dropped(self):
-        rel, _, _ = self._flip_relative()
-        return bool(rel[2] < -FLIP_DROP_HEIGHT)
+    def _dropped(self, rel=None):
+        """rel: a _flip_relative() result for the current state, or None to compute it."""
+        rel_p, _, _ = self._flip_relative() if rel is None else rel
+        return bool(rel_p[2] < -FLIP_DROP_HEIGHT)
 
     # -- insert --------------------------------------------------------------------------------
     def _solve_ik(self, pos, R, iters=100):
@@ -614,21 +644,21 @@ class Env:
         R v + w_s x (p_ref - p), and the reference frame turns by w_s dt. That is
         exp([V_s] dt) T_ref exactly in rotation and to first order in position (under 0.2 mm per
         step at full speed); tests/test_env.py checks it against se3."""
-        p, R = self.tcp_pose_world()
+        p, R = self._tcp_pos, self._tcp_R                           # views, read only
         v_b, w_b = a[:3] * INSERT_V_MAX, a[3:] * INSERT_W_MAX      # m/s, rad/s, tcp frame
-        w_s, w_x_r = R @ w_b, np.empty(3)                          # rad/s, base frame
+        w_s, w_x_r = R @ w_b, self._buf3b                          # rad/s, base frame
         mujoco.mju_cross(w_x_r, w_s, self._ref_pos - p)
         ref_pos = self._ref_pos + (R @ v_b + w_x_r) * self.dt
         # exp(w_s dt) * q_ref == q_ref * exp(R_ref^T w_s dt); MuJoCo integrates the local form.
-        R_ref = np.empty(9)
+        R_ref = self._buf9
         mujoco.mju_quat2Mat(R_ref, self._ref_quat)
         ref_quat = self._ref_quat.copy()
         mujoco.mju_quatIntegrate(ref_quat, R_ref.reshape(3, 3).T @ w_s, self.dt)
         # Anti-windup: a reference pushed into a wall stops a leash's length from the tcp, so
         # the policy need not undo seconds of pushing (the controller's own limit bounds force).
         lin, ang = INSERT_REF_LEASH
-        self._ref_pos = p + np.minimum(np.maximum(ref_pos - p, -lin), lin)
-        q, q_inv, q_err, e = _quat(R), np.empty(4), np.empty(4), np.empty(3)
+        ref_pos = p + np.minimum(np.maximum(ref_pos - p, -lin), lin)
+        q, q_inv, q_err, e = _quat(R), self._buf4a, self._buf4b, self._buf3
         mujoco.mju_negQuat(q_inv, q)
         mujoco.mju_mulQuat(q_err, ref_quat, q_inv)          # reference relative to the tcp, base axes
         mujoco.mju_quat2Vel(e, q_err, 1.0)                   # as a rotation vector, rad
@@ -637,15 +667,18 @@ class Env:
             mujoco.mju_axisAngle2Quat(q_err, e / n, ang)
             mujoco.mju_mulQuat(ref_quat, q_err, q)
         # Safety box around the slot (position, and tilt/yaw from pointing straight down).
-        self._ref_pos = np.minimum(np.maximum(self._ref_pos, self._box_lo), self._box_hi)
+        self._ref_pos = np.minimum(np.maximum(ref_pos, self._box_lo), self._box_hi)
         mujoco.mju_mulQuat(q_err, ref_quat, self._down_inv)  # reference relative to "down"
         mujoco.mju_quat2Vel(e, q_err, 1.0)
         n = math.sqrt(e @ e)
         if n > INSERT_BOX_ROT:
             mujoco.mju_axisAngle2Quat(q_err, e / n, INSERT_BOX_ROT)
             mujoco.mju_mulQuat(ref_quat, q_err, self._down)
-        self._ref_quat = ref_quat if ref_quat[0] >= 0 else -ref_quat
-        self.controller.set_impedance_target(self._ref_pos, self._ref_quat)
+        if ref_quat[0] < 0:
+            ref_quat *= -1.0
+        self._ref_quat = ref_quat
+        # ref_pos/ref_quat are finite (step() validated the action), so skip the setter's checks.
+        self.controller.set_impedance_target_unchecked(self._ref_pos, self._ref_quat)
 
     def _raw_ft(self):
         """Wrist force (N) and torque (N m) in the tcp frame's axes, (6,)."""
@@ -657,12 +690,13 @@ class Env:
         return self.data.site_xpos[self._site] - self.data.site_xpos[self._slot_bottom]
 
     # -- success ---------------------------------------------------------------------------------
-    def _success(self):
+    def _success(self, rel=None):
         """Ground truth. flip: the object turned over (normals opposite within ~25 deg), inside
         the pan's walls, near its floor and at rest relative to it. insert: the peg tip within
-        3 mm of the slot bottom and inside the slot opening."""
+        3 mm of the slot bottom and inside the slot opening. rel: flip only, a _flip_relative()
+        result for the current state (None: compute it)."""
         if self.task == "flip":
-            rel, cos, speed = self._flip_relative()
+            rel, cos, speed = self._flip_relative() if rel is None else rel
             return bool(cos < FLIP_FLIPPED_COS and abs(rel[0]) < PAN_HALF and abs(rel[1]) < PAN_HALF
                         and -0.005 < rel[2] < 0.03 and speed < FLIP_REST_SPEED)
         e = self._insert_tip_in_slot()
