@@ -6,6 +6,17 @@ For every step we also time the bare physics of the same step on a copy of the s
 (time of env.step) / (that bare time) is the cost of the controller, the observations and the
 Python around them; the last line prints the largest ratio over tasks and modes (target <= 1.5).
 
+The ratio is total env time / total bare time. On a shared machine it is noisy: another job's
+time slice lands on one side of a pair, and the same code measured 1.78 at load 4.4 and
+1.24-1.33 at load 2.6 (12 Dec 2026); compare runs taken side by side, at the same load. The
+median of the paired per-step ratios is printed as well: it ignores such spikes, but weighs a
+cheap free-flight step as much as a costly contact step, so it is not the same quantity.
+
+The bare replay holds the controls of the step's last tick (no controller), so its trajectory
+drifts from the env's; it still makes as many contacts and solver iterations per tick as the
+env (measured over 300 random steps: insert 0.06 vs 0.05 contacts, flip 1.95 vs 1.83), so it
+is not cheaper for that reason.
+
     python benchmarks/bench_env.py [--steps 300] [--image-size 64] [--seed 0]
 """
 import minihil.env as E  # first: sets MUJOCO_GL=egl before mujoco is imported
@@ -37,7 +48,7 @@ def parse_settings() -> Settings:
 
 
 def bench(task: str, mode: str, s: Settings):
-    """-> (env steps per second, env time / bare physics-and-render time)."""
+    """-> (env steps per second, total env / total bare time, median per-step env / bare time)."""
     env = E.make(task, obs=mode, image_size=s.image_size)
     m = env.model
     bare = mujoco.MjData(m)
@@ -46,13 +57,13 @@ def bench(task: str, mode: str, s: Settings):
     renderer = mujoco.Renderer(m, s.image_size, s.image_size) if mode == "pixels" else None
     rng = np.random.default_rng(s.seed)
     env.reset(seed=s.seed)
-    t_env = t_bare = 0.0
-    for _ in range(s.steps):
+    t_env, t_bare = np.zeros(s.steps), np.zeros(s.steps)   # s per step, paired
+    for i in range(s.steps):
         action = env.action_space.sample(rng)
         mujoco.mj_getState(m, env.data, state, spec)
         t0 = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(action)
-        t_env += time.perf_counter() - t0
+        t_env[i] = time.perf_counter() - t0
         # the same step's bare cost, from the same state (controls as last applied)
         mujoco.mj_setState(m, bare, state, spec)
         t0 = time.perf_counter()
@@ -62,26 +73,27 @@ def bench(task: str, mode: str, s: Settings):
             for cam in env.cameras:
                 renderer.update_scene(bare, camera=cam)
                 renderer.render()
-        t_bare += time.perf_counter() - t0
+        t_bare[i] = time.perf_counter() - t0
         if terminated or truncated:
             env.reset()
     env.close()
     if renderer is not None:
         renderer.close()
-    return s.steps / t_env, t_env / t_bare
+    return s.steps / t_env.sum(), t_env.sum() / t_bare.sum(), float(np.median(t_env / t_bare))
 
 
 def main():
     s = parse_settings()
     print(f"# {s.steps} random-action steps per line; pixels = cameras wrist + side at "
           f"{s.image_size}x{s.image_size}; seed {s.seed}")
-    ratios = {}
+    ratios, medians = {}, {}
     for task in E.TASKS:
         for mode in ("state", "pixels"):
-            rate, ratios[task, mode] = bench(task, mode, s)
+            rate, ratios[task, mode], medians[task, mode] = bench(task, mode, s)
             print(f"steps/s {task} {mode}: {rate:.0f}")
     for (task, mode), ratio in ratios.items():
-        print(f"# env/physics {task} {mode}: {ratio:.2f}")
+        print(f"# env/physics {task} {mode}: {ratio:.2f} (median of per-step ratios "
+              f"{medians[task, mode]:.2f})")
     print(f"env/physics cost ratio: {max(ratios.values()):.2f}")
 
 
