@@ -426,3 +426,26 @@ def test_missing_or_stale_extension_says_how_to_rebuild(monkeypatch):
     monkeypatch.delattr(minihil, "_controller", raising=False)
     with pytest.raises(ImportError, match=r"missing.*pip install -e \."):
         C.load_extension()
+
+
+def test_unchecked_setters_store_exactly_what_the_checked_ones_do(arm_model):
+    """The env's fast path (no input checks) must not change a single bit of the reference."""
+    rng = np.random.default_rng(3)
+    checked = C.Controller(arm_model, home_data(arm_model), "tcp", N_ARM)
+    fast = C.Controller(arm_model, home_data(arm_model), "tcp", N_ARM)
+    for _ in range(50):
+        pos, quat, wrench = rng.normal(size=3), rng.normal(size=4), rng.normal(size=6)
+        checked.set_impedance_target(pos, quat)
+        fast.set_impedance_target_unchecked(pos, quat)
+        checked.set_wrench(wrench)
+        fast.set_wrench_unchecked(wrench)
+        assert checked._target.tobytes() == fast._target.tobytes()
+        assert checked._wrench_ff.tobytes() == fast._wrench_ff.tobytes()
+    assert fast._target[3] >= 0.0
+    # a zero (or NaN) quaternion is still refused, and the old reference kept
+    before = fast.target()
+    for bad in (np.zeros(4), np.full(4, np.nan)):
+        with pytest.raises(ValueError):
+            fast.set_impedance_target_unchecked(np.zeros(3), bad)
+    for a, b in zip(before, fast.target()):
+        np.testing.assert_array_equal(a, b)

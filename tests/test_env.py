@@ -357,3 +357,26 @@ def test_box_space():
         Box((2,), np.float32, 1.0, 0.0)
     with pytest.raises(ValueError, match="finite"):
         Box((2,), np.float32, -np.inf, np.inf).sample(rng)
+
+
+def test_observations_are_fresh_arrays(env):
+    """step() reads the pose through views of MjData; what it returns must not alias them."""
+    obs, _ = env.reset(seed=5)
+    kept = {k: v.copy() for k, v in obs.items()}
+    for _ in range(3):
+        env.step(env.action_space.sample(np.random.default_rng(1)))
+    for k in kept:
+        np.testing.assert_array_equal(obs[k], kept[k], err_msg=k)
+
+
+def test_flip_success_and_drop_checks_agree_with_a_fresh_computation():
+    """step() computes the object's relative state once and shares it; recomputing must agree."""
+    env = E.make("flip")
+    env.reset(seed=2)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        _, reward, terminated, _, info = env.step(rng.uniform(-1, 1, size=3))
+        assert info["success"] == env._success() and info["dropped"] == env._dropped()
+        assert reward == float(info["success"])
+        if terminated:
+            env.reset()
