@@ -21,12 +21,13 @@ is not cheaper for that reason.
 """
 import minihil.env as E  # first: sets MUJOCO_GL=egl before mujoco is imported
 
-import argparse
 import dataclasses
 import time
 
 import mujoco
 import numpy as np
+
+from minihil import cli
 
 
 @dataclasses.dataclass
@@ -40,11 +41,7 @@ class Settings:
 
 
 def parse_settings() -> Settings:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Settings):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=f.type, default=f.default,
-                            help=f"(default {f.default})")
-    return Settings(**vars(parser.parse_args()))
+    return cli.parse_dataclass(Settings, description=__doc__)
 
 
 def bench(task: str, mode: str, s: Settings):

@@ -20,7 +20,6 @@ to the training set and retrains (the paper's extra false-positive / false-negat
 The result is written to ``minihil/weights/classifier_<task>.npz`` by default, where
 ``load_classifier(task)`` (used by ``python -m minihil.train``) finds it.
 """
-import argparse
 import dataclasses
 import datetime
 import json
@@ -31,7 +30,7 @@ import zipfile
 
 import numpy as np
 
-from minihil import nn, vision
+from minihil import cli, nn, vision
 from minihil.spaces import Box
 
 DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist",)}  # the paper: flip "wrist", RAM insertion "wrist_1, wrist_2"
@@ -420,20 +419,10 @@ def load_or_train(task, log=print, **overrides):
 
 
 def parse_args(argv=None):
-    import inspect
-    src = inspect.getsource(ClassifierConfig).splitlines()
-    helps = {line.strip().split(":")[0]: src[i + 1].strip().strip('"') for i, line in enumerate(src)
-             if ":" in line and not line.strip().startswith(('"', "class"))}
-    parser = argparse.ArgumentParser(prog="python -m minihil.classifier", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(ClassifierConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in (bool, "bool"):
-            parser.add_argument(flag, action="store_true", help=helps.get(f.name, ""))
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default, help=helps.get(f.name, ""),
-                                choices={"task": list(DEFAULT_VIEWS), "augment": ["codes", "pixels", "none"]}.get(f.name))
-    return ClassifierConfig(**vars(parser.parse_args(argv)))
+    """``ClassifierConfig`` from the command line (``--help`` lists every field and its default)."""
+    return cli.parse_dataclass(ClassifierConfig, argv, prog="python -m minihil.classifier",
+                               description=__doc__.split("\n\n")[0],
+                               choices={"task": list(DEFAULT_VIEWS), "augment": ["codes", "pixels", "none"]})
 
 
 def main(argv=None):

@@ -18,7 +18,6 @@ that success frames are common enough to learn. The result is written to
 
 Example: ``python -m minihil.pretrain --seed 0`` (about 10 minutes on 2 cores).
 """
-import argparse
 import dataclasses
 import datetime
 import json
@@ -28,7 +27,7 @@ import time
 
 import numpy as np
 
-from minihil import nn, vision
+from minihil import cli, nn, vision
 
 TASKS = ("flip", "insert")
 CAMERAS = ("wrist", "side")
@@ -227,23 +226,9 @@ def run(cfg, argv=None, log=print):
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m minihil.pretrain", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    doc = {f.name: f for f in dataclasses.fields(PretrainConfig)}
-    for name, f in doc.items():
-        parser.add_argument("--" + name.replace("_", "-"), type=type(f.default), default=f.default,
-                            help=_field_doc(name))
-    return PretrainConfig(**vars(parser.parse_args(argv)))
-
-
-def _field_doc(name):
-    """The docstring line under a dataclass field (what --help prints)."""
-    import inspect
-    src = inspect.getsource(PretrainConfig).splitlines()
-    for i, line in enumerate(src):
-        if line.strip().startswith(name + ":"):
-            return src[i + 1].strip().strip('"')
-    return ""
+    """``PretrainConfig`` from the command line (``--help`` lists every field and its default)."""
+    return cli.parse_dataclass(PretrainConfig, argv, prog="python -m minihil.pretrain",
+                               description=__doc__.split("\n\n")[0])
 
 
 def main(argv=None):
