@@ -26,7 +26,6 @@ import json
 import os
 import sys
 import time
-import zipfile
 
 import numpy as np
 
@@ -97,7 +96,7 @@ def save_classifier(path, clf):
     meta = dict(clf.meta, format=CLASSIFIER_FORMAT, views=list(clf.views), threshold=clf.threshold,
                 hidden=clf.hidden, bottleneck_dim=clf.encoder.bottlenecks[0].W.shape[1],
                 backbone_fingerprint=clf.backbone.fingerprint())
-    vision.write_npz(path, meta=np.array(json.dumps(meta)), **clf.state_dict())
+    nn.write_npz(path, dict(meta=np.array(json.dumps(meta)), **clf.state_dict()))
 
 
 def load_classifier(task_or_path, backbone=None):
@@ -107,16 +106,7 @@ def load_classifier(task_or_path, backbone=None):
     another backbone, or its arrays do not fit."""
     path = default_path(task_or_path) if task_or_path in DEFAULT_VIEWS else os.fspath(task_or_path)
     hint = "train one with `python -m minihil.classifier --task <task>`"
-    if not os.path.exists(path):
-        raise ValueError(f"reward classifier {path} not found; {hint}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
-        meta = json.loads(str(arrays.pop("meta")))
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
-        raise ValueError(f"reward classifier {path} is not a readable classifier file ({e}); {hint}") from None
-    if meta.get("format") != CLASSIFIER_FORMAT:
-        raise ValueError(f"{path} has format {meta.get('format')!r}, expected {CLASSIFIER_FORMAT!r}")
+    arrays, meta = vision.read_npz_with_meta(path, "reward classifier", hint, expected_format=CLASSIFIER_FORMAT)
     backbone = backbone if backbone is not None else vision.load_backbone()
     if meta.get("backbone_fingerprint") != backbone.fingerprint():
         raise ValueError(f"reward classifier {path} was trained on another backbone (fingerprint "

@@ -206,14 +206,33 @@ class FrozenBackbone:
         return h.hexdigest()[:16]
 
 
-def write_npz(path, **arrays):
-    """np.savez to exactly ``path`` (no ".npz" appended), atomically: a crash mid-write leaves the
-    old file, never half a file."""
+def read_npz_with_meta(path, kind, fix, expected_format=None):
+    """The arrays and the JSON metadata of a weights file written as ``meta=`` + arrays (what
+    ``save_backbone`` and the reward classifier's ``save_classifier`` write with ``nn.write_npz``). No pickle.
+
+    kind: what the file is, for the messages ("backbone weights"); fix: what to do about a bad
+    file ("regenerate it with ..."); expected_format: when given, ``meta["format"]`` must equal it.
+    Returns ``(arrays {name: ndarray} without "meta", meta dict)``. Raises ValueError naming the
+    file and the problem when it is missing, not a readable .npz, has no valid JSON ``meta`` entry,
+    or is of another format.
+    """
     path = os.fspath(path)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+    if not os.path.exists(path):
+        raise ValueError(f"{kind} {path}: not found; {fix}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
+        raise ValueError(f"{kind} {path}: not a readable .npz file ({e}); {fix}") from None
+    try:
+        meta = json.loads(str(arrays.pop("meta")))
+        if not isinstance(meta, dict):
+            raise ValueError(f"a JSON {type(meta).__name__}, expected an object")
+    except (KeyError, ValueError) as e:  # (json.JSONDecodeError is a ValueError)
+        raise ValueError(f"{kind} {path}: no valid 'meta' entry ({e}); {fix}") from None
+    if expected_format is not None and meta.get("format") != expected_format:
+        raise ValueError(f"{kind} {path}: format {meta.get('format')!r}, expected {expected_format!r}; {fix}")
+    return arrays, meta
 
 
 def save_backbone(path, backbone, provenance=None):
@@ -222,7 +241,7 @@ def save_backbone(path, backbone, provenance=None):
     meta = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "image_size": backbone.image_size,
             "channels": list(backbone.net.channels), "provenance": provenance or {}}
     arrays = {f"net/{k}": v for k, v in backbone.net.state_dict().items()}
-    write_npz(path, meta=np.array(json.dumps(meta)), code_scale=backbone.code_scale, **arrays)
+    nn.write_npz(path, dict(meta=np.array(json.dumps(meta)), code_scale=backbone.code_scale, **arrays))
     return meta
 
 
@@ -234,17 +253,7 @@ def load_backbone(path=None):
     """
     path = DEFAULT_WEIGHTS if path is None else os.fspath(path)
     regen = "regenerate it with `python -m minihil.pretrain`"
-    if not os.path.exists(path):
-        raise ValueError(f"backbone weights {path} not found; {regen}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
-        raise ValueError(f"backbone weights {path} are not a readable .npz file ({e}); {regen}") from None
-    try:
-        meta = json.loads(str(arrays.pop("meta")))
-    except (KeyError, json.JSONDecodeError):
-        raise ValueError(f"backbone weights {path} have no valid 'meta' entry; {regen}") from None
+    arrays, meta = read_npz_with_meta(path, "backbone weights", regen)
     if meta.get("format") != WEIGHTS_FORMAT or meta.get("version") != WEIGHTS_VERSION:
         raise ValueError(f"backbone weights {path} have format {meta.get('format')!r} version "
                          f"{meta.get('version')!r}, expected {WEIGHTS_FORMAT!r} version {WEIGHTS_VERSION}")

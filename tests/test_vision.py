@@ -177,6 +177,18 @@ def test_corrupt_or_mismatched_weights_give_a_clear_error(tmp_path):
         vision.load_backbone(tmp_path / "nometa.npz")
 
 
+
+def test_read_npz_with_meta_names_the_file_and_the_problem(tmp_path):
+    path = tmp_path / "w.npz"
+    nn.write_npz(path, {"meta": np.array('{"format": "a"}'), "x": np.arange(3)})
+    arrays, meta = vision.read_npz_with_meta(path, "test weights", "make new ones", expected_format="a")
+    assert meta == {"format": "a"} and list(arrays) == ["x"]
+    with pytest.raises(ValueError, match=r"test weights .*w.npz: format 'a', expected 'b'; make new ones"):
+        vision.read_npz_with_meta(path, "test weights", "make new ones", expected_format="b")
+    nn.write_npz(path, {"meta": np.array("[1, 2]")})
+    with pytest.raises(ValueError, match="no valid 'meta' entry"):
+        vision.read_npz_with_meta(path, "test weights", "make new ones")
+
 def test_cached_features_env_replaces_images_by_codes():
     bb = _frozen()
 
