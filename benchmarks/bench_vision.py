@@ -113,11 +113,11 @@ def augmentation(task, seed):
 
 
 def shipped_classifiers(episodes, seed):
-    from minihil import classifier, human
+    from minihil import human, reward
     from minihil import env as envs
     print(f"5. shipped classifiers on {episodes} fresh episodes per task (seed {seed})")
     for task in ("flip", "insert"):
-        clf = classifier.load_classifier(task)
+        clf = reward.load_classifier(task)
         env = envs.make(task, obs="pixels", image_size=clf.backbone.image_size, cameras=clf.views)
         expert = human.make_expert(task, rng=np.random.default_rng(seed))
         rng = np.random.default_rng(seed + 1)
@@ -144,11 +144,11 @@ def shipped_classifiers(episodes, seed):
 
 
 def pixel_rl(steps, seed, utd=0.5, num_qs=2, eval_trials=20):
-    from minihil import classifier, human, rlpd
+    from minihil import human, reward, rlpd
     from minihil.buffers import ReplayBuffer, sample_symmetric
     print(f"6. minimal pixel RLPD loop, flip, {steps} transitions, utd {utd}, num_qs {num_qs}, seed {seed}")
     t0 = time.time()
-    env, eval_env = classifier.make_pixel_env("flip"), classifier.make_pixel_env("flip", reward="env")
+    env, eval_env = reward.make_pixel_env("flip"), reward.make_pixel_env("flip", reward="env")
     A, rng = env.action_space.shape[0], np.random.default_rng(seed)
     demo, rl = (ReplayBuffer(steps + 5000, env.observation_space, A) for _ in range(2))
     expert, demos = human.make_expert("flip", rng=np.random.default_rng(seed + 1)), 0

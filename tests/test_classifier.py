@@ -120,3 +120,28 @@ def test_classifier_reward_env_ends_the_episode_on_its_own_reward():
     for _ in range(3):
         _, r, term, trunc, _ = wrapped.step(None)
     assert (r, term, trunc) == (0.0, False, True), "max_steps truncates"
+
+
+def test_reward_module_is_layer_one_and_classifier_re_exports_it():
+    from minihil import reward
+    for name in ("RewardClassifier", "ClassifierRewardEnv", "save_classifier", "load_classifier",
+                 "make_pixel_env", "load_or_train", "default_path", "DEFAULT_VIEWS", "DEFAULT_THRESHOLD"):
+        assert getattr(classifier, name) is getattr(reward, name), name
+    code = "import sys, minihil.reward; assert 'minihil.classifier' not in sys.modules, 'reward imports the command'"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
+def test_load_or_train_trains_through_the_command_only_when_nothing_loads(monkeypatch):
+    from minihil import reward
+    sentinel, calls, lines = object(), [], []
+    monkeypatch.setattr(reward, "load_classifier", lambda task: sentinel)
+    monkeypatch.setattr(classifier, "train_default", lambda task, log, **kw: calls.append((task, kw)) or "trained")
+    assert reward.load_or_train("flip", log=lines.append) is sentinel and not calls
+
+    def missing(task):
+        raise ValueError("reward classifier x.npz: not found")
+
+    monkeypatch.setattr(reward, "load_classifier", missing)
+    assert reward.load_or_train("insert", log=lines.append, steps=3) == "trained"
+    assert calls == [("insert", {"steps": 3})] and "training one now" in lines[-1]

@@ -26,7 +26,7 @@ import time
 import numpy as np
 from PIL import Image
 
-from minihil import classifier, nn, vision  # minihil first: it selects headless rendering
+from minihil import classifier, nn, reward, vision  # minihil first: it selects headless rendering
 from minihil import env as envs
 
 QUICK = os.environ.get("MINIHIL_QUICK") == "1"
@@ -142,7 +142,7 @@ n_pos, n_neg, steps = (20, 100, 150) if QUICK else (200, 1000, 1000)
 t = time.perf_counter()
 data = classifier.collect("flip", ("wrist",), n_pos, n_neg, rng, backbone, noise=0.15, log=print)
 train, held = classifier.holdout_split(data, 0.2, rng)  # whole episodes, with and without success
-clf = classifier.RewardClassifier(("wrist",), rng, backbone=backbone)
+clf = reward.RewardClassifier(("wrist",), rng, backbone=backbone)
 losses = classifier.train_classifier(clf, train, steps=steps, batch_size=64, lr=3e-4, rng=rng)
 print(f"trained in {time.perf_counter() - t:.0f} s; loss {np.mean(losses[:10]):.3f} -> {np.mean(losses[-10:]):.3f}")
 

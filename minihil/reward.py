@@ -1,0 +1,187 @@
+"""The learned reward (HIL-SERL Sections 3.3, 3.5): a binary success classifier on the frozen
+pretrained backbone, used as the sparse reward of RL.
+
+In the paper a person teleoperates the robot and clicks a button while the task is done; those
+frames are positives, all others negatives (about 200 and 1000). A binary classifier on the
+frozen pretrained backbone then *is* the reward: 1 when it says success (which ends the episode),
+else 0.
+
+The model (appendix "Reward Classifier Training Details"): the frozen backbone, per view a learned
+spatial embedding and a 256-d bottleneck (the same trunk as the policy's encoder, without
+proprio), then a two-layer MLP (256, LayerNorm, ReLU, 1). ``RewardClassifier.reward`` thresholds
+the success probability at ``threshold`` (default 0.75, inside the 0.7-0.85 of the official
+code): false positives are the failure to fear, since a reward for a non-success teaches the
+policy to stop there, so the threshold sits above one half.
+
+This module is what RL needs at run time (layer 1): the model, ``save_classifier`` /
+``load_classifier`` (``minihil/weights/classifier_<task>.npz`` by default, ``default_path``),
+``ClassifierRewardEnv`` (the classifier as the env's reward) and ``make_pixel_env`` (the paper's
+pixel setup for ``python -m minihil.train``). Collecting the frames and training the classifier
+is the command ``python -m minihil.classifier`` (layer 3), which re-exports these names.
+"""
+import json
+import os
+
+import numpy as np
+
+from minihil import nn, vision
+from minihil.spaces import Box
+
+DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist",)}  # the paper: flip "wrist", RAM insertion "wrist_1, wrist_2"
+DEFAULT_THRESHOLD = 0.75
+CLASSIFIER_FORMAT = "minihil-reward-classifier"
+
+
+def default_path(task):
+    """Where the shipped (or regenerated) classifier of a task lives."""
+    return os.path.join(os.path.dirname(vision.DEFAULT_WEIGHTS), f"classifier_{task}.npz")
+
+
+# ============================================ model =============================================
+
+class RewardClassifier(nn.Module):
+    """Frozen backbone -> per-view spatial embedding + bottleneck -> MLP (hidden, LN, ReLU, 1).
+
+    ``logits(obs, rng=None) -> Tensor (B,)``; ``predict_proba(obs) -> (B,)`` or a float for one
+    unbatched observation; ``reward(obs) -> 0.0/1.0`` likewise (probability >= threshold).
+    ``obs`` holds the views as raw uint8 images (B, S, S, 3) or backbone codes (B, C, S/4, S/4)
+    (other keys are ignored), so it works on the env's observations with or without
+    ``vision.CachedFeaturesEnv``.
+    """
+
+    def __init__(self, views, rng, backbone=None, hidden=256, threshold=DEFAULT_THRESHOLD, bottleneck_dim=256):
+        backbone = backbone if backbone is not None else vision.load_backbone()
+        self.views, self.threshold, self.hidden = tuple(views), float(threshold), int(hidden)
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"RewardClassifier: threshold must be in (0, 1), got {threshold}")
+        space = {v: Box(backbone.code_shape, np.uint8, 0, 255) for v in self.views}
+        self.encoder = vision.PixelEncoder(space, rng, backbone=backbone, proprio=(), bottleneck_dim=bottleneck_dim)
+        self.head = nn.MLP([self.encoder.feature_dim, self.hidden, 1], rng, layer_norm=True, activation="relu")
+        self.meta = {}
+
+    @property
+    def backbone(self):
+        return self.encoder.backbone
+
+    def logits(self, obs, rng=None):
+        """obs: dict of (B, ...) view arrays -> success logits, Tensor (B,). rng: crop generator."""
+        return self.head(self.encoder.encode(obs, rng)).reshape(-1)
+
+    def _batched(self, obs):
+        first = np.asarray(obs[self.views[0]])
+        single = first.ndim == 3
+        return ({v: np.asarray(obs[v])[None] for v in self.views} if single else obs), single
+
+    def predict_proba(self, obs):
+        """Probability of success: (B,) float32 for a batch, a float for one observation."""
+        batch, single = self._batched(obs)
+        with nn.no_grad():
+            z = self.logits(batch).data
+        p = 0.5 * (1.0 + np.tanh(0.5 * z))  # sigmoid(z), without overflow for large |z|
+        return float(p[0]) if single else p.astype(np.float32)
+
+    def reward(self, obs):
+        """The learned sparse reward: 1.0 where predict_proba >= threshold, else 0.0."""
+        p = self.predict_proba(obs)
+        return float(p >= self.threshold) if np.isscalar(p) else (p >= self.threshold).astype(np.float32)
+
+
+def save_classifier(path, clf):
+    """Weights + JSON metadata (views, threshold, the backbone's fingerprint, metrics) in one .npz."""
+    meta = dict(clf.meta, format=CLASSIFIER_FORMAT, views=list(clf.views), threshold=clf.threshold,
+                hidden=clf.hidden, bottleneck_dim=clf.encoder.bottlenecks[0].W.shape[1],
+                backbone_fingerprint=clf.backbone.fingerprint())
+    nn.write_npz(path, dict(meta=np.array(json.dumps(meta)), **clf.state_dict()))
+
+
+def load_classifier(task_or_path, backbone=None):
+    """A RewardClassifier from a task name (its default path) or a file path.
+
+    Raises ValueError naming the file when it is missing, unreadable, of another format, made on
+    another backbone, or its arrays do not fit."""
+    path = default_path(task_or_path) if task_or_path in DEFAULT_VIEWS else os.fspath(task_or_path)
+    hint = "train one with `python -m minihil.classifier --task <task>`"
+    arrays, meta = vision.read_npz_with_meta(path, "reward classifier", hint, expected_format=CLASSIFIER_FORMAT)
+    backbone = backbone if backbone is not None else vision.load_backbone()
+    if meta.get("backbone_fingerprint") != backbone.fingerprint():
+        raise ValueError(f"reward classifier {path} was trained on another backbone (fingerprint "
+                         f"{meta.get('backbone_fingerprint')}, current {backbone.fingerprint()}); {hint}")
+    clf = RewardClassifier(meta["views"], np.random.default_rng(0), backbone=backbone, hidden=meta["hidden"],
+                           threshold=meta["threshold"], bottleneck_dim=meta["bottleneck_dim"])
+    try:
+        clf.load_state_dict(arrays)
+    except ValueError as e:
+        raise ValueError(f"reward classifier {path} does not fit its architecture: {e}") from None
+    clf.meta = meta
+    return clf
+
+
+# ================================ the classifier as the reward ==================================
+
+class ClassifierRewardEnv:
+    """Wraps an env so that its reward is the classifier's, as in HIL-SERL training.
+
+    ``step`` returns reward = ``clf.reward(next_obs)`` (0.0 or 1.0); a classifier reward of 1 ends
+    the episode (terminated), as does the env's own failure termination (flip: the object fell,
+    ``info["dropped"]``); the env's ground-truth success no longer ends it. ``truncated`` comes
+    at ``max_steps``. ``info["success"]`` stays the simulator's ground truth (for metrics and
+    evaluation only), ``info["env_reward"]`` the env's reward, ``info["classifier_p"]`` the
+    probability. Evaluate success rates on an env without this wrapper.
+    """
+
+    def __init__(self, env, clf):
+        self.env, self.clf = env, clf
+        self._t = None
+
+    def reset(self, *args, **kwargs):
+        self._t = 0
+        return self.env.reset(*args, **kwargs)
+
+    def step(self, action):
+        if self._t is None:
+            raise RuntimeError("call reset() before step()")
+        obs, env_reward, _, _, info = self.env.step(action)
+        self._t += 1
+        p = self.clf.predict_proba(obs)
+        reward = float(p >= self.clf.threshold)
+        terminated = reward == 1.0 or bool(info.get("dropped", False))
+        truncated = self._t >= self.env.max_steps and not terminated
+        info = dict(info, env_reward=env_reward, classifier_p=p)
+        return obs, reward, terminated, truncated, info
+
+    def __getattr__(self, name):  # everything else (spaces, render, expert_state, dt, ...) as the env's
+        if name == "env":
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+
+def make_pixel_env(task, reward="classifier", log=print, **env_options):
+    """The paper's pixel setup for one task: wrist and side cameras at the backbone's image size,
+    images cached as backbone codes (``vision.CachedFeaturesEnv``) and, with reward="classifier",
+    the task's reward classifier as the reward (``load_or_train``: trains one first if none
+    exists). reward="env" keeps the simulator's reward (use it for evaluation).
+    env_options go to ``minihil.env.make`` (cameras, max_steps, seed, ...)."""
+    from minihil import env as envs
+    if reward not in ("classifier", "env"):
+        raise ValueError(f"reward must be 'classifier' or 'env', got {reward!r}")
+    backbone = vision.load_backbone()
+    env = vision.CachedFeaturesEnv(envs.make(task, obs="pixels", image_size=backbone.image_size, **env_options),
+                                   backbone)
+    if reward == "classifier":
+        env = ClassifierRewardEnv(env, load_or_train(task, log=log))
+    return env
+
+
+def load_or_train(task, log=print, **overrides):
+    """The task's classifier; when none exists (or it no longer fits the backbone), train one with
+    the default settings first, saying so (what ``python -m minihil.train`` calls).
+    overrides: ClassifierConfig fields for that training run."""
+    try:
+        return load_classifier(task)
+    except ValueError as e:
+        log(f"no usable reward classifier for {task} ({e}); training one now")
+    # Training is the command's job (layer 3, minihil.classifier), imported only here, when there is
+    # no usable classifier: this module must not import the command when it loads (imports run one
+    # way, and minihil.classifier imports this module).
+    from minihil import classifier
+    return classifier.train_default(task, log=log, **overrides)
