@@ -83,9 +83,12 @@ class Actor:
     Args:
         env: a ``minihil.env`` environment.
         human: a ``minihil.hil.Human`` (``NoHuman()`` for none).
-        policy: object with ``.act(features (1, D), rng, deterministic) -> (1, A)`` and
-            ``.load_actor_params(dict)``; its weights come only from learner snapshots.
-        featurize: ``obs dict -> (D,)`` float32, the same function the learner uses.
+        policy: object with ``.act(featurize(batch), rng, deterministic) -> (1, A)`` and
+            ``.load_actor_params(dict)``; its weights come only from learner snapshots (an
+            ``RLPDAgent``, with its own ``PixelEncoder`` copy for pixels).
+        featurize: a batch of observations ``{k: (B, ...)}`` -> what ``policy.act`` takes, the
+            same function the learner uses: (B, D) float32 for state vectors, or the dict as it
+            is for pixels (the policy's encoder reads the camera codes itself).
         keys: observation entries to send (those the learner's buffers store).
         rngs: dict of ``np.random.Generator`` with keys ``env`` (episode seeds), ``human``,
             ``policy`` (action sampling).
@@ -121,8 +124,8 @@ class Actor:
         """The policy's action (A,) for one observation (uniform at random during warm-up)."""
         if self.steps < self.random_steps:
             return self.env.action_space.sample(self.rngs["policy"]).astype(np.float32)
-        features = self.featurize(obs)[None]  # (1, D)
-        return np.asarray(self.policy.act(features, self.rngs["policy"], False),
+        batch = {k: np.asarray(obs[k])[None] for k in self.keys}  # a batch of one: {k: (1, ...)}
+        return np.asarray(self.policy.act(self.featurize(batch), self.rngs["policy"], False),
                           dtype=np.float32)[0]  # (A,)
 
     def collect(self, max_steps: int) -> dict:

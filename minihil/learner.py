@@ -11,10 +11,7 @@ import numpy as np
 
 from minihil.actor import message_batch, pack_params, unpack_obs
 from minihil.hil import route_batch
-
-
-class NonFiniteLoss(RuntimeError):
-    """An update produced a non-finite loss; the agent's weights were left as they were."""
+from minihil.rlpd import NonFiniteLossError
 
 
 class Learner:
@@ -23,18 +20,20 @@ class Learner:
     Args:
         agent: ``RLPDAgent`` (``.update(batch) -> dict``, ``.actor_params()``, state dicts).
         demo_buffer, rl_buffer: ``ReplayBuffer`` objects; the demo buffer holds the demos.
-        featurize: obs dict of (B, ...) arrays -> (B, D) float32 features for the agent.
+        featurize: obs dict of (B, ...) arrays -> what ``agent.update`` takes as obs: (B, D)
+            float32 features (state), or the dict itself (pixels: the agent's encoder reads it).
         sample: ``(demo, rl, batch_size, rng) -> batch`` (``buffers.sample_symmetric``).
         rng: ``np.random.Generator`` for batch sampling.
-        batch_size: rows per ``agent.update`` call (half from each buffer); RLPDAgent wants
+        batch_size: rows per ``agent.update`` call (half from each buffer); default
             ``agent.rows_per_update`` (critic_actor_ratio minibatches of the configured size).
     """
 
-    def __init__(self, agent, demo_buffer, rl_buffer, featurize, sample, rng, batch_size: int):
+    def __init__(self, agent, demo_buffer, rl_buffer, featurize, sample, rng, batch_size=None):
         self.agent = agent
         self.buffers = {"demo": demo_buffer, "rl": rl_buffer}
         self.featurize, self.sample = featurize, sample
-        self.rng, self.batch_size = rng, batch_size
+        self.rng = rng
+        self.batch_size = agent.rows_per_update if batch_size is None else int(batch_size)
         self.updates = 0
         self.version = 0
         self.received = 0  # online transitions ingested (interventions included)
@@ -59,19 +58,17 @@ class Learner:
         """Run ``n`` agent updates; the mean of each returned statistic.
 
         Raises:
-            NonFiniteLoss: an update gave a non-finite loss. The agent refuses such a step
-                before touching its weights, so the learner stays at its last good state.
+            rlpd.NonFiniteLossError (a FloatingPointError): update ``self.updates + 1`` gave a
+                non-finite loss or gradient. The failing step changed nothing, but earlier steps
+                (earlier critic steps of the same ``agent.update``, earlier updates of this call)
+                stay applied: continue from the last checkpoint, not from this state.
         """
         totals = {}
         for _ in range(n):
-            batch = self._batch()
-            try:
-                stats = self.agent.update(batch)
-            except FloatingPointError as err:
-                raise NonFiniteLoss(f"update {self.updates + 1}: {err}") from err
+            stats = self.agent.update(self._batch())
             bad = {k: v for k, v in stats.items() if not math.isfinite(float(v))}
             if bad:
-                raise NonFiniteLoss(f"update {self.updates + 1}: non-finite {bad}")
+                raise NonFiniteLossError(f"update {self.updates + 1} returned non-finite statistics {bad}")
             self.updates += 1
             for k, v in stats.items():
                 totals[k] = totals.get(k, 0.0) + float(v)

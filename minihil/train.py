@@ -1,8 +1,13 @@
 """``python -m minihil.train``: HIL-SERL's training loop (Sections 3.1-3.4, Fig. 2), in one process.
 
+    python -m minihil.train --task flip                    # the paper's system: cameras + learned reward
     python -m minihil.train --task insert --obs state --seed 0
-    python -m minihil.train --task flip --algo bc          # the BC baseline on the same demos
+    python -m minihil.train --task flip --obs state --algo bc   # the BC baseline on the same demos
     python -m minihil.train --resume runs/<folder>         # continue from its checkpoint
+
+By default the policy sees the wrist and side cameras (as backbone codes, ``vision.CachedFeaturesEnv``)
+and proprioception, and the reward is the task's learned classifier (``classifier.make_pixel_env``;
+Sections 3.3 and 3.5); the simulator's ground truth only judges the evaluation.
 
 1. Collect ``demos`` SUCCESSFUL episodes of the scripted expert into the demo buffer.
 2. Loop: the actor runs the env (with the human, Section 3.4) and sends a TransitionBatch; the
@@ -15,6 +20,7 @@ learning_curves.png, eval.json, rollout.gif and checkpoint/ (what ``--resume`` n
 """
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
 import json
@@ -42,6 +48,8 @@ PAPER_STEPS = {"flip": 25_000, "insert": 32_000}
 # Section 3.4 and the task descriptions: the toss cannot be corrected mid-air, so flip learns
 # from the 20 demonstrations alone; insert gets scripted interventions as well.
 PAPER_HUMAN = {"flip": "none", "insert": "scripted"}
+# Defaults that depend on the observations: (state, pixels). See the TrainConfig fields.
+OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (None, 2)}
 
 
 @dataclass
@@ -49,8 +57,10 @@ class TrainConfig:
     """Settings of one training run (``None`` means: the paper's value for the task)."""
     task: str = "flip"
     """task to learn: flip or insert"""
-    obs: str = "state"
-    """observations: state (proprioception + object pose) or pixels (cameras; needs the vision issue)"""
+    obs: str = "pixels"
+    """observations: pixels (wrist and side cameras + proprioception, the paper's) or state (proprioception + object pose)"""
+    reward: typing.Optional[str] = None
+    """training reward: classifier (the task's learned reward classifier; needs pixels) or env (the simulator's ground truth); default classifier with pixels, env with state. Evaluation always uses the ground truth"""
     algo: str = "rlpd"
     """rlpd (HIL-SERL) or bc (behaviour cloning on the same demos, the baseline)"""
     seed: int = 0
@@ -69,8 +79,8 @@ class TrainConfig:
     """run folder to continue from its checkpoint (settings are taken from its config.json)"""
     eval_trials: int = 100
     """evaluation episodes after training, on seeds never used in training"""
-    utd: float = 1.0
-    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional"""
+    utd: typing.Optional[float] = None
+    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 1.0 with state; 0.5 with pixels, where an update costs far more (benchmarks/bench_vision.py --rl measured 6000 pixel transitions at utd 0.5 in about 13 minutes on this 2-core machine)"""
     learning_starts: int = 100
     """online transitions before the first update"""
     random_steps: int = 0
@@ -78,7 +88,7 @@ class TrainConfig:
     batch_size: typing.Optional[int] = None
     """transitions per update, half demo half RL; default RLPDConfig's (256)"""
     num_qs: typing.Optional[int] = None
-    """critics in the ensemble; default RLPDConfig's (10)"""
+    """critics in the ensemble; default RLPDConfig's 10 (RLPD) with state, 2 with pixels, the ensemble of the official HIL-SERL code, so that a pixel run fits a laptop CPU"""
     hidden: typing.Optional[int] = None
     """width of the two hidden layers of actor and critics; default RLPDConfig's (256)"""
     buffer_capacity: typing.Optional[int] = None
@@ -126,8 +136,8 @@ def _arg_type(annotation):
     return annotation
 
 
-CHOICES = {"task": ("flip", "insert"), "obs": ("state", "pixels"), "algo": ("rlpd", "bc"),
-           "human": ("scripted", "none")}
+CHOICES = {"task": ("flip", "insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
+           "human": ("scripted", "none"), "reward": ("classifier", "env")}
 
 
 def build_parser(suppress_defaults: bool = False) -> argparse.ArgumentParser:
@@ -157,24 +167,38 @@ def parse_args(argv=None) -> tuple:
 
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
-    """Fill the ``None`` settings with the paper's per-task values and check the rest."""
+    """Fill the ``None`` settings with the paper's per-task (and per-observation) values; check the rest."""
     if cfg.task not in PAPER_STEPS:
         raise ValueError(f"unknown task {cfg.task!r}; known tasks: {sorted(PAPER_STEPS)}")
     for name, value in (("steps", cfg.steps), ("demos", cfg.demos), ("eval_trials", cfg.eval_trials),
                         ("send_every", cfg.send_every), ("sync_every", cfg.sync_every)):
         if value is not None and value < (0 if name in ("demos", "eval_trials", "steps") else 1):
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    if cfg.obs not in ("state", "pixels"):
+        raise ValueError(f"--obs must be pixels or state, got {cfg.obs!r}")
+    if cfg.utd is not None and cfg.utd <= 0:
+        raise ValueError(f"--utd must be positive, got {cfg.utd}")
+    pixels = cfg.obs == "pixels"
+    by_obs = {name: (getattr(cfg, name) if getattr(cfg, name) is not None else values[pixels])
+              for name, values in OBS_DEFAULTS.items()}
+    if by_obs["reward"] == "classifier" and not pixels:
+        raise ValueError("--reward classifier needs --obs pixels (the classifier reads camera images); "
+                         "with --obs state use --reward env")
+    if cfg.algo == "bc" and pixels:
+        raise ValueError("--algo bc learns from state vectors only (minihil.bc has no image encoder); "
+                         "use --obs state for the BC baseline")
     steps = PAPER_STEPS[cfg.task] if cfg.steps is None else cfg.steps
     human = PAPER_HUMAN[cfg.task] if cfg.human is None else cfg.human
     out = cfg.out or os.path.join(
         "runs", f"{cfg.task}-{cfg.obs}-{cfg.algo}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-    return dataclasses.replace(cfg, steps=steps, human=human, out=out)
+    return dataclasses.replace(cfg, steps=steps, human=human, out=out, **by_obs)
 
 
 # ----------------------------------------------------------------------------------------------
 # Random streams: one Generator per consumer, all from --seed, so nothing shares a stream.
 
-STREAMS = ("env", "demo", "human", "agent", "policy", "sample", "bc")
+STREAMS = ("env", "demo", "human", "agent", "policy", "sample", "bc", "crop")  # append only: a
+# SeedSequence child depends on its index alone, so a new stream leaves the others unchanged
 
 
 def make_rngs(seed: int) -> dict:
@@ -195,7 +219,20 @@ def set_rng_states(rngs: dict, states: dict) -> None:
 # The parts, built from the other layers. Everything the loop needs from env, human, buffers and
 # agent goes through these few functions.
 
-def make_env(cfg: TrainConfig):
+def reward_module():
+    """Where ``make_pixel_env`` lives: ``minihil.reward`` if present, else ``minihil.classifier``."""
+    try:
+        from minihil import reward
+        return reward
+    except ImportError:
+        from minihil import classifier
+        return classifier
+
+
+def make_env(cfg: TrainConfig, evaluation: bool = False):
+    """The training env (with ``cfg.reward``), or with ``evaluation`` the ground-truth one."""
+    if cfg.obs == "pixels":  # cameras arrive as backbone codes (32, 16, 16) uint8
+        return reward_module().make_pixel_env(cfg.task, reward="env" if evaluation else cfg.reward)
     from minihil import env as env_lib
     return env_lib.make(cfg.task, obs=cfg.obs)
 
@@ -217,16 +254,20 @@ def make_human(cfg: TrainConfig, rngs):
 
 
 def policy_keys(observation_space: dict, obs_mode: str) -> list:
-    """Observation entries the policy sees: every float vector (images need the vision encoder)."""
+    """Observation entries the policy sees (and the buffers store): every entry with pixels (camera
+    codes + proprioception, read by the PixelEncoder), every float vector with state."""
     from minihil import encoders
     if obs_mode == "pixels":
-        raise ValueError("--obs pixels needs the vision encoder (the vision issue); use --obs state")
+        return sorted(observation_space)
     return encoders.state_keys(observation_space)
 
 
-def make_featurize(observation_space: dict, keys: list):
-    """obs dict -> float32 features: (D,) for one observation, (B, D) for a batch."""
+def make_featurize(obs_mode: str, keys: list):
+    """A batch ``{k: (B, ...)}`` -> what the agent takes: (B, D) float32 for state; for pixels the
+    dict itself (the agent's PixelEncoder reads the uint8 codes and crops them on updates)."""
     from minihil import encoders
+    if obs_mode == "pixels":
+        return lambda obs: {k: obs[k] for k in keys}
     return lambda obs: np.asarray(encoders.flatten_obs(obs, keys), dtype=np.float32)
 
 
@@ -240,14 +281,17 @@ def agent_config(cfg: TrainConfig):
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def make_agent(obs_dim: int, act_dim: int, config, rng):
-    from minihil import rlpd
-    return rlpd.RLPDAgent(obs_dim, act_dim, config, rng)
-
-
-def rows_per_update(agent_cfg) -> int:
-    """Rows per agent.update call: one batch per critic step (critic_actor_ratio of them)."""
-    return agent_cfg.critic_actor_ratio * agent_cfg.batch_size
+def make_agent(env, keys: list, obs_mode: str, config, rng, crop_rng=None):
+    """An RLPDAgent. With pixels it owns a PixelEncoder (Section 3.3) on the env's backbone,
+    cropping on every update when ``crop_rng`` is given (the learner's) and never without (the
+    actor's copy, whose weights come from snapshots)."""
+    from minihil import encoders, rlpd
+    act_dim = env.action_space.shape[0]
+    if obs_mode == "pixels":
+        from minihil import vision
+        enc = vision.PixelEncoder(env.observation_space, rng, backbone=env.backbone, augment_rng=crop_rng)
+        return rlpd.RLPDAgent(enc.feature_dim, act_dim, config, rng, encoder=enc)
+    return rlpd.RLPDAgent(encoders.obs_dim(env.observation_space, keys), act_dim, config, rng)
 
 
 def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int):
@@ -359,7 +403,7 @@ def load_checkpoint(run_dir, learner, actor, rngs) -> dict:
 def run_eval(cfg: TrainConfig, act, run_dir, counters: dict) -> dict:
     from minihil.actor import evaluate
     from minihil.metrics import finite_or_none, write_gif
-    env = make_env(cfg)
+    env = make_env(cfg, evaluation=True)  # success judged by the simulator, never the classifier
     seeds = [EVAL_SEED_BASE + i for i in range(cfg.eval_trials)]
     result = evaluate(env, act, seeds, record=1 if cfg.gif else 0)
     if cfg.gif and result["frames"]:
@@ -399,7 +443,6 @@ class Run:
 
 
 def build_run(cfg: TrainConfig, clock: float) -> Run:
-    from minihil import encoders
     from minihil.actor import Actor
     from minihil.buffers import sample_symmetric
     from minihil.learner import Learner
@@ -407,20 +450,21 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
 
     env = make_env(cfg)
     keys = policy_keys(env.observation_space, cfg.obs)
-    run = Run(cfg, cfg.resume or cfg.out, env, keys, make_featurize(env.observation_space, keys),
+    run = Run(cfg, cfg.resume or cfg.out, env, keys, make_featurize(cfg.obs, keys),
               make_rngs(cfg.seed), clock=clock)
     if cfg.algo == "bc":
         return run
-    obs_dim, act_dim = encoders.obs_dim(env.observation_space, keys), env.action_space.shape[0]
+    act_dim = env.action_space.shape[0]
     agent_cfg = agent_config(cfg)
     capacity = cfg.buffer_capacity or (cfg.steps + env.max_steps * cfg.demos + 1000)
     demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
     rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
-    run.learner = Learner(make_agent(obs_dim, act_dim, agent_cfg, run.rngs["agent"]), demo_buffer,
-                          rl_buffer, run.featurize, sample_symmetric, run.rngs["sample"],
-                          rows_per_update(agent_cfg))
-    # The actor's policy copy gets its weights only from snapshots; its own init is irrelevant.
-    policy_copy = make_agent(obs_dim, act_dim, agent_cfg, np.random.default_rng(0))
+    agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=run.rngs["crop"])
+    run.learner = Learner(agent, demo_buffer, rl_buffer, run.featurize, sample_symmetric,
+                          run.rngs["sample"])  # batches of agent.rows_per_update rows
+    # The actor's policy copy gets its weights only from snapshots; its own init is irrelevant,
+    # and it never crops (no crop_rng).
+    policy_copy = make_agent(env, keys, cfg.obs, agent_cfg, np.random.default_rng(0))
     run.actor = Actor(env, make_human(cfg, run.rngs), policy_copy, run.featurize, keys, run.rngs,
                       random_steps=cfg.random_steps)
     run.log = EpisodeLog(os.path.join(run.dir, "metrics.csv"), dt=env.dt)
@@ -473,7 +517,6 @@ def start(run: Run) -> None:
 
 def learn(run: Run) -> None:
     """The loop of Fig. 2 until ``cfg.steps`` online transitions: actor -> learner -> actor."""
-    from minihil.learner import NonFiniteLoss
     cfg, actor, learner, counters = run.cfg, run.actor, run.learner, run.counters
     progress = Progress(cfg, actor.steps)
     stats = {}
@@ -487,10 +530,11 @@ def learn(run: Run) -> None:
             n_updates = int(cfg.utd * learner.received) - int(cfg.utd * (learner.received - n))
             try:
                 stats = learner.update(n_updates) or stats
-            except NonFiniteLoss as err:
+            except FloatingPointError as err:  # rlpd.NonFiniteLossError is one
                 finish_curves(run)
                 raise TrainingStopped(
-                    f"training stopped at step {actor.steps}: {err}. The weights were not changed; "
+                    f"training stopped at step {actor.steps}: {err}. The failing step changed nothing, "
+                    f"but earlier steps of this update may have; continue from the last checkpoint: "
                     f"the last good checkpoint is {os.path.join(run.dir, CHECKPOINT)} (step "
                     f"{counters['env_transitions']}); resume it with --resume {run.dir}, or try "
                     f"lower learning rates or another seed") from err
@@ -579,13 +623,16 @@ def train(cfg: TrainConfig, argv=None) -> dict:
     agent, featurize, keys = run.learner.agent, run.featurize, run.keys
 
     def act(obs):
-        return np.asarray(agent.act(featurize(only(obs, keys))[None], None, True))[0]
+        batch = {k: np.asarray(obs[k])[None] for k in keys}  # a batch of one
+        return np.asarray(agent.act(featurize(batch), None, True))[0]
 
     c = run.counters
-    summary = run_eval(cfg, act, run.dir, {
-        "env_transitions": run.actor.steps, "demo_transitions": c["demo_transitions"],
-        "intervention_transitions": c["intervention_transitions"], "episodes": run.actor.episodes,
-        "updates": run.learner.updates, "wall_seconds": wall})
+    no_crop = agent.encoder.no_crop() if agent.encoder is not None else contextlib.nullcontext()
+    with no_crop:  # the learner's encoder, without its training augmentation
+        summary = run_eval(cfg, act, run.dir, {
+            "env_transitions": run.actor.steps, "demo_transitions": c["demo_transitions"],
+            "intervention_transitions": c["intervention_transitions"], "episodes": run.actor.episodes,
+            "updates": run.learner.updates, "wall_seconds": wall})
     print(f"eval: success {summary['success_rate']:.2f} over {summary['eval_trials']} trials, "
           f"mean cycle time {summary['mean_cycle_time_s']} s; {wall:.0f} s of training -> {run.dir}",
           flush=True)
@@ -613,7 +660,7 @@ def train_bc(run: Run) -> dict:
     wall = time.time() - run.clock
 
     def act(obs):
-        return np.asarray(policy.act(run.featurize(only(obs, run.keys))[None]))[0]
+        return np.asarray(policy.act(run.featurize({k: np.asarray(obs[k])[None] for k in run.keys})))[0]
 
     summary = run_eval(cfg, act, run.dir, {"env_transitions": 0, "demo_transitions": n,
                                            "intervention_transitions": 0, "episodes": 0,

@@ -54,6 +54,11 @@ def test_paper_defaults_per_task():
     insert = train.resolve(train.TrainConfig(task="insert"))
     assert (flip.steps, flip.human, flip.demos) == (25_000, "none", 20)
     assert (insert.steps, insert.human, insert.demos) == (32_000, "scripted", 20)
+    # the paper's system by default: cameras and the learned reward; 2 critics (official code)
+    assert (flip.obs, flip.reward, flip.num_qs, flip.utd) == ("pixels", "classifier", 2, 0.5)
+    state = train.resolve(train.TrainConfig(task="flip", obs="state"))
+    assert (state.reward, state.num_qs, state.utd) == ("env", None, 1.0)  # None: RLPDConfig's 10
+    assert train.agent_config(state).num_qs == rlpd.RLPDConfig().num_qs
     with pytest.raises(ValueError, match="known tasks"):
         train.resolve(train.TrainConfig(task="juggle"))
 
@@ -161,16 +166,43 @@ def test_bad_settings_are_refused_with_a_clear_message(tmp_path, capsys):
     assert "--steps" in capsys.readouterr().err
     assert train.main(["--resume", str(tmp_path / "nowhere")]) == 1
     assert "config.json" in capsys.readouterr().err
-    assert train.main(["--task", "flip", "--obs", "pixels", "--out", str(tmp_path / "p")]) == 1
-    assert "--obs state" in capsys.readouterr().err  # pixels arrive with the vision issue
+    assert train.main(["--task", "flip", "--obs", "state", "--reward", "classifier",
+                       "--out", str(tmp_path / "p")]) == 1
+    assert "--obs pixels" in capsys.readouterr().err  # the classifier reads camera images
+    assert train.main(["--task", "flip", "--algo", "bc", "--out", str(tmp_path / "b")]) == 1
+    assert "--obs state" in capsys.readouterr().err  # BC has no image encoder
+    assert not (tmp_path / "p").exists() and not (tmp_path / "b").exists()
 
 
 def test_bc_baseline_uses_the_same_demos_and_the_same_eval_format(smoke, tmp_path):
     out = tmp_path / "bc"
-    assert train.main(["--task", "insert", "--algo", "bc", "--demos", "2", "--bc-steps", "20",
+    assert train.main(["--task", "insert", "--obs", "state", "--algo", "bc", "--demos", "2", "--bc-steps", "20",
                        "--hidden", "16", "--batch-size", "16", "--eval-trials", "2", "--no-gif",
                        "--out", str(out)]) == 0
     bc, rl = (json.loads((d / "eval.json").read_text()) for d in (out, smoke))
     assert sorted(bc) == sorted(rl) and bc["algo"] == "bc" and bc["env_transitions"] == 0
     assert bc["demo_transitions"] == rl["demo_transitions"]  # same seed: the same demonstrations
     assert (out / "bc_policy.npz").is_file() and (out / "config.json").is_file()
+
+
+def test_pixel_run_trains_from_camera_codes_with_the_classifier_reward(tmp_path):
+    """The default system end to end, tiny: flip from the wrist and side cameras (stored as uint8
+    backbone codes), the shipped reward classifier as the training reward, ground-truth eval."""
+    out = tmp_path / "pixels"
+    assert train.main(["--task", "flip", "--demos", "1", "--steps", "40", "--eval-trials", "2",
+                       "--batch-size", "8", "--hidden", "16", "--learning-starts", "20",
+                       "--checkpoint-every", "20", "--log-every", "20", "--out", str(out)]) == 0
+    for name in ("config.json", "metrics.csv", "learning_curves.png", "eval.json", "rollout.gif"):
+        assert (out / name).is_file(), name
+    config = json.loads((out / "config.json").read_text())
+    assert config["train"]["obs"] == "pixels" and config["train"]["reward"] == "classifier"
+    assert config["agent"]["num_qs"] == 2
+    assert {"side", "wrist"} <= set(config["policy_keys"])
+    with np.load(out / "checkpoint" / "rl_buffer.npz", allow_pickle=False) as f:
+        codes = [f[k] for k in f.files if k.startswith("frames/") and f[k].ndim == 4]
+        learner = np.load(out / "checkpoint" / "learner.npz", allow_pickle=False)
+        assert any(k.startswith("agent/encoder/") for k in learner.files)  # the trained encoder
+    assert len(codes) == 2 and all(c.dtype == np.uint8 and c.shape[1:] == (32, 16, 16) for c in codes)
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["obs"] == "pixels" and ev["eval_trials"] == 2 and ev["env_transitions"] == 40
+    assert ev["updates"] > 0
