@@ -8,7 +8,8 @@ TransitionBatch (actor -> learner), T transitions and E finished episodes:
     ``obs/<key>``       (T, ...)  observation entries, dtype as in ``env.observation_space``
     ``next_obs/<key>``  (T, ...)  the observation after the step
     ``action``          (T, A)    float32, the EXECUTED action (the human's during a takeover)
-    ``reward``          (T,)      float32, the env's sparse reward
+    ``reward``          (T,)      float32, the training env's sparse reward (with pixels: the
+                                  reward classifier's; ``episode/success`` stays the ground truth)
     ``mask``            (T,)      float32, 0 only on true termination (a time limit bootstraps)
     ``done``            (T,)      bool, the episode ended here (termination or time limit)
     ``intervened``      (T,)      bool, the human acted at this step

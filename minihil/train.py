@@ -19,10 +19,8 @@ The run folder holds config.json, metrics.csv (see ``minihil.metrics`` for each 
 learning_curves.png, eval.json, rollout.gif and checkpoint/ (what ``--resume`` needs).
 """
 import argparse
-import ast
 import contextlib
 import dataclasses
-import inspect
 import json
 import os
 import shlex
@@ -40,7 +38,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402  (after the thread setting)
 
-from minihil.actor import EVAL_SEED_BASE  # evaluation seeds are EVAL_SEED_BASE + i
+from minihil import cli  # noqa: E402
+from minihil.actor import EVAL_SEED_BASE  # noqa: E402  (evaluation seeds are EVAL_SEED_BASE + i)
 
 # "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
 # the object flipping task" / "... for the RAM insertion task"): the online budget per task.
@@ -116,25 +115,10 @@ class TrainConfig:
 
 
 # ----------------------------------------------------------------------------------------------
-# Command line: argparse built from the dataclass, so --help lists every field and its default.
+# Command line: argparse built from the dataclass (minihil.cli), so --help lists every field and
+# its default.
 
-def field_docs(cls) -> dict:
-    """``{field name: docstring}`` from the string literal under each field of a dataclass."""
-    tree = ast.parse(inspect.getsource(cls))
-    body = tree.body[0].body
-    docs = {}
-    for node, nxt in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
-            docs[node.target.id] = nxt.value.value
-    return docs
-
-
-def _arg_type(annotation):
-    if typing.get_origin(annotation) is typing.Union:
-        return next(a for a in typing.get_args(annotation) if a is not type(None))
-    return annotation
-
+field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
 
 CHOICES = {"task": ("flip", "insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
            "human": ("scripted", "none"), "reward": ("classifier", "env")}
@@ -142,21 +126,9 @@ CHOICES = {"task": ("flip", "insert"), "obs": ("pixels", "state"), "algo": ("rlp
 
 def build_parser(suppress_defaults: bool = False) -> argparse.ArgumentParser:
     """The parser of ``TrainConfig``; with ``suppress_defaults`` only given flags appear."""
-    parser = argparse.ArgumentParser(prog="python -m minihil.train", description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    docs = field_docs(TrainConfig)
-    hints = typing.get_type_hints(TrainConfig)
-    for f in dataclasses.fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        kind = _arg_type(hints[f.name])
-        default = argparse.SUPPRESS if suppress_defaults else f.default
-        if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
-                                help=docs.get(f.name, ""))
-        else:
-            parser.add_argument(flag, type=kind, default=default, choices=CHOICES.get(f.name),
-                                help=docs.get(f.name, ""))
-    return parser
+    return cli.dataclass_parser(TrainConfig, prog="python -m minihil.train",
+                                description=__doc__.split("\n")[0], choices=CHOICES,
+                                suppress_defaults=suppress_defaults)
 
 
 def parse_args(argv=None) -> tuple:
