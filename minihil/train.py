@@ -505,11 +505,11 @@ def learn(run: Run) -> None:
             except FloatingPointError as err:  # rlpd.NonFiniteLossError is one
                 finish_curves(run)
                 raise TrainingStopped(
-                    f"training stopped at step {actor.steps}: {err}. The failing step changed nothing, "
-                    f"but earlier steps of this update may have; continue from the last checkpoint: "
-                    f"the last good checkpoint is {os.path.join(run.dir, CHECKPOINT)} (step "
-                    f"{counters['env_transitions']}); resume it with --resume {run.dir}, or try "
-                    f"lower learning rates or another seed") from err
+                    f"training stopped at step {actor.steps}: {err} The failing step changed nothing, "
+                    f"but earlier critic steps of the same update may have; continue from the last "
+                    f"good checkpoint, {os.path.join(run.dir, CHECKPOINT)} (step "
+                    f"{counters['env_transitions']}), with --resume {run.dir}, or try lower "
+                    f"learning rates or another seed") from err
         if actor.steps - counters["last_sync"] >= cfg.sync_every:
             run.snapshot = learner.snapshot()
             actor.load_params(run.snapshot)  # learner -> actor: the only way weights travel
