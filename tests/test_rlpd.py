@@ -417,3 +417,17 @@ def test_a_trainable_encoder_learns_through_the_critic_loss_only():
     other.load_actor_params(snapshot)
     obs = {"x": rng.standard_normal((4, 3))}
     np.testing.assert_array_equal(other.act(obs, deterministic=True), agent.act(obs, deterministic=True))
+
+
+def test_flatten_obs_scales_the_insert_target_to_centimetres():
+    # insert needs ~1 mm precision: a 1 mm slot offset must reach the networks as 0.1, not 0.001
+    # (unscaled, the measured policy ignored it and scored 0.00; see encoders.STATE_SCALES).
+    from minihil import encoders
+    obs = {"target_pose": np.array([0.001, 0, 0, 1, 0.01, 0, 0], np.float32),
+           "tcp_vel": np.array([0.5, 0, 0, 0, 0, 0], np.float32)}
+    x = encoders.flatten_obs(obs, ["target_pose", "tcp_vel"])
+    assert x.dtype == np.float32 and x.shape == (13,)
+    np.testing.assert_allclose(x[:7], [0.1, 0, 0, 1, 0.1, 0, 0], rtol=1e-6)
+    np.testing.assert_allclose(x[7:], obs["tcp_vel"])  # entries not listed are left as they are
+    batch = {k: np.stack([v, v]) for k, v in obs.items()}
+    np.testing.assert_allclose(encoders.flatten_obs(batch, ["target_pose", "tcp_vel"]), np.stack([x, x]))
