@@ -9,9 +9,10 @@ defaults (20 demos; flip without interventions, insert with the scripted human; 
 and 32,000 transitions) and 100 evaluation trials judged by the simulator's ground truth.
 
 Targets (issue 4): flip >= 0.95 within 25,000 transitions and 10 minutes of wall time; insert
->= 0.95 within 32,000 transitions; both well above BC. The last lines print one figure per run:
+>= 0.95 within 32,000 transitions; both well above BC. The last lines print one figure per run, in this format (the
+numbers here are placeholders, not a measurement; README.md has the measured figures):
 
-    flip rlpd seed 0: success 0.97 over 100 trials | 25000 transitions | 20 demos (213 transitions) | wall 580 s | cycle 1.10 s
+    flip rlpd seed 0: success S over 100 trials | N transitions | 20 demos (D transitions) | wall W s | cycle C s
 """
 import argparse
 import datetime
