@@ -11,6 +11,9 @@ Details"): binary cross-entropy and Adam 3e-4 on balanced batches with random cr
 
 ``--hard-examples`` runs fresh rollouts after training, adds the frames the classifier got wrong
 to the training set and retrains (the paper's extra false-positive / false-negative data).
+``--hard-policy RUN`` does the same with rollouts of a training run's policy: when a policy has
+learnt to collect the reward where the task is not done (reward hacking), its own states are the
+hard examples.
 
 The result is written to ``minihil/weights/classifier_<task>.npz`` by default, where
 ``reward.load_classifier(task)`` (used by ``python -m minihil.train``) finds it.
@@ -27,7 +30,7 @@ from minihil import cli, nn, vision
 
 # The learned reward itself (model, files, env wrapper) lives in minihil.reward (layer 1); its names
 # are re-exported here so that ``classifier.load_classifier`` etc. keep working.
-from minihil.reward import (CLASSIFIER_FORMAT, DEFAULT_THRESHOLD, DEFAULT_VIEWS,  # noqa: F401
+from minihil.reward import (CLASSIFIER_FORMAT, DEFAULT_THRESHOLD, DEFAULT_VIEWS, POLICY_CAMERAS,  # noqa: F401
                             ClassifierRewardEnv, RewardClassifier, default_path, load_classifier,
                             load_or_train, make_pixel_env, save_classifier)
 
@@ -69,12 +72,20 @@ def train_classifier(clf, data, steps, batch_size, lr, rng, augment="codes", log
     return losses
 
 
+def predict(clf, data, idx=None):
+    """The classifier's 0/1 rewards for frames idx (default all) of a data dict, (n,) float32."""
+    idx = np.arange(len(data["label"])) if idx is None else idx
+    if not len(idx):
+        return np.zeros(0, np.float32)
+    return np.concatenate([clf.reward({v: data[f"codes/{v}"][idx[i:i + 256]] for v in clf.views})
+                           for i in range(0, len(idx), 256)])
+
+
 def confusion(clf, data, idx=None):
     """Counts and rates of the classifier's decisions on frames idx (default all), judged by the
     simulator's labels: dict tp, fp, tn, fn, accuracy, fp_rate (of negatives), fn_rate (of positives)."""
     idx = np.arange(len(data["label"])) if idx is None else idx
-    pred = np.concatenate([clf.reward({v: data[f"codes/{v}"][idx[i:i + 256]] for v in clf.views})
-                           for i in range(0, len(idx), 256)]) if len(idx) else np.zeros(0)
+    pred = predict(clf, data, idx)
     y = data["label"][idx] > 0.5
     p = pred > 0.5
     tp, fp = int(np.sum(p & y)), int(np.sum(p & ~y))
@@ -86,15 +97,24 @@ def confusion(clf, data, idx=None):
 
 # ========================================= data =================================================
 
+SOURCE = {"expert": 0, "wander": 1, "policy": 2}  # data["source"]: where each frame comes from
+
+
 def collect(task, views, positives, negatives, rng, backbone, image_size=64, hold_steps=2,
-            noise=0.0, max_episodes=200, log=None):
+            noise=0.0, max_episodes=200, wander=0.0, log=None):
     """Frames from scripted-expert episodes, labelled by the simulator's success flag.
 
     Half of the episodes add Gaussian noise of std ``noise`` to the expert's actions (failures and
     near-misses: the negatives that matter). After a success the arm holds nearly still for up to
-    hold_steps steps, as the person in the paper keeps the button down while the task stays done. Stops when at least
-    ``positives`` and ``negatives`` frames are in, then keeps a random subset of that many.
-    Returns dict: label (N,), episode (N,) int, images/<view> (N, S, S, 3), codes/<view> (N, C, h, w).
+    hold_steps steps, as the person in the paper keeps the button down while the task stays done.
+    Then ``wander`` (a fraction) of the negatives come from episodes of smooth random motion
+    (``wander_actions``) that cover the whole workspace: an RL policy explores far from the
+    expert's path, and a classifier that has never seen those places may call them a success
+    (found here: an insert policy that learnt to park the peg 3 cm beside the slot, where the
+    expert-only classifier said "success"). Stops when at least ``positives`` and ``negatives``
+    frames are in, then keeps a random subset of that many.
+    Returns dict: label (N,), episode (N,) int, source (N,) int8 (``SOURCE``), images/<view>
+    (N, S, S, 3), codes/<view> (N, C, h, w).
     """
     from minihil import env as envs
     from minihil import human
@@ -103,8 +123,16 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
     expert = human.make_expert(task, rng=np.random.default_rng(rng.integers(2 ** 31)))
     frames = {v: [] for v in views}
     labels, episodes = [], []
+    expert_negatives = negatives - int(round(wander * negatives))
+
+    def record(obs, info, ep):
+        for v in views:
+            frames[v].append(obs[v])
+        labels.append(bool(info["success"]))
+        episodes.append(ep)
+
     ep = 0
-    while (sum(labels) < positives or len(labels) - sum(labels) < negatives) and ep < max_episodes:
+    while (sum(labels) < positives or len(labels) - sum(labels) < expert_negatives) and ep < max_episodes:
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)))
         expert.reset()
         held = 0
@@ -116,26 +144,95 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
             else:
                 action = expert.act(env, obs) + ep_noise * rng.standard_normal(env.action_space.shape)
             obs, _, terminated, truncated, info = env.step(np.clip(action, -1, 1))
-            for v in views:
-                frames[v].append(obs[v])
-            labels.append(bool(info["success"]))
-            episodes.append(ep)
+            record(obs, info, ep)
             if truncated or held >= hold_steps or (terminated and not info["success"]):
+                break
+        ep += 1
+    n_expert_frames = len(labels)
+    n_wander = negatives - expert_negatives
+    # Three times the frames needed, of which a random third is kept: more episodes (start states
+    # and paths) for the same count, fewer near-duplicate neighbours.
+    while (n_wander and len(labels) - n_expert_frames - sum(labels[n_expert_frames:]) < 3 * n_wander
+           and ep < 2 * max_episodes):
+        obs, info = env.reset(seed=int(rng.integers(2 ** 31)))
+        for action in wander_actions(env.action_space.shape[0], env.max_steps, rng):
+            obs, _, terminated, truncated, info = env.step(action)
+            record(obs, info, ep)
+            if terminated or truncated:
                 break
         ep += 1
     env.close()
     labels, episodes = np.asarray(labels), np.asarray(episodes)
+    from_expert = np.arange(len(labels)) < n_expert_frames
     keep = np.concatenate([rng.permutation(np.flatnonzero(labels))[:positives],
-                           rng.permutation(np.flatnonzero(~labels))[:negatives]])
+                           rng.permutation(np.flatnonzero(~labels & from_expert))[:expert_negatives],
+                           rng.permutation(np.flatnonzero(~labels & ~from_expert))[:n_wander]])
     keep.sort()
-    data = {"label": labels[keep].astype(np.float32), "episode": episodes[keep]}
+    data = {"label": labels[keep].astype(np.float32), "episode": episodes[keep],
+            "source": np.where(from_expert[keep], SOURCE["expert"], SOURCE["wander"]).astype(np.int8)}
     for v in views:
         images = np.stack(frames[v])[keep]
         data[f"images/{v}"] = images
         data[f"codes/{v}"] = backbone.codes(images)
     if log:
-        log(f"  {ep} episodes -> {int(labels.sum())} positive and {int((~labels).sum())} negative frames; "
+        log(f"  {ep} episodes -> {int(labels.sum())} positive and {int((~labels).sum())} negative frames "
+            f"({int((~labels & ~from_expert).sum())} of them wandering); "
             f"kept {int(data['label'].sum())} and {int((1 - data['label']).sum())}")
+    return data
+
+
+def wander_actions(act_dim, steps, rng, smooth=0.8):
+    """Smooth random motion, (steps, act_dim) in [-1, 1]: a_t = smooth a_(t-1) + noise, with the
+    noise scaled so that each coordinate's spread stays about 0.6 (a person moving the arm
+    around, not a jitter in place); the env's safety box bounds where it goes."""
+    scale = 0.6 * np.sqrt(1.0 - smooth ** 2)
+    a = np.zeros(act_dim)
+    out = np.empty((steps, act_dim))
+    for t in range(steps):
+        a = smooth * a + scale * rng.standard_normal(act_dim)
+        out[t] = np.clip(a, -1.0, 1.0)
+    return out
+
+
+def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
+    """Frames from rollouts of a training run's policy (``minihil.train.load_policy``), labelled by
+    the simulator's success flag: the states RL actually visits, where reward hacking happens.
+
+    The policy samples its actions (as the actor does in training) and each episode runs until the
+    simulator ends it or the time limit, so that it also goes on past the frames a wrong
+    classifier would have stopped it at. Returns the same dict as ``collect``.
+    """
+    from minihil import train
+
+    act, run_cfg = train.load_policy(run_dir)
+    if run_cfg.obs != "pixels":
+        raise ValueError(f"--hard-policy {run_dir}: a {run_cfg.obs} run; its policy must see the cameras")
+    if task is not None and run_cfg.task != task:
+        raise ValueError(f"--hard-policy {run_dir}: a {run_cfg.task} run, not {task}")
+    as_codes = run_cfg.augment != "pixels"  # the observations the policy was trained on
+    env = make_pixel_env(run_cfg.task, reward="env", codes=as_codes,
+                         cameras=tuple(dict.fromkeys(POLICY_CAMERAS + tuple(views))))
+    frames = {v: [] for v in views}
+    codes = {v: [] for v in views}
+    labels, eps = [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=int(rng.integers(2 ** 31)))
+        for _ in range(env.max_steps):
+            obs, _, terminated, truncated, info = env.step(act(obs, rng))
+            for v in views:
+                frames[v].append(env.last_images[v] if as_codes else obs[v])
+                codes[v].append(obs[v] if as_codes else backbone.codes(obs[v][None])[0])
+            labels.append(float(info["success"]))
+            eps.append(ep)
+            if terminated or truncated:
+                break
+    env.close()
+    data = {"label": np.asarray(labels, np.float32), "episode": np.asarray(eps),
+            "source": np.full(len(labels), SOURCE["policy"], np.int8)}
+    for v in views:
+        data[f"images/{v}"], data[f"codes/{v}"] = np.stack(frames[v]), np.stack(codes[v])
+    if log:
+        log(f"  {episodes} policy episodes from {run_dir} -> {len(labels)} frames, {int(sum(labels))} successes")
     return data
 
 
@@ -192,8 +289,17 @@ class ClassifierConfig:
     """after training, roll out fresh episodes, add the frames it got wrong, retrain"""
     hard_episodes: int = 20
     """at most this many fresh episodes (expert with twice the noise) are searched for hard examples"""
+    hard_policy: str = ""
+    """a pixel training run's folder (minihil.train --out): also roll out its policy and add the
+    frames the classifier gets wrong there (the paper's extra false-positive data; fixes a reward
+    the policy has learnt to hack)"""
+    hard_policy_episodes: int = 20
+    """episodes of that policy to search"""
     noise: float = 0.15
     """action noise of the expert in half of the data episodes (more failures and near-misses)"""
+    wander: float = 0.3
+    """fraction of the negatives taken from episodes of smooth random motion over the workspace
+    (where an exploring policy goes and the expert never does)"""
     hold_steps: int = 2
     """steps kept after each success (few per episode: positives from many episodes, many places)"""
     image_size: int = 64
@@ -215,26 +321,39 @@ def run(cfg, argv=None, log=print):
     log(f"classifier[{cfg.task}]: collecting ~{cfg.positives} positive and ~{cfg.negatives} negative frames "
         f"(views: {', '.join(views)}) with the scripted expert")
     data = collect(cfg.task, views, cfg.positives, cfg.negatives, rng, backbone, cfg.image_size,
-                   hold_steps=cfg.hold_steps, noise=cfg.noise, log=log)
+                   hold_steps=cfg.hold_steps, noise=cfg.noise, wander=cfg.wander, log=log)
     train, held = holdout_split(data, cfg.holdout, rng)
     clf = RewardClassifier(views, rng, backbone=backbone, hidden=cfg.hidden, threshold=cfg.threshold)
     log(f"classifier[{cfg.task}]: training on {len(train['label'])} frames ({int(train['label'].sum())} positive), "
         f"holding out {len(held['label'])} ({int(held['label'].sum())} positive)")
     train_classifier(clf, train, cfg.steps, cfg.batch_size, cfg.lr, rng, cfg.augment, log)
     report = {"held_out": confusion(clf, held), "train": confusion(clf, train)}
+    sources = {}  # where hard examples are searched: name -> frames
     if cfg.hard_examples:
-        fresh = collect(cfg.task, views, cfg.positives // 2, cfg.negatives // 2, rng, backbone, cfg.image_size,
-                        hold_steps=cfg.hold_steps, noise=2 * cfg.noise, max_episodes=cfg.hard_episodes, log=log)
-        before = confusion(clf, fresh)
-        pred = np.concatenate([clf.reward({v: fresh[f"codes/{v}"][i:i + 256] for v in views})
-                               for i in range(0, len(fresh["label"]), 256)])
-        wrong = np.flatnonzero(pred != fresh["label"])
-        log(f"classifier[{cfg.task}]: {len(wrong)} hard examples in fresh rollouts "
-            f"({before['fp']} false positives, {before['fn']} false negatives); retraining")
-        train = merge(train, subset(fresh, wrong))
-        train_classifier(clf, train, cfg.steps, cfg.batch_size, cfg.lr, rng, cfg.augment, log)
-        report.update(fresh_before=before, fresh_after=confusion(clf, fresh), hard_examples=int(len(wrong)),
-                      held_out=confusion(clf, held))
+        sources["fresh"] = collect(cfg.task, views, cfg.positives // 2, cfg.negatives // 2, rng, backbone,
+                                   cfg.image_size, hold_steps=cfg.hold_steps, noise=2 * cfg.noise,
+                                   max_episodes=cfg.hard_episodes, wander=cfg.wander, log=log)
+    if cfg.hard_policy:
+        sources["policy"] = policy_frames(cfg.hard_policy, views, cfg.hard_policy_episodes, rng, backbone,
+                                          task=cfg.task, log=log)
+    if sources:
+        before = {name: confusion(clf, frames) for name, frames in sources.items()}
+        hard = [subset(frames, np.flatnonzero(predict(clf, frames) != frames["label"]))
+                for frames in sources.values()]
+        n_hard = sum(len(h["label"]) for h in hard)
+        for name, c in before.items():
+            log(f"classifier[{cfg.task}]: {c['fp'] + c['fn']} hard examples in {name} rollouts "
+                f"({c['fp']} false positives, {c['fn']} false negatives)")
+        if n_hard:
+            log(f"classifier[{cfg.task}]: retraining with {n_hard} hard examples")
+            for h in hard:
+                train = merge(train, h)
+            train_classifier(clf, train, cfg.steps, cfg.batch_size, cfg.lr, rng, cfg.augment, log)
+        else:
+            log(f"classifier[{cfg.task}]: no hard examples; the classifier stays as it is")
+        report.update(hard_examples=n_hard, held_out=confusion(clf, held))
+        for name, frames in sources.items():
+            report[f"{name}_before"], report[f"{name}_after"] = before[name], confusion(clf, frames)
     h = report["held_out"]
     log(f"classifier[{cfg.task}]: held-out accuracy {h['accuracy']:.3f}, false positives {h['fp']} "
         f"({h['fp_rate']:.3f} of negatives), false negatives {h['fn']} ({h['fn_rate']:.3f} of positives), "

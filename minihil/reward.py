@@ -27,7 +27,12 @@ import numpy as np
 from minihil import nn, vision
 from minihil.spaces import Box
 
-DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist",)}  # the paper: flip "wrist", RAM insertion "wrist_1, wrist_2"
+# The cameras each task's classifier sees, as in the paper (flip "wrist"; RAM insertion "wrist_1,
+# wrist_2"). Measured here: on 1,000 frames of an insert policy that parks the peg part-way down
+# the slot, a wrist-only classifier called 541 of them a success, wrist + wrist2 60 (the second
+# view resolves the depth).
+DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2")}
+POLICY_CAMERAS = ("wrist", "side")  # what the policy sees with pixels (the env's default cameras)
 DEFAULT_THRESHOLD = 0.75
 CLASSIFIER_FORMAT = "minihil-reward-classifier"
 
@@ -127,15 +132,29 @@ class ClassifierRewardEnv:
     at ``max_steps``. ``info["success"]`` stays the simulator's ground truth (for metrics and
     evaluation only), ``info["env_reward"]`` the env's reward, ``info["classifier_p"]`` the
     probability. Evaluate success rates on an env without this wrapper.
+
+    ``hide``: observation entries only the classifier reads (insert's second wrist camera): they
+    are removed from the observations and the observation space, so the policy (and its buffers)
+    never see them, as in the paper, where the reward's cameras and the policy's may differ.
     """
 
-    def __init__(self, env, clf):
+    def __init__(self, env, clf, hide=()):
         self.env, self.clf = env, clf
+        self.hide = tuple(hide)
+        unknown = [k for k in self.hide if k not in env.observation_space]
+        if unknown:
+            raise ValueError(f"ClassifierRewardEnv: hide={unknown} are not in the observation space "
+                             f"{sorted(env.observation_space)}")
+        self.observation_space = {k: b for k, b in env.observation_space.items() if k not in self.hide}
         self._t = None
+
+    def _visible(self, obs):
+        return {k: v for k, v in obs.items() if k not in self.hide} if self.hide else obs
 
     def reset(self, *args, **kwargs):
         self._t = 0
-        return self.env.reset(*args, **kwargs)
+        obs, info = self.env.reset(*args, **kwargs)
+        return self._visible(obs), info
 
     def step(self, action):
         if self._t is None:
@@ -147,7 +166,7 @@ class ClassifierRewardEnv:
         terminated = reward == 1.0 or bool(info.get("dropped", False))
         truncated = self._t >= self.env.max_steps and not terminated
         info = dict(info, env_reward=env_reward, classifier_p=p)
-        return obs, reward, terminated, truncated, info
+        return self._visible(obs), reward, terminated, truncated, info
 
     def __getattr__(self, name):  # everything else (spaces, render, expert_state, dt, ...) as the env's
         if name == "env":
@@ -155,20 +174,26 @@ class ClassifierRewardEnv:
         return getattr(self.env, name)
 
 
-def make_pixel_env(task, reward="classifier", log=print, **env_options):
-    """The paper's pixel setup for one task: wrist and side cameras at the backbone's image size,
-    images cached as backbone codes (``vision.CachedFeaturesEnv``) and, with reward="classifier",
-    the task's reward classifier as the reward (``load_or_train``: trains one first if none
-    exists). reward="env" keeps the simulator's reward (use it for evaluation).
-    env_options go to ``minihil.env.make`` (cameras, max_steps, seed, ...)."""
+def make_pixel_env(task, reward="classifier", log=print, codes=True, cameras=POLICY_CAMERAS, **env_options):
+    """The paper's pixel setup for one task: the policy's ``cameras`` (wrist and side) at the
+    backbone's image size, images cached as backbone codes (``vision.CachedFeaturesEnv``;
+    codes=False keeps the raw images, for the pixel crop) and, with reward="classifier", the
+    task's reward classifier as the reward (``load_or_train``: trains one first if none exists);
+    cameras only the classifier sees are rendered too and hidden from the observations.
+    reward="env" keeps the simulator's reward (use it for evaluation).
+    env_options go to ``minihil.env.make`` (max_steps, seed, ...)."""
     from minihil import env as envs
     if reward not in ("classifier", "env"):
         raise ValueError(f"reward must be 'classifier' or 'env', got {reward!r}")
     backbone = vision.load_backbone()
-    env = vision.CachedFeaturesEnv(envs.make(task, obs="pixels", image_size=backbone.image_size, **env_options),
-                                   backbone)
-    if reward == "classifier":
-        env = ClassifierRewardEnv(env, load_or_train(task, log=log))
+    clf = load_or_train(task, log=log) if reward == "classifier" else None
+    extra = tuple(v for v in (clf.views if clf else ()) if v not in cameras)
+    env = envs.make(task, obs="pixels", image_size=backbone.image_size, cameras=tuple(cameras) + extra,
+                    **env_options)
+    if codes:
+        env = vision.CachedFeaturesEnv(env, backbone)
+    if clf is not None:
+        env = ClassifierRewardEnv(env, clf, hide=extra)
     return env
 
 

@@ -16,7 +16,8 @@ Sections 3.3 and 3.5); the simulator's ground truth only judges the evaluation.
 3. Evaluate the final policy alone on ``eval_trials`` fresh seeds, by ground truth.
 
 The run folder holds config.json, metrics.csv (see ``minihil.metrics`` for each column),
-learning_curves.png, eval.json, rollout.gif and checkpoint/ (what ``--resume`` needs).
+learning_curves.png, eval.json, rollout.gif, policy.npz (the final policy, ``load_policy``) and
+checkpoint/ (what ``--resume`` needs).
 """
 import argparse
 import contextlib
@@ -86,6 +87,8 @@ class TrainConfig:
     """first online steps taken uniformly at random (0: the demos seed exploration)"""
     batch_size: typing.Optional[int] = None
     """transitions per update, half demo half RL; default RLPDConfig's (256)"""
+    augment: str = "codes"
+    """random crop of the camera views on every update (pixels): codes (shift the cached backbone feature map by up to one cell, i.e. 4 px: cheap, the default), pixels (the paper's crop of the images with 4-px edge padding, then the frozen backbone on every batch: several times slower; the buffers then hold images), none"""
     num_qs: typing.Optional[int] = None
     """critics in the ensemble; default RLPDConfig's 10 (RLPD) with state, 2 with pixels, the ensemble of the official HIL-SERL code, so that a pixel run fits a laptop CPU"""
     hidden: typing.Optional[int] = None
@@ -121,7 +124,7 @@ class TrainConfig:
 field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
 
 CHOICES = {"task": ("flip", "insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
-           "human": ("scripted", "none"), "reward": ("classifier", "env")}
+           "human": ("scripted", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
 
 
 def build_parser(suppress_defaults: bool = False) -> argparse.ArgumentParser:
@@ -148,6 +151,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
     if cfg.obs not in ("state", "pixels"):
         raise ValueError(f"--obs must be pixels or state, got {cfg.obs!r}")
+    if cfg.augment not in CHOICES["augment"]:
+        raise ValueError(f"--augment must be one of {', '.join(CHOICES['augment'])}, got {cfg.augment!r}")
     if cfg.utd is not None and cfg.utd <= 0:
         raise ValueError(f"--utd must be positive, got {cfg.utd}")
     pixels = cfg.obs == "pixels"
@@ -203,8 +208,9 @@ def reward_module():
 
 def make_env(cfg: TrainConfig, evaluation: bool = False):
     """The training env (with ``cfg.reward``), or with ``evaluation`` the ground-truth one."""
-    if cfg.obs == "pixels":  # cameras arrive as backbone codes (32, 16, 16) uint8
-        return reward_module().make_pixel_env(cfg.task, reward="env" if evaluation else cfg.reward)
+    if cfg.obs == "pixels":  # cameras arrive as backbone codes (32, 16, 16) uint8, or images (64, 64, 3)
+        return reward_module().make_pixel_env(cfg.task, reward="env" if evaluation else cfg.reward,
+                                              codes=cfg.augment != "pixels")
     from minihil import env as env_lib
     return env_lib.make(cfg.task, obs=cfg.obs)
 
@@ -261,7 +267,8 @@ def make_agent(env, keys: list, obs_mode: str, config, rng, crop_rng=None):
     act_dim = env.action_space.shape[0]
     if obs_mode == "pixels":
         from minihil import vision
-        enc = vision.PixelEncoder(env.observation_space, rng, backbone=env.backbone, augment_rng=crop_rng)
+        backbone = getattr(env, "backbone", None)  # CachedFeaturesEnv's; images: the shipped one
+        enc = vision.PixelEncoder(env.observation_space, rng, backbone=backbone, augment_rng=crop_rng)
         return rlpd.RLPDAgent(enc.feature_dim, act_dim, config, rng, encoder=enc)
     return rlpd.RLPDAgent(encoders.obs_dim(env.observation_space, keys), act_dim, config, rng)
 
@@ -322,6 +329,7 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
 # saving leaves the previous one intact.
 
 CHECKPOINT = "checkpoint"
+POLICY = "policy.npz"  # the final policy, written when training ends (``save_policy``)
 
 
 def save_checkpoint(run_dir, learner, actor, snapshot, rngs, counters: dict) -> None:
@@ -343,9 +351,24 @@ def save_checkpoint(run_dir, learner, actor, snapshot, rngs, counters: dict) -> 
     shutil.rmtree(old, ignore_errors=True)
 
 
+def save_policy(run) -> None:
+    """The final policy (what the evaluation measures) as ``policy.npz``: a ParamSnapshot of the
+    learner's actor (and encoder). The checkpoint may be older: it is taken at episode ends."""
+    from minihil.actor import pack_params
+    snapshot = pack_params(run.learner.version, run.learner.agent.actor_params())
+    tmp = os.path.join(run.dir, POLICY + ".tmp.npz")
+    np.savez(tmp, **snapshot)
+    os.replace(tmp, os.path.join(run.dir, POLICY))
+
+
 def _load_npz(path) -> dict:
-    with np.load(path, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+    """All arrays of a checkpoint file; ValueError naming the file when it cannot be read."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except Exception as e:  # zipfile.BadZipFile, EOFError, OSError, ValueError (pickled object)...
+        raise ValueError(f"checkpoint file {path} cannot be read ({type(e).__name__}: {e}); "
+                         f"it is damaged or not a minihil checkpoint") from None
 
 
 def load_checkpoint(run_dir, learner, actor, rngs) -> dict:
@@ -431,7 +454,8 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     capacity = cfg.buffer_capacity or (cfg.steps + env.max_steps * cfg.demos + 1000)
     demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
     rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
-    agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=run.rngs["crop"])
+    crop_rng = run.rngs["crop"] if cfg.augment != "none" else None
+    agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=crop_rng)
     run.learner = Learner(agent, demo_buffer, rl_buffer, run.featurize, sample_symmetric,
                           run.rngs["sample"])  # batches of agent.rows_per_update rows
     # The actor's policy copy gets its weights only from snapshots; its own init is irrelevant,
@@ -591,6 +615,7 @@ def train(cfg: TrainConfig, argv=None) -> dict:
     learn(run)
     finish_curves(run)
     wall = elapsed(run)
+    save_policy(run)
     # ---------------- evaluation: the final policy alone, deterministic ----------------
     agent, featurize, keys = run.learner.agent, run.featurize, run.keys
 
@@ -646,6 +671,49 @@ def train_bc(run: Run) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 RESUMABLE = {"resume", "steps", "eval_trials", "log_every", "checkpoint_every", "gif"}
+
+
+def load_policy(run_dir: str) -> tuple:
+    """A run's policy, to roll out elsewhere (e.g. ``python -m minihil.classifier --hard-policy``):
+    the final one (``policy.npz``, the policy eval.json measured) when training has finished,
+    else the latest checkpoint's. Returns ``(act, cfg)``: ``act(obs, rng=None)`` maps one
+    observation of ``make_env(cfg)``'s kind to an action (A,), sampled with ``rng``, the mean
+    without; ``cfg`` is the run's TrainConfig. Raises ValueError when run_dir is not a run folder
+    or its files cannot be read."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise ValueError(f"{run_dir}: no config.json there (not a minihil run folder?)")
+    with open(path) as f:
+        cfg = resolve(TrainConfig(**json.load(f)["train"]))
+    if cfg.algo != "rlpd":
+        raise ValueError(f"{run_dir}: a {cfg.algo} run has no RLPD policy checkpoint")
+    from minihil.actor import unpack_obs, unpack_params
+    final = os.path.join(run_dir, POLICY)
+    if os.path.exists(final):
+        snapshot = _load_npz(final)
+    else:
+        ckpt = os.path.join(run_dir, CHECKPOINT)
+        ckpt = ckpt if os.path.isdir(ckpt) else ckpt + ".old"
+        actor_file = os.path.join(ckpt, "actor.npz")
+        if not os.path.exists(actor_file):
+            raise ValueError(f"{run_dir}: neither {POLICY} nor {CHECKPOINT}/actor.npz there to load a policy from")
+        snapshot = unpack_obs("snapshot", _load_npz(actor_file))
+    env = make_env(cfg, evaluation=True)  # only for the spaces (and the backbone with pixels)
+    keys = policy_keys(env.observation_space, cfg.obs)
+    agent = make_agent(env, keys, cfg.obs, agent_config(cfg), np.random.default_rng(0))
+    env.close()
+    _, params = unpack_params(snapshot)
+    try:
+        agent.load_actor_params(params)
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"{run_dir}: its policy does not fit the run's settings ({e})") from None
+    featurize = make_featurize(cfg.obs, keys)
+
+    def act(obs, rng=None):
+        batch = {k: np.asarray(obs[k])[None] for k in keys}
+        return np.asarray(agent.act(featurize(batch), rng, rng is None), dtype=np.float32)[0]
+
+    return act, cfg
 
 
 def config_for_resume(run_dir: str, cfg: TrainConfig, given: set) -> TrainConfig:

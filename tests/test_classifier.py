@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from minihil import classifier, vision
+from minihil.spaces import Box
 
 
 def _backbone(seed=0):
@@ -93,6 +94,7 @@ def test_classifier_reward_env_ends_the_episode_on_its_own_reward():
 
     class FakeEnv:
         max_steps = 3
+        observation_space = {"wrist": Box((16, 16, 3), np.uint8, 0, 255)}
 
         def __init__(self):
             self.frames = []
@@ -145,3 +147,123 @@ def test_load_or_train_trains_through_the_command_only_when_nothing_loads(monkey
     monkeypatch.setattr(reward, "load_classifier", missing)
     assert reward.load_or_train("insert", log=lines.append, steps=3) == "trained"
     assert calls == [("insert", {"steps": 3})] and "training one now" in lines[-1]
+
+
+def test_wander_actions_are_smooth_bounded_and_follow_the_seed():
+    a = classifier.wander_actions(6, 2000, np.random.default_rng(3))
+    assert a.shape == (2000, 6) and np.abs(a).max() <= 1.0
+    assert np.array_equal(a, classifier.wander_actions(6, 2000, np.random.default_rng(3)))
+    assert 0.4 < a.std() < 0.8  # moves the arm around, not a jitter in place
+    lag1 = np.mean([np.corrcoef(a[:-1, i], a[1:, i])[0, 1] for i in range(6)])
+    assert lag1 > 0.7  # smooth: each action is mostly the one before
+
+
+@pytest.mark.skipif(not os.path.exists(vision.DEFAULT_WEIGHTS), reason="shipped backbone weights missing")
+def test_collect_takes_the_asked_share_of_negatives_from_wandering():
+    bb = vision.load_backbone()
+    data = classifier.collect("insert", ("wrist",), 4, 40, np.random.default_rng(0), bb, wander=0.25)
+    wander = data["source"] == classifier.SOURCE["wander"]
+    assert int(np.sum(data["label"] > 0.5)) == 4 and int(np.sum(data["label"] < 0.5)) == 40
+    assert int(np.sum(wander & (data["label"] < 0.5))) == 10
+    assert data["codes/wrist"].shape == (44,) + bb.code_shape
+    # the episodes of the two kinds are different episodes
+    assert not set(data["episode"][wander]) & set(data["episode"][~wander])
+
+
+def test_hard_policy_frames_the_classifier_gets_wrong_are_added_and_fixed(tmp_path, monkeypatch):
+    """Reward hacking in miniature: the policy's states look like successes (the bright square)
+    but carry a second bright mark and are not. The first classifier calls them successes; the frames from
+    the policy's rollouts are added as hard examples and the retrained classifier rejects them."""
+    bb, rng = _backbone(), np.random.default_rng(0)
+
+    def synthetic(n, seed, hacked=False):
+        d = _synthetic(bb, n, np.random.default_rng(seed))
+        d["episode"] = np.arange(n) // 10 + (1000 if hacked else 0)
+        d["source"] = np.zeros(n, np.int8)
+        if hacked:  # every frame has the success square and a second mark, and none is a success
+            d["images/wrist"][:, 1:7, 1:7] = 250
+            d["images/wrist"][:, 9:15, 9:15] = 250
+            d["codes/wrist"] = bb.codes(d["images/wrist"])
+            d["label"][:] = 0.0
+            d["source"][:] = classifier.SOURCE["policy"]
+        return d
+
+    calls = []
+    monkeypatch.setattr(vision, "load_backbone", lambda *a, **k: bb)
+    monkeypatch.setattr(classifier, "collect", lambda *a, **k: synthetic(300, 1))
+    monkeypatch.setattr(classifier, "policy_frames",
+                        lambda run_dir, views, episodes, *a, **k: calls.append((run_dir, episodes)) or synthetic(60, 2, True))
+    cfg = classifier.ClassifierConfig(task="insert", views="wrist", steps=150, batch_size=32, lr=3e-3, hidden=32,
+                                      hard_policy="runs/x", hard_policy_episodes=6, out=str(tmp_path / "c.npz"))
+    clf, report = classifier.run(cfg, argv=[], log=lambda *a: None)
+    assert calls == [("runs/x", 6)]
+    assert report["policy_before"]["fp"] >= 30  # the hack worked on the first classifier
+    assert report["hard_examples"] == report["policy_before"]["fp"] + report["policy_before"]["fn"]
+    assert report["policy_after"]["fp"] <= 3
+    assert report["held_out"]["accuracy"] >= 0.95  # and it still knows a real success
+
+
+@pytest.mark.skipif(not os.path.exists(vision.DEFAULT_WEIGHTS), reason="shipped backbone weights missing")
+def test_policy_frames_roll_out_a_real_pixel_run_and_refuse_other_runs(tmp_path):
+    from minihil import train
+    run = tmp_path / "run"
+    assert train.main(["--task", "insert", "--demos", "1", "--steps", "20", "--eval-trials", "1",
+                       "--batch-size", "8", "--hidden", "16", "--learning-starts", "10", "--human", "none",
+                       "--checkpoint-every", "20", "--log-every", "20", "--no-gif", "--out", str(run)]) == 0
+    bb = vision.load_backbone()
+    data = classifier.policy_frames(str(run), ("wrist",), 1, np.random.default_rng(0), bb, task="insert")
+    n = len(data["label"])
+    assert 1 <= n <= 100 and set(np.unique(data["source"])) == {classifier.SOURCE["policy"]}
+    assert np.array_equal(data["codes/wrist"], bb.codes(data["images/wrist"]))  # codes are of these frames
+    with pytest.raises(ValueError, match="not flip"):
+        classifier.policy_frames(str(run), ("wrist",), 1, np.random.default_rng(0), bb, task="flip")
+    with pytest.raises(ValueError, match="not a minihil run folder"):
+        classifier.policy_frames(str(tmp_path), ("wrist",), 1, np.random.default_rng(0), bb)
+
+
+def test_classifier_reward_env_hides_the_cameras_only_the_classifier_sees():
+    """Insert's classifier reads wrist and wrist2; the policy sees wrist and side: wrist2 is read
+    for the reward and removed from what the policy (and its buffers) get."""
+    seen = []
+
+    class Clf:
+        threshold = 0.75
+
+        def predict_proba(self, obs):
+            seen.append(sorted(obs))
+            return 0.9 if obs["wrist2"].max() > 0 else 0.1
+
+    img = Box((4, 4, 3), np.uint8, 0, 255)
+
+    class FakeEnv:
+        max_steps = 5
+        observation_space = {"wrist": img, "side": img, "wrist2": img, "tcp_pose": Box((7,), np.float32, -1, 1)}
+
+        def reset(self, seed=None):
+            return {k: np.zeros(b.shape, b.dtype) for k, b in self.observation_space.items()}, {"success": False}
+
+        def step(self, action):
+            obs, _ = self.reset()
+            obs["wrist2"][:] = 1
+            return obs, 0.0, False, False, {"success": True}
+
+    wrapped = classifier.ClassifierRewardEnv(FakeEnv(), Clf(), hide=("wrist2",))
+    assert sorted(wrapped.observation_space) == ["side", "tcp_pose", "wrist"]
+    obs, _ = wrapped.reset()
+    assert "wrist2" not in obs
+    obs, r, term, _, _ = wrapped.step(None)
+    assert "wrist2" not in obs and (r, term) == (1.0, True) and "wrist2" in seen[-1]
+    with pytest.raises(ValueError, match="not in the observation space"):
+        classifier.ClassifierRewardEnv(FakeEnv(), Clf(), hide=("wrist3",))
+
+
+@pytest.mark.skipif(not os.path.exists(vision.DEFAULT_WEIGHTS), reason="shipped backbone weights missing")
+def test_insert_pixel_env_gives_the_policy_its_cameras_and_the_classifier_both_wrist_views():
+    env = classifier.make_pixel_env("insert")
+    assert env.clf.views == ("wrist", "wrist2")
+    obs, _ = env.reset(seed=0)
+    assert {"wrist", "side"} <= set(obs) and "wrist2" not in obs
+    assert set(env.observation_space) == set(obs)
+    obs, _, _, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    assert "wrist2" not in obs and 0.0 <= info["classifier_p"] <= 1.0
+    env.close()

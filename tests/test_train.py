@@ -5,6 +5,7 @@ benchmarks/bench_learn.py, not here.
 """
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -64,7 +65,7 @@ def test_paper_defaults_per_task():
 
 
 def test_smoke_run_writes_every_file(smoke):
-    for name in ("config.json", "metrics.csv", "learning_curves.png", "eval.json", "rollout.gif"):
+    for name in ("config.json", "metrics.csv", "learning_curves.png", "eval.json", "rollout.gif", "policy.npz"):
         assert (smoke / name).is_file(), name
     for name in ("learner.npz", "actor.npz", "demo_buffer.npz", "rl_buffer.npz", "state.json"):
         assert (smoke / "checkpoint" / name).is_file(), name
@@ -206,3 +207,54 @@ def test_pixel_run_trains_from_camera_codes_with_the_classifier_reward(tmp_path)
     ev = json.loads((out / "eval.json").read_text())
     assert ev["obs"] == "pixels" and ev["eval_trials"] == 2 and ev["env_transitions"] == 40
     assert ev["updates"] > 0
+
+
+def test_load_policy_acts_like_the_checkpointed_policy(smoke, tmp_path):
+    from minihil import env as env_lib
+    act, cfg = train.load_policy(str(smoke))
+    assert cfg.task == "insert" and cfg.obs == "state"
+    env = env_lib.make("insert", obs="state")
+    obs, _ = env.reset(seed=0)
+    a = act(obs)
+    assert a.shape == env.action_space.shape and np.all(np.abs(a) <= 1.0)
+    assert np.array_equal(a, act(obs))  # without an rng: the mean, the same every time
+    sampled = [act(obs, np.random.default_rng(s)) for s in range(2)]
+    assert not np.array_equal(sampled[0], sampled[1])
+    with pytest.raises(ValueError, match="not a minihil run folder"):
+        train.load_policy(str(tmp_path))
+    # Without the final policy.npz (a run still training) it is the checkpoint's policy.
+    older = tmp_path / "older"
+    shutil.copytree(smoke, older)
+    (older / "policy.npz").unlink()
+    older_act, _ = train.load_policy(str(older))
+    assert older_act(obs).shape == a.shape
+    for name in ("policy.npz", "checkpoint/actor.npz"):  # truncated files: a clear error naming them
+        broken = tmp_path / ("broken_" + name.replace("/", "_"))
+        shutil.copytree(older if "checkpoint" in name else smoke, broken)
+        data = (broken / name).read_bytes()
+        (broken / name).write_bytes(data[: len(data) // 2])
+        with pytest.raises(ValueError, match=os.path.basename(name) + " cannot be read"):
+            train.load_policy(str(broken))
+
+
+def test_pixel_crop_option_keeps_images_in_the_buffers_and_crops_them(tmp_path, monkeypatch):
+    """--augment pixels: the paper's crop on the images themselves (the buffers hold the images
+    and the backbone runs on every batch); --augment none: no crop at all."""
+    from minihil import vision
+    crops, code_crops = [], []
+    real_crop, real_code_crop = vision.random_crop, vision.random_crop_codes
+    monkeypatch.setattr(vision, "random_crop", lambda x, pad, rng: crops.append(x.shape) or real_crop(x, pad, rng))
+    monkeypatch.setattr(vision, "random_crop_codes",
+                        lambda x, cells, rng: code_crops.append(x.shape) or real_code_crop(x, cells, rng))
+    tiny = ["--task", "flip", "--demos", "1", "--steps", "30", "--eval-trials", "1", "--batch-size", "8",
+            "--hidden", "16", "--learning-starts", "20", "--checkpoint-every", "30", "--log-every", "30", "--no-gif"]
+    assert train.main(tiny + ["--augment", "pixels", "--out", str(tmp_path / "px")]) == 0
+    with np.load(tmp_path / "px" / "checkpoint" / "rl_buffer.npz", allow_pickle=False) as f:
+        images = [f[k] for k in f.files if k.startswith("frames/") and f[k].dtype == np.uint8]
+    assert len(images) == 2 and all(x.shape[1:] == (64, 64, 3) for x in images)
+    assert crops and all(shape[1:] == (64, 64, 3) for shape in crops) and not code_crops
+    calls = len(crops)
+    assert train.main(tiny + ["--augment", "none", "--out", str(tmp_path / "none")]) == 0
+    assert len(crops) == calls and not code_crops  # no crop of either kind
+    assert train.main(tiny + ["--out", str(tmp_path / "codes")]) == 0
+    assert len(crops) == calls and code_crops  # the default: the feature-map shift
