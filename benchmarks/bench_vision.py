@@ -3,7 +3,6 @@
     python benchmarks/bench_vision.py                     # costs and memory (~1 min)
     python benchmarks/bench_vision.py --augmentation      # + classifier trained with each crop (~10 min)
     python benchmarks/bench_vision.py --classifiers       # + shipped classifiers on fresh rollouts (~2 min)
-    python benchmarks/bench_vision.py --rl 6000           # + a minimal pixel RLPD loop on flip (~13 min)
 
 1. Backbone cost per image (batch 1, 2 = one env step with two cameras, 256).
 2. Encoder cost per learner update (batch 256, two cameras, obs with gradient + next obs without):
@@ -13,12 +12,11 @@
 4. (--augmentation) The cheap crop against the paper's: reward classifiers trained on the same
    frames with augment = codes / pixels / none (1000 Adam steps each), held-out accuracy, FP/FN
    and wall time, also on fresh episodes with more action noise.
-6. (--rl N) Until python -m minihil.train runs from pixels: a minimal single-process RLPD loop on
-   flip from pixels (cached codes, cell crop, the shipped classifier as the reward, 20 expert
-   demos, num_qs 2, one update per 2 transitions), its ms per transition all in, and a
-   ground-truth evaluation (20 trials, deterministic policy).
 5. (--classifiers) The shipped reward classifiers judged against the simulator on fresh episodes
    (seeds never used to train them; the expert with action noise 0.3 in every other episode).
+
+The crops compared in RL are ``python -m minihil.train --task flip --steps 6000 --augment
+{codes,pixels}`` (README, Figures).
 """
 import argparse
 import time
@@ -143,71 +141,11 @@ def shipped_classifiers(episodes, seed):
               f"negatives), FN {fn} ({fn / max(y.sum(), 1):.3f} of positives)")
 
 
-def pixel_rl(steps, seed, utd=0.5, num_qs=2, eval_trials=20):
-    from minihil import human, reward, rlpd
-    from minihil.buffers import ReplayBuffer, sample_symmetric
-    print(f"6. minimal pixel RLPD loop, flip, {steps} transitions, utd {utd}, num_qs {num_qs}, seed {seed}")
-    t0 = time.time()
-    env, eval_env = reward.make_pixel_env("flip"), reward.make_pixel_env("flip", reward="env")
-    A, rng = env.action_space.shape[0], np.random.default_rng(seed)
-    demo, rl = (ReplayBuffer(steps + 5000, env.observation_space, A) for _ in range(2))
-    expert, demos = human.make_expert("flip", rng=np.random.default_rng(seed + 1)), 0
-    while demos < 20:  # successful expert episodes, judged by the classifier reward like training
-        obs, _ = env.reset(seed=int(rng.integers(2 ** 31)))
-        expert.reset()
-        episode = []
-        for _ in range(env.max_steps):
-            a = expert.act(env, obs)
-            next_obs, r, term, trunc, _ = env.step(a)
-            episode.append((obs, a, r, next_obs, 0.0 if term else 1.0, float(term or trunc)))
-            obs = next_obs
-            if term or trunc:
-                break
-        if r == 1.0:
-            for transition in episode:
-                demo.add(*transition)
-            demos += 1
-    cfg = rlpd.RLPDConfig.for_task("flip", num_qs=num_qs)
-    enc = vision.PixelEncoder(env.observation_space, np.random.default_rng(seed + 2),
-                              augment_rng=np.random.default_rng(seed + 3))
-    agent = rlpd.RLPDAgent(enc.feature_dim, A, cfg, np.random.default_rng(seed + 4), encoder=enc)
-    obs, _ = env.reset(seed=int(rng.integers(2 ** 31)))
-    t1, success, updates = time.time(), [], 0
-    for step in range(1, steps + 1):
-        with enc.no_crop():
-            a = agent.act({k: v[None] for k, v in obs.items()}, rng)[0]
-        next_obs, r, term, trunc, info = env.step(a)
-        rl.add(obs, a, r, next_obs, 0.0 if term else 1.0, float(term or trunc))
-        obs = next_obs
-        if term or trunc:
-            success.append(info["success"])
-            obs, _ = env.reset(seed=int(rng.integers(2 ** 31)))
-        while updates < int(step * utd) and len(rl) >= 50:
-            agent.update(sample_symmetric(demo, rl, agent.rows_per_update, rng))
-            updates += 1
-        if step % 500 == 0 or step == steps:
-            print(f"   step {step}: {updates} updates, {len(success)} episodes, success of the last 20 "
-                  f"(ground truth) {np.mean(success[-20:]) if success else 0:.2f}, "
-                  f"{(time.time() - t1) / step * 1e3:.0f} ms per transition all in", flush=True)
-    wins = 0
-    with enc.no_crop():
-        for k in range(eval_trials):
-            o, _ = eval_env.reset(seed=2 ** 31 + k)
-            for _ in range(eval_env.max_steps):
-                o, _, term, trunc, info = eval_env.step(agent.act({kk: v[None] for kk, v in o.items()}, None, True)[0])
-                if term or trunc:
-                    break
-            wins += info["success"]
-    print(f"   evaluation (simulator's success, {eval_trials} trials): {wins / eval_trials:.2f}; "
-          f"{time.time() - t0:.0f} s in all")
-
-
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--augmentation", action="store_true", help="also compare the crops on the classifier")
     p.add_argument("--classifiers", action="store_true", help="also test the shipped classifiers on fresh episodes")
     p.add_argument("--episodes", type=int, default=30, help="fresh episodes per task for --classifiers")
-    p.add_argument("--rl", type=int, default=0, help="transitions of the minimal pixel RL loop (0: skip)")
     p.add_argument("--task", default="flip")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
@@ -218,8 +156,6 @@ def main():
         augmentation(args.task, args.seed)
     if args.classifiers:
         shipped_classifiers(args.episodes, args.seed)
-    if args.rl:
-        pixel_rl(args.rl, args.seed)
 
 
 if __name__ == "__main__":

@@ -123,6 +123,8 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
     expert = human.make_expert(task, rng=np.random.default_rng(rng.integers(2 ** 31)))
     frames = {v: [] for v in views}
     labels, episodes = [], []
+    if not 0.0 <= wander <= 1.0:
+        raise ValueError(f"wander is the fraction of the negatives from random motion, in [0, 1]; got {wander}")
     expert_negatives = negatives - int(round(wander * negatives))
 
     def record(obs, info, ep):
@@ -200,20 +202,17 @@ def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
 
     The policy samples its actions (as the actor does in training) and each episode runs until the
     simulator ends it or the time limit, so that it also goes on past the frames a wrong
-    classifier would have stopped it at. Returns the same dict as ``collect``.
+    classifier would have stopped it at. Returns the same dict as ``collect`` (episode ids count
+    from 0 here too: they are unique within one source, which is all ``holdout_split`` needs).
     """
     from minihil import train
 
+    check_policy_run(run_dir, task)
     act, run_cfg = train.load_policy(run_dir)
-    if run_cfg.obs != "pixels":
-        raise ValueError(f"--hard-policy {run_dir}: a {run_cfg.obs} run; its policy must see the cameras")
-    if task is not None and run_cfg.task != task:
-        raise ValueError(f"--hard-policy {run_dir}: a {run_cfg.task} run, not {task}")
     as_codes = run_cfg.augment != "pixels"  # the observations the policy was trained on
     env = make_pixel_env(run_cfg.task, reward="env", codes=as_codes,
                          cameras=tuple(dict.fromkeys(POLICY_CAMERAS + tuple(views))))
     frames = {v: [] for v in views}
-    codes = {v: [] for v in views}
     labels, eps = [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=int(rng.integers(2 ** 31)))
@@ -221,7 +220,6 @@ def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
             obs, _, terminated, truncated, info = env.step(act(obs, rng))
             for v in views:
                 frames[v].append(env.last_images[v] if as_codes else obs[v])
-                codes[v].append(obs[v] if as_codes else backbone.codes(obs[v][None])[0])
             labels.append(float(info["success"]))
             eps.append(ep)
             if terminated or truncated:
@@ -230,10 +228,24 @@ def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
     data = {"label": np.asarray(labels, np.float32), "episode": np.asarray(eps),
             "source": np.full(len(labels), SOURCE["policy"], np.int8)}
     for v in views:
-        data[f"images/{v}"], data[f"codes/{v}"] = np.stack(frames[v]), np.stack(codes[v])
+        data[f"images/{v}"] = np.stack(frames[v])
+        data[f"codes/{v}"] = backbone.codes(data[f"images/{v}"])  # on the classifier's backbone
     if log:
         log(f"  {episodes} policy episodes from {run_dir} -> {len(labels)} frames, {int(sum(labels))} successes")
     return data
+
+
+def check_policy_run(run_dir, task=None):
+    """Refuse, before any work, a ``--hard-policy`` folder that is not a finished or checkpointed
+    RLPD run from pixels (of ``task``). Returns its TrainConfig."""
+    from minihil import train
+    cfg = train.load_run_config(run_dir)
+    if cfg.obs != "pixels" or cfg.algo != "rlpd":
+        raise ValueError(f"--hard-policy {run_dir}: an {cfg.algo} run with --obs {cfg.obs}; it needs an "
+                         f"RLPD run trained with --obs pixels (its policy must see the cameras)")
+    if task is not None and cfg.task != task:
+        raise ValueError(f"--hard-policy {run_dir}: a {cfg.task} run, not {task}")
+    return cfg
 
 
 def holdout_split(data, fraction, rng):
@@ -266,7 +278,7 @@ class ClassifierConfig:
     task: str = "flip"
     """task: flip or insert"""
     views: str = ""
-    """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist)"""
+    """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist,wrist2)"""
     positives: int = 200
     """success frames to collect (the paper: about 200)"""
     negatives: int = 1000
@@ -288,7 +300,7 @@ class ClassifierConfig:
     hard_examples: bool = False
     """after training, roll out fresh episodes, add the frames it got wrong, retrain"""
     hard_episodes: int = 20
-    """at most this many fresh episodes (expert with twice the noise) are searched for hard examples"""
+    """at most this many fresh expert episodes (with twice the noise), and up to as many again of random motion (--wander), are searched for hard examples"""
     hard_policy: str = ""
     """a pixel training run's folder (minihil.train --out): also roll out its policy and add the
     frames the classifier gets wrong there (the paper's extra false-positive data; fixes a reward
@@ -316,6 +328,10 @@ def run(cfg, argv=None, log=print):
     if cfg.task not in DEFAULT_VIEWS:
         raise ValueError(f"unknown task {cfg.task!r}; known tasks: {', '.join(DEFAULT_VIEWS)}")
     views = tuple(v for v in cfg.views.split(",") if v) or DEFAULT_VIEWS[cfg.task]
+    if not 0.0 <= cfg.wander <= 1.0:
+        raise ValueError(f"--wander is the fraction of the negatives from random motion, in [0, 1]; got {cfg.wander}")
+    if cfg.hard_policy:
+        check_policy_run(cfg.hard_policy, cfg.task)  # now, not after minutes of collecting
     rng = np.random.default_rng(cfg.seed)
     backbone = vision.load_backbone()
     log(f"classifier[{cfg.task}]: collecting ~{cfg.positives} positive and ~{cfg.negatives} negative frames "

@@ -19,6 +19,7 @@ This module is what RL needs at run time (layer 1): the model, ``save_classifier
 pixel setup for ``python -m minihil.train``). Collecting the frames and training the classifier
 is the command ``python -m minihil.classifier`` (layer 3), which re-exports these names.
 """
+import hashlib
 import json
 import os
 
@@ -28,9 +29,9 @@ from minihil import nn, vision
 from minihil.spaces import Box
 
 # The cameras each task's classifier sees, as in the paper (flip "wrist"; RAM insertion "wrist_1,
-# wrist_2"). Measured here: on 1,000 frames of an insert policy that parks the peg part-way down
-# the slot, a wrist-only classifier called 541 of them a success, wrist + wrist2 60 (the second
-# view resolves the depth).
+# wrist_2"). Measured here, on rollouts of an insert policy that parks the peg part-way down the
+# slot: a wrist-only classifier called 541 of 823 frames a success, a wrist + wrist2 one 60 of
+# 1,002 (other rollouts of the same policy): the second view resolves the depth.
 DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2")}
 POLICY_CAMERAS = ("wrist", "side")  # what the policy sees with pixels (the env's default cameras)
 DEFAULT_THRESHOLD = 0.75
@@ -91,6 +92,16 @@ class RewardClassifier(nn.Module):
         return float(p >= self.threshold) if np.isscalar(p) else (p >= self.threshold).astype(np.float32)
 
 
+def fingerprint(clf):
+    """A short hash of a classifier's weights, threshold and views: a training run records the
+    reward it was trained with (config.json), so that a resume on another reward fails clearly."""
+    h = hashlib.sha256(json.dumps([list(clf.views), clf.threshold]).encode())
+    for k, v in sorted(clf.state_dict().items()):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(v).tobytes())
+    return h.hexdigest()[:16]
+
+
 def save_classifier(path, clf):
     """Weights + JSON metadata (views, threshold, the backbone's fingerprint, metrics) in one .npz."""
     meta = dict(clf.meta, format=CLASSIFIER_FORMAT, views=list(clf.views), threshold=clf.threshold,
@@ -141,11 +152,12 @@ class ClassifierRewardEnv:
     def __init__(self, env, clf, hide=()):
         self.env, self.clf = env, clf
         self.hide = tuple(hide)
-        unknown = [k for k in self.hide if k not in env.observation_space]
-        if unknown:
-            raise ValueError(f"ClassifierRewardEnv: hide={unknown} are not in the observation space "
-                             f"{sorted(env.observation_space)}")
-        self.observation_space = {k: b for k, b in env.observation_space.items() if k not in self.hide}
+        if self.hide:  # otherwise the env's own space is forwarded (by __getattr__)
+            unknown = [k for k in self.hide if k not in env.observation_space]
+            if unknown:
+                raise ValueError(f"ClassifierRewardEnv: hide={unknown} are not in the observation space "
+                                 f"{sorted(env.observation_space)}")
+            self.observation_space = {k: b for k, b in env.observation_space.items() if k not in self.hide}
         self._t = None
 
     def _visible(self, obs):

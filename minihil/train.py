@@ -80,7 +80,7 @@ class TrainConfig:
     eval_trials: int = 100
     """evaluation episodes after training, on seeds never used in training"""
     utd: typing.Optional[float] = None
-    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 1.0 with state; 0.5 with pixels, where an update costs far more (benchmarks/bench_vision.py --rl measured 6000 pixel transitions at utd 0.5 in about 13 minutes on this 2-core machine)"""
+    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 1.0 with state; 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
     learning_starts: int = 100
     """online transitions before the first update"""
     random_steps: int = 0
@@ -153,6 +153,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise ValueError(f"--obs must be pixels or state, got {cfg.obs!r}")
     if cfg.augment not in CHOICES["augment"]:
         raise ValueError(f"--augment must be one of {', '.join(CHOICES['augment'])}, got {cfg.augment!r}")
+    if cfg.augment != "codes" and cfg.obs != "pixels":
+        raise ValueError(f"--augment {cfg.augment} crops camera views; it needs --obs pixels")
     if cfg.utd is not None and cfg.utd <= 0:
         raise ValueError(f"--utd must be positive, got {cfg.utd}")
     pixels = cfg.obs == "pixels"
@@ -197,13 +199,10 @@ def set_rng_states(rngs: dict, states: dict) -> None:
 # agent goes through these few functions.
 
 def reward_module():
-    """Where ``make_pixel_env`` lives: ``minihil.reward`` if present, else ``minihil.classifier``."""
-    try:
-        from minihil import reward
-        return reward
-    except ImportError:
-        from minihil import classifier
-        return classifier
+    """``minihil.reward`` (the learned reward: ``make_pixel_env``, ``fingerprint``), imported when a
+    pixel run needs it."""
+    from minihil import reward
+    return reward
 
 
 def make_env(cfg: TrainConfig, evaluation: bool = False):
@@ -367,8 +366,8 @@ def _load_npz(path) -> dict:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}
     except Exception as e:  # zipfile.BadZipFile, EOFError, OSError, ValueError (pickled object)...
-        raise ValueError(f"checkpoint file {path} cannot be read ({type(e).__name__}: {e}); "
-                         f"it is damaged or not a minihil checkpoint") from None
+        raise ValueError(f"run file {path} cannot be read ({type(e).__name__}: {e}); "
+                         f"it is damaged or not written by minihil.train") from None
 
 
 def load_checkpoint(run_dir, learner, actor, rngs) -> dict:
@@ -582,15 +581,31 @@ def finish_curves(run: Run) -> None:
                 title=f"{c.task} {c.obs} {c.algo} seed {c.seed}: running averages over 20 episodes")
 
 
+def reward_record(env) -> dict | None:
+    """What config.json records of the training reward: the classifier's fingerprint, views and
+    date (None when the reward is the simulator's)."""
+    clf = getattr(env, "clf", None)  # ClassifierRewardEnv's
+    if clf is None:
+        return None
+    return {"fingerprint": reward_module().fingerprint(clf), "views": list(clf.views),
+            "threshold": clf.threshold, "date_utc": clf.meta.get("date_utc")}
+
+
 def write_config(run: Run, command: str) -> None:
-    """config.json: resolved settings and the exact command line (resumes are appended)."""
+    """config.json: resolved settings and the exact command line (resumes are appended).
+    A resume must train on the same reward classifier as the run began with."""
     path = os.path.join(run.dir, "config.json")
     if run.cfg.resume:
         with open(path) as f:
             config = json.load(f)
+        before, now = config.get("reward_classifier"), reward_record(run.env)
+        if before is not None and (now is None or now["fingerprint"] != before["fingerprint"]):
+            raise ValueError(f"--resume {run.dir}: the run was trained on the reward classifier {before}, "
+                             f"but the one found now is {now}; restore that classifier file to continue")
         config.setdefault("resumed", []).append({"command": command, "steps": run.cfg.steps})
     else:
-        config = {"train": dataclasses.asdict(run.cfg), "command": command, "policy_keys": run.keys}
+        config = {"train": dataclasses.asdict(run.cfg), "command": command, "policy_keys": run.keys,
+                  "reward_classifier": reward_record(run.env)}
         if run.cfg.algo == "rlpd":
             config["agent"] = dataclasses.asdict(run.learner.agent.config)
     with open(path, "w") as f:
@@ -611,6 +626,8 @@ def train(cfg: TrainConfig, argv=None) -> dict:
                                list(sys.argv[1:] if argv is None else argv)))
     if cfg.algo == "bc":
         return train_bc(run)
+    if cfg.resume and os.path.exists(os.path.join(run_dir, POLICY)):
+        os.remove(os.path.join(run_dir, POLICY))  # training goes on: the checkpoint is the newest policy
     start(run)
     learn(run)
     finish_curves(run)
@@ -673,18 +690,27 @@ def train_bc(run: Run) -> dict:
 RESUMABLE = {"resume", "steps", "eval_trials", "log_every", "checkpoint_every", "gif"}
 
 
-def load_policy(run_dir: str) -> tuple:
-    """A run's policy, to roll out elsewhere (e.g. ``python -m minihil.classifier --hard-policy``):
-    the final one (``policy.npz``, the policy eval.json measured) when training has finished,
-    else the latest checkpoint's. Returns ``(act, cfg)``: ``act(obs, rng=None)`` maps one
-    observation of ``make_env(cfg)``'s kind to an action (A,), sampled with ``rng``, the mean
-    without; ``cfg`` is the run's TrainConfig. Raises ValueError when run_dir is not a run folder
-    or its files cannot be read."""
+def load_run_config(run_dir: str) -> TrainConfig:
+    """The resolved TrainConfig a run folder was made with (its config.json)."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise ValueError(f"{run_dir}: no config.json there (not a minihil run folder?)")
-    with open(path) as f:
-        cfg = resolve(TrainConfig(**json.load(f)["train"]))
+    try:
+        with open(path) as f:
+            saved = json.load(f)["train"]
+        return resolve(TrainConfig(**saved))
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{path} is not a minihil run's config ({type(e).__name__}: {e})") from None
+
+
+def load_policy(run_dir: str) -> tuple:
+    """A run's policy, to roll out elsewhere (e.g. ``python -m minihil.classifier --hard-policy``):
+    the final one (``policy.npz``, the policy eval.json measured) when training has finished,
+    else (still training, or a run from before policy.npz existed) the latest checkpoint's. Returns ``(act, cfg)``: ``act(obs, rng=None)`` maps one
+    observation of ``make_env(cfg)``'s kind to an action (A,), sampled with ``rng``, the mean
+    without; ``cfg`` is the run's TrainConfig. Raises ValueError when run_dir is not a run folder
+    or its files cannot be read."""
+    cfg = load_run_config(run_dir)
     if cfg.algo != "rlpd":
         raise ValueError(f"{run_dir}: a {cfg.algo} run has no RLPD policy checkpoint")
     from minihil.actor import unpack_obs, unpack_params
@@ -698,6 +724,8 @@ def load_policy(run_dir: str) -> tuple:
         if not os.path.exists(actor_file):
             raise ValueError(f"{run_dir}: neither {POLICY} nor {CHECKPOINT}/actor.npz there to load a policy from")
         snapshot = unpack_obs("snapshot", _load_npz(actor_file))
+    if "version" not in snapshot:
+        raise ValueError(f"{run_dir}: its policy file holds no policy snapshot (no 'version' entry)")
     env = make_env(cfg, evaluation=True)  # only for the spaces (and the backbone with pixels)
     keys = policy_keys(env.observation_space, cfg.obs)
     agent = make_agent(env, keys, cfg.obs, agent_config(cfg), np.random.default_rng(0))

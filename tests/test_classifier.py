@@ -191,6 +191,7 @@ def test_hard_policy_frames_the_classifier_gets_wrong_are_added_and_fixed(tmp_pa
     calls = []
     monkeypatch.setattr(vision, "load_backbone", lambda *a, **k: bb)
     monkeypatch.setattr(classifier, "collect", lambda *a, **k: synthetic(300, 1))
+    monkeypatch.setattr(classifier, "check_policy_run", lambda run_dir, task=None: None)  # no real run here
     monkeypatch.setattr(classifier, "policy_frames",
                         lambda run_dir, views, episodes, *a, **k: calls.append((run_dir, episodes)) or synthetic(60, 2, True))
     cfg = classifier.ClassifierConfig(task="insert", views="wrist", steps=150, batch_size=32, lr=3e-3, hidden=32,
@@ -204,21 +205,45 @@ def test_hard_policy_frames_the_classifier_gets_wrong_are_added_and_fixed(tmp_pa
 
 
 @pytest.mark.skipif(not os.path.exists(vision.DEFAULT_WEIGHTS), reason="shipped backbone weights missing")
-def test_policy_frames_roll_out_a_real_pixel_run_and_refuse_other_runs(tmp_path):
+@pytest.mark.parametrize("augment", ["codes", "pixels"])
+def test_policy_frames_roll_out_a_real_pixel_run(tmp_path, augment):
+    """A tiny insert run from pixels (its buffers hold codes, or images with --augment pixels);
+    its policy's rollouts come back in collect's format, with both wrist views, and merge with it."""
     from minihil import train
     run = tmp_path / "run"
     assert train.main(["--task", "insert", "--demos", "1", "--steps", "20", "--eval-trials", "1",
                        "--batch-size", "8", "--hidden", "16", "--learning-starts", "10", "--human", "none",
-                       "--checkpoint-every", "20", "--log-every", "20", "--no-gif", "--out", str(run)]) == 0
+                       "--checkpoint-every", "20", "--log-every", "20", "--no-gif", "--augment", augment,
+                       "--out", str(run)]) == 0
     bb = vision.load_backbone()
-    data = classifier.policy_frames(str(run), ("wrist",), 1, np.random.default_rng(0), bb, task="insert")
+    views = ("wrist", "wrist2")  # wrist2: a camera the policy never saw
+    data = classifier.policy_frames(str(run), views, 1, np.random.default_rng(0), bb, task="insert")
     n = len(data["label"])
-    assert 1 <= n <= 100 and set(np.unique(data["source"])) == {classifier.SOURCE["policy"]}
-    assert np.array_equal(data["codes/wrist"], bb.codes(data["images/wrist"]))  # codes are of these frames
-    with pytest.raises(ValueError, match="not flip"):
-        classifier.policy_frames(str(run), ("wrist",), 1, np.random.default_rng(0), bb, task="flip")
-    with pytest.raises(ValueError, match="not a minihil run folder"):
-        classifier.policy_frames(str(tmp_path), ("wrist",), 1, np.random.default_rng(0), bb)
+    assert n == 100 or data["label"][-1] == 1.0  # insert ends at the time limit or on success only
+    assert set(np.unique(data["source"])) == {classifier.SOURCE["policy"]}
+    for v in views:
+        assert np.array_equal(data[f"codes/{v}"], bb.codes(data[f"images/{v}"]))  # codes are of these frames
+    expert = classifier.collect("insert", views, 2, 5, np.random.default_rng(0), bb)
+    assert set(data) == set(expert)
+    merged = classifier.merge(expert, data)
+    assert all(len(a) == len(expert["label"]) + n for a in merged.values())
+    assert all(merged[k].dtype == expert[k].dtype for k in expert)
+
+
+def test_hard_policy_refuses_wrong_runs_before_any_work(tmp_path, monkeypatch):
+    monkeypatch.setattr(classifier, "collect", lambda *a, **k: pytest.fail("collected before checking"))
+    state_run = tmp_path / "state_run"
+    state_run.mkdir()
+    (state_run / "config.json").write_text('{"train": {"task": "insert", "obs": "state"}}')
+    bad = {str(tmp_path): "not a minihil run folder", str(state_run): "trained with --obs pixels"}
+    for run_dir, message in bad.items():
+        with pytest.raises(ValueError, match=message):
+            classifier.run(classifier.ClassifierConfig(task="insert", hard_policy=run_dir), argv=[])
+    (state_run / "config.json").write_text('{"train": {"task": "flip", "obs": "pixels"}}')
+    with pytest.raises(ValueError, match="a flip run, not insert"):
+        classifier.run(classifier.ClassifierConfig(task="insert", hard_policy=str(state_run)), argv=[])
+    with pytest.raises(ValueError, match=r"wander.*in \[0, 1\]"):
+        classifier.run(classifier.ClassifierConfig(task="insert", wander=1.5), argv=[])
 
 
 def test_classifier_reward_env_hides_the_cameras_only_the_classifier_sees():

@@ -172,7 +172,24 @@ def test_bad_settings_are_refused_with_a_clear_message(tmp_path, capsys):
     assert "--obs pixels" in capsys.readouterr().err  # the classifier reads camera images
     assert train.main(["--task", "flip", "--algo", "bc", "--out", str(tmp_path / "b")]) == 1
     assert "--obs state" in capsys.readouterr().err  # BC has no image encoder
-    assert not (tmp_path / "p").exists() and not (tmp_path / "b").exists()
+    assert train.main(["--task", "flip", "--obs", "state", "--augment", "pixels", "--out", str(tmp_path / "a")]) == 1
+    assert "needs --obs pixels" in capsys.readouterr().err  # nothing to crop in a state vector
+    assert not (tmp_path / "p").exists() and not (tmp_path / "b").exists() and not (tmp_path / "a").exists()
+
+
+def test_resume_refuses_a_run_whose_reward_classifier_changed(tmp_path, monkeypatch, capsys):
+    from minihil import reward
+    out = tmp_path / "px"
+    tiny = ["--task", "flip", "--demos", "1", "--eval-trials", "1", "--batch-size", "8", "--hidden", "16",
+            "--learning-starts", "10", "--checkpoint-every", "10", "--log-every", "20", "--no-gif"]
+    assert train.main(tiny + ["--steps", "20", "--out", str(out)]) == 0
+    recorded = json.loads((out / "config.json").read_text())["reward_classifier"]
+    assert recorded["views"] == ["wrist"] and len(recorded["fingerprint"]) == 16
+    monkeypatch.setattr(reward, "fingerprint", lambda clf: "another-one")
+    assert train.main(["--resume", str(out), "--steps", "30"]) == 1
+    assert "reward classifier" in capsys.readouterr().err
+    assert json.loads((out / "eval.json").read_text())["env_transitions"] == 20  # nothing changed
+    assert (out / "policy.npz").is_file()
 
 
 def test_bc_baseline_uses_the_same_demos_and_the_same_eval_format(smoke, tmp_path):
@@ -207,6 +224,19 @@ def test_pixel_run_trains_from_camera_codes_with_the_classifier_reward(tmp_path)
     ev = json.loads((out / "eval.json").read_text())
     assert ev["obs"] == "pixels" and ev["eval_trials"] == 2 and ev["env_transitions"] == 40
     assert ev["updates"] > 0
+
+
+def test_load_policy_gives_the_policy_the_evaluation_measured(tmp_path, monkeypatch):
+    from minihil import env as env_lib
+    captured = {}
+    real_eval = train.run_eval
+    monkeypatch.setattr(train, "run_eval", lambda cfg, act, *a: captured.setdefault("act", act) and real_eval(cfg, act, *a))
+    assert run(tmp_path / "r", steps=120, eval_trials=1) == 0
+    act, _ = train.load_policy(str(tmp_path / "r"))
+    env = env_lib.make("insert", obs="state")
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        assert np.allclose(act(obs), captured["act"](obs), atol=1e-6)
 
 
 def test_load_policy_acts_like_the_checkpointed_policy(smoke, tmp_path):

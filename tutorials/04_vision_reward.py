@@ -140,7 +140,9 @@ print("embedding output", out.shape, "matches the formula:", np.allclose(out.dat
 # %%
 n_pos, n_neg, steps = (20, 100, 150) if QUICK else (200, 1000, 1000)
 t = time.perf_counter()
-data = classifier.collect("flip", ("wrist",), n_pos, n_neg, rng, backbone, noise=0.15, log=print)
+# (wander=0: every negative from the expert's episodes, as for the shipped flip classifier; the
+# command's default also takes 30% from random motion, see section 6)
+data = classifier.collect("flip", ("wrist",), n_pos, n_neg, rng, backbone, noise=0.15, wander=0.0, log=print)
 train, held = classifier.holdout_split(data, 0.2, rng)  # whole episodes, with and without success
 clf = reward.RewardClassifier(("wrist",), rng, backbone=backbone)
 losses = classifier.train_classifier(clf, train, steps=steps, batch_size=64, lr=3e-4, rng=rng)
@@ -190,6 +192,47 @@ else:
     print(result.stdout[-1500:] if result.returncode == 0 else "not available yet: " + result.stderr[-500:])
 
 # %% [markdown]
+# ## 6. When the policy finds the classifier's mistakes
+#
+# RL maximises the reward it is given, not the one we meant: any state the classifier wrongly
+# calls a success is a place the policy will learn to go, and it explores far more than the
+# expert who produced the training frames. In minihil's insert task this happened twice:
+#
+# - trained on expert frames only, the classifier was fooled by the peg held in the air a few
+#   centimetres beside the slot, a place no expert ever went; `--wander` (negatives from smooth
+#   random motion over the workspace) fixed it;
+# - then the policy learnt to push the peg only part-way down the slot (3-7 mm above the bottom;
+#   success needs 3 mm): of 823 frames of that policy, a classifier on the wrist camera alone
+#   called 541 a success. With the second wrist camera as well (the paper's RAM insertion
+#   classifier uses two wrist views) it was 60 of 1,002. `--hard-policy RUN` (add the frames of
+#   that run's own policy that the classifier gets wrong, then retrain) is the other remedy: the
+#   wrist-only classifier retrained so made 8 false positives in 548 frames of new rollouts.
+#
+# Watch the shipped insert classifier along one expert episode: how far above the bottom of the
+# slot is the peg when it starts to say "success"?
+
+# %%
+from minihil import env as envs
+from minihil import human
+
+clf_insert = classifier.load_classifier("insert")
+insert_env = envs.make("insert", obs="pixels", image_size=backbone.image_size, cameras=clf_insert.views)
+expert = human.make_expert("insert", rng=np.random.default_rng(0))
+obs, info = insert_env.reset(seed=3)
+expert.reset()
+print(f"insert classifier views: {clf_insert.views}, threshold {clf_insert.threshold}")
+print("step  tip above slot bottom (mm)  p(success)  simulator")
+for t in range(insert_env.max_steps):
+    obs, _, terminated, truncated, info = insert_env.step(expert.act(insert_env, obs))
+    depth_mm = 1000 * insert_env.expert_state()["slot_bottom_in_tcp"][2]
+    p_success = clf_insert.predict_proba(obs)  # raw images work as well as codes
+    if depth_mm < 15:  # the peg well inside the slot (its opening is 20 mm above the bottom)
+        print(f"{t:4d}  {depth_mm:26.1f}  {p_success:10.3f}  {'success' if info['success'] else '-'}")
+    if terminated or truncated:
+        break
+insert_env.close()
+
+# %% [markdown]
 # ## Questions
 #
 # 1. The flip classifier's hardest negatives are frames where the pancake is already turned over
@@ -199,3 +242,6 @@ else:
 #    produce, and why might that matter less for a frozen backbone than for a trained one?
 # 3. Replace the learned spatial embedding by a global average over positions. What information
 #    does the policy lose about where the pancake is?
+# 4. Section 6: the peg part-way down the slot looks almost like the peg seated. Why does a second
+#    camera at another angle help more than more frames from the same camera? What would happen
+#    to training if the threshold were lowered to 0.5?
