@@ -86,7 +86,8 @@ class Actor:
         human: a ``minihil.hil.Human`` (``NoHuman()`` for none).
         policy: object with ``.act(featurize(batch), rng, deterministic) -> (1, A)`` and
             ``.load_actor_params(dict)``; its weights come only from learner snapshots (an
-            ``RLPDAgent``, with its own ``PixelEncoder`` copy for pixels).
+            ``rlpd.Policy``: the actor network alone, with its own ``PixelEncoder`` copy for
+            pixels; no critics, no optimisers).
         featurize: a batch of observations ``{k: (B, ...)}`` -> what ``policy.act`` takes, the
             same function the learner uses: (B, D) float32 for state vectors, or the dict as it
             is for pixels (the policy's encoder reads the camera codes itself).

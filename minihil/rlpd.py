@@ -241,8 +241,99 @@ def _step(optimizer, name):
         raise NonFiniteLossError(f"RLPD: the {name} update was refused: {err}") from err
 
 
-class RLPDAgent:
-    """RLPD's actor, critic ensemble, target critics and temperature, with their optimisers.
+class Policy:
+    """pi(a|s) alone: the actor network, and the observation encoder when there is one. It is all
+    the actor process needs (Section 3.2): it acts, and its weights arrive as snapshots from the
+    learner's ``RLPDAgent`` (``actor_params`` -> ``load_actor_params``). ``RLPDAgent`` is a Policy
+    with the critics, the temperature and the optimisers added.
+
+    Args:
+        obs_dim, act_dim, config, encoder: as for ``RLPDAgent`` (the sizes must match the agent
+            whose snapshots it loads).
+        rng: np.random.Generator for the initial weights and the default action noise.
+    """
+
+    def __init__(self, obs_dim, act_dim, config, rng, encoder=None):
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError(f"{type(self).__name__}: rng must be an np.random.Generator, got {type(rng).__name__}")
+        self.obs_dim, self.act_dim, self.config, self.rng = int(obs_dim), int(act_dim), config, rng
+        self.encoder = encoder
+        self.actor = nn.MLP([self.obs_dim, *config.hidden_dims, 2 * self.act_dim], rng,
+                            layer_norm=config.layer_norm, activation=config.activation)
+
+    # ------------------------------------------------------------------ features and policy
+    def _features(self, obs):
+        """Raw observations -> Tensor (B, D) (through the encoder when there is one)."""
+        if self.encoder is not None:
+            f = self.encoder(obs)
+        else:
+            f = nn.Tensor(np.asarray(obs, dtype=np.float32))
+        if f.ndim != 2 or f.shape[1] != self.obs_dim:
+            raise ValueError(f"Policy: features have shape {f.shape}, expected (B, {self.obs_dim})")
+        return f
+
+    def features(self, obs):
+        """The features the critics and the actor see: Tensor (B, D) (a graph through a trainable
+        encoder unless called under nn.no_grad()). For heads that share the encoder."""
+        return self._features(obs)
+
+    def _policy(self, features):
+        """pi(.|s): mean and clipped log-std, each Tensor (B, A)."""
+        out = self.actor(features)                                          # (B, 2A)
+        mean, log_std = out[:, :self.act_dim], out[:, self.act_dim:]
+        return mean, nn.clip(log_std, self.config.log_std_min, self.config.log_std_max)
+
+    def _sample(self, features, rng):
+        mean, log_std = self._policy(features)
+        eps = rng.standard_normal(mean.shape).astype(np.float32)            # (B, A)
+        return tanh_gaussian(mean, log_std, eps)
+
+    def act(self, obs_features, rng=None, deterministic=False):
+        """An action in [-1, 1]^A for one observation (D,) or a batch (B, D).
+
+        ``deterministic`` returns tanh(mean) (evaluation); otherwise a sample, drawn with ``rng``
+        (default: the agent's own generator).
+        """
+        single = self.encoder is None and np.ndim(obs_features) == 1
+        with nn.no_grad():
+            f = self._features(np.asarray(obs_features, np.float32)[None] if single else obs_features)
+            if deterministic:
+                a = nn.tanh(self._policy(f)[0]).data
+            else:
+                a = self._sample(f, self.rng if rng is None else rng)[0].data
+        a = np.asarray(a, dtype=np.float32)
+        return a[0] if single else a
+
+    # ------------------------------------------------------------------ snapshots
+    def actor_params(self):
+        """What the actor process needs to act: {name: array copy} (actor, plus encoder if any)."""
+        d = {f"actor/{k}": v for k, v in self.actor.state_dict().items()}
+        if self.encoder is not None:
+            d.update({f"encoder/{k}": v for k, v in self.encoder.state_dict().items()})
+        return d
+
+    def load_actor_params(self, params):
+        """Load a snapshot made by ``actor_params`` (checked first; on a mismatch nothing changes)."""
+        actor = {k[len("actor/"):]: v for k, v in params.items() if k.startswith("actor/")}
+        encoder = {k[len("encoder/"):]: v for k, v in params.items() if k.startswith("encoder/")}
+        other = [k for k in params if not k.startswith(("actor/", "encoder/"))]
+        if other:
+            raise ValueError(f"load_actor_params: unexpected entries {other}")
+        if self.encoder is None and encoder:
+            raise ValueError("load_actor_params: the snapshot has encoder weights but this policy has no encoder")
+        pairs = [("actor", self.actor, actor)] + ([("encoder", self.encoder, encoder)] if self.encoder else [])
+        for name, module, weights in pairs:  # check both before changing either
+            mine = module.named_parameters()
+            if set(weights) != set(mine) or any(np.shape(weights[k]) != p.shape for k, p in mine.items()):
+                raise ValueError(f"load_actor_params: the snapshot's {name} weights do not fit this policy "
+                                 f"(other sizes or settings?)")
+        for _, module, weights in pairs:
+            module.load_state_dict(weights)
+
+
+class RLPDAgent(Policy):
+    """RLPD's actor, critic ensemble, target critics and temperature, with their optimisers (the
+    acting part, ``act`` and the snapshots, is ``Policy``'s).
 
     Args:
         obs_dim: D, size of the feature vector (``encoders.obs_dim`` for state observations).
@@ -255,14 +346,9 @@ class RLPDAgent:
     """
 
     def __init__(self, obs_dim, act_dim, config, rng, encoder=None):
-        if not isinstance(rng, np.random.Generator):
-            raise ValueError(f"RLPDAgent: rng must be an np.random.Generator, got {type(rng).__name__}")
-        self.obs_dim, self.act_dim, self.config, self.rng = int(obs_dim), int(act_dim), config, rng
-        self.encoder = encoder
+        super().__init__(obs_dim, act_dim, config, rng, encoder)  # the actor (drawn first from rng)
         cfg = config
         hidden = list(cfg.hidden_dims)
-        self.actor = nn.MLP([self.obs_dim, *hidden, 2 * self.act_dim], rng,
-                            layer_norm=cfg.layer_norm, activation=cfg.activation)
         self.critic = nn.EnsembleMLP(cfg.num_qs, [self.obs_dim + self.act_dim, *hidden, 1], rng,
                                      layer_norm=cfg.layer_norm, activation=cfg.activation)
         self.target_critic = nn.EnsembleMLP(cfg.num_qs, [self.obs_dim + self.act_dim, *hidden, 1], rng,
@@ -287,54 +373,11 @@ class RLPDAgent:
         """Rows ``update`` wants: critic_actor_ratio * batch_size (one minibatch per critic step)."""
         return self.config.critic_actor_ratio * self.config.batch_size
 
-    # ------------------------------------------------------------------ features and policy
-    def _features(self, obs):
-        """Raw observations -> Tensor (B, D) (through the encoder when there is one)."""
-        if self.encoder is not None:
-            f = self.encoder(obs)
-        else:
-            f = nn.Tensor(np.asarray(obs, dtype=np.float32))
-        if f.ndim != 2 or f.shape[1] != self.obs_dim:
-            raise ValueError(f"RLPDAgent: features have shape {f.shape}, expected (B, {self.obs_dim})")
-        return f
-
-    def features(self, obs):
-        """The features the critics and the actor see: Tensor (B, D) (a graph through a trainable
-        encoder unless called under nn.no_grad()). For heads that share the encoder."""
-        return self._features(obs)
-
-    def _policy(self, features):
-        """pi(.|s): mean and clipped log-std, each Tensor (B, A)."""
-        out = self.actor(features)                                          # (B, 2A)
-        mean, log_std = out[:, :self.act_dim], out[:, self.act_dim:]
-        return mean, nn.clip(log_std, self.config.log_std_min, self.config.log_std_max)
-
-    def _sample(self, features, rng):
-        mean, log_std = self._policy(features)
-        eps = rng.standard_normal(mean.shape).astype(np.float32)            # (B, A)
-        return tanh_gaussian(mean, log_std, eps)
-
     def _q(self, critic, features, action):
         """Q of every member: Tensor (E, B)."""
         x = nn.concat([features, action], axis=-1)                          # (B, D + A)
         q = critic(x)                                                       # (E, B, 1)
         return q.reshape(q.shape[0], q.shape[1])                            # (E, B)
-
-    def act(self, obs_features, rng=None, deterministic=False):
-        """An action in [-1, 1]^A for one observation (D,) or a batch (B, D).
-
-        ``deterministic`` returns tanh(mean) (evaluation); otherwise a sample, drawn with ``rng``
-        (default: the agent's own generator).
-        """
-        single = self.encoder is None and np.ndim(obs_features) == 1
-        with nn.no_grad():
-            f = self._features(np.asarray(obs_features, np.float32)[None] if single else obs_features)
-            if deterministic:
-                a = nn.tanh(self._policy(f)[0]).data
-            else:
-                a = self._sample(f, self.rng if rng is None else rng)[0].data
-        a = np.asarray(a, dtype=np.float32)
-        return a[0] if single else a
 
     def q_values(self, obs, action):
         """Q of every critic for given (obs, action): (E, B) array (for analysis, no gradients)."""
@@ -454,27 +497,7 @@ class RLPDAgent:
         return {"loss/actor": float(loss.data), "loss/temperature": float(t_loss.data),
                 "alpha": self.alpha, "policy/entropy": -float(logp.data.mean())}
 
-    # ------------------------------------------------------------------ snapshots and checkpoints
-    def actor_params(self):
-        """What the actor process needs to act: {name: array copy} (actor, plus encoder if any)."""
-        d = {f"actor/{k}": v for k, v in self.actor.state_dict().items()}
-        if self.encoder is not None:
-            d.update({f"encoder/{k}": v for k, v in self.encoder.state_dict().items()})
-        return d
-
-    def load_actor_params(self, params):
-        """Load a snapshot made by ``actor_params`` (checked first; on a mismatch nothing changes)."""
-        actor = {k[len("actor/"):]: v for k, v in params.items() if k.startswith("actor/")}
-        encoder = {k[len("encoder/"):]: v for k, v in params.items() if k.startswith("encoder/")}
-        other = [k for k in params if not k.startswith(("actor/", "encoder/"))]
-        if other:
-            raise ValueError(f"RLPDAgent.load_actor_params: unexpected entries {other}")
-        if self.encoder is None and encoder:
-            raise ValueError("RLPDAgent.load_actor_params: the snapshot has encoder weights but this agent has no encoder")
-        self.actor.load_state_dict(actor)
-        if self.encoder is not None:
-            self.encoder.load_state_dict(encoder)
-
+    # ------------------------------------------------------------------ checkpoints
     def _modules(self):
         mods = {"actor": self.actor, "critic": self.critic, "target_critic": self.target_critic}
         if self.encoder is not None:

@@ -258,18 +258,20 @@ def agent_config(cfg: TrainConfig):
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def make_agent(env, keys: list, obs_mode: str, config, rng, crop_rng=None):
-    """An RLPDAgent. With pixels it owns a PixelEncoder (Section 3.3) on the env's backbone,
-    cropping on every update when ``crop_rng`` is given (the learner's) and never without (the
-    actor's copy, whose weights come from snapshots)."""
+def make_agent(env, keys: list, obs_mode: str, config, rng, crop_rng=None, policy_only=False):
+    """An RLPDAgent (the learner's), or with ``policy_only`` an ``rlpd.Policy`` (the actor's copy:
+    the actor network alone, its weights from snapshots). With pixels either owns a PixelEncoder
+    (Section 3.3) on the env's backbone, cropping on every update when ``crop_rng`` is given (the
+    learner's) and never without (the actor's)."""
     from minihil import encoders, rlpd
     act_dim = env.action_space.shape[0]
+    cls = rlpd.Policy if policy_only else rlpd.RLPDAgent
     if obs_mode == "pixels":
         from minihil import vision
         backbone = getattr(env, "backbone", None)  # CachedFeaturesEnv's; images: the shipped one
         enc = vision.PixelEncoder(env.observation_space, rng, backbone=backbone, augment_rng=crop_rng)
-        return rlpd.RLPDAgent(enc.feature_dim, act_dim, config, rng, encoder=enc)
-    return rlpd.RLPDAgent(encoders.obs_dim(env.observation_space, keys), act_dim, config, rng)
+        return cls(enc.feature_dim, act_dim, config, rng, encoder=enc)
+    return cls(encoders.obs_dim(env.observation_space, keys), act_dim, config, rng)
 
 
 def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int):
@@ -457,9 +459,9 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=crop_rng)
     run.learner = Learner(agent, demo_buffer, rl_buffer, run.featurize, sample_symmetric,
                           run.rngs["sample"])  # batches of agent.rows_per_update rows
-    # The actor's policy copy gets its weights only from snapshots; its own init is irrelevant,
-    # and it never crops (no crop_rng).
-    policy_copy = make_agent(env, keys, cfg.obs, agent_cfg, np.random.default_rng(0))
+    # The actor's policy copy (an rlpd.Policy: no critics) gets its weights only from snapshots;
+    # its own init is irrelevant, and it never crops (no crop_rng).
+    policy_copy = make_agent(env, keys, cfg.obs, agent_cfg, np.random.default_rng(0), policy_only=True)
     run.actor = Actor(env, make_human(cfg, run.rngs), policy_copy, run.featurize, keys, run.rngs,
                       random_steps=cfg.random_steps)
     run.log = EpisodeLog(os.path.join(run.dir, "metrics.csv"), dt=env.dt)
@@ -728,7 +730,7 @@ def load_policy(run_dir: str) -> tuple:
         raise ValueError(f"{run_dir}: its policy file holds no policy snapshot (no 'version' entry)")
     env = make_env(cfg, evaluation=True)  # only for the spaces (and the backbone with pixels)
     keys = policy_keys(env.observation_space, cfg.obs)
-    agent = make_agent(env, keys, cfg.obs, agent_config(cfg), np.random.default_rng(0))
+    agent = make_agent(env, keys, cfg.obs, agent_config(cfg), np.random.default_rng(0), policy_only=True)
     env.close()
     _, params = unpack_params(snapshot)
     try:

@@ -308,6 +308,23 @@ def test_actor_snapshot_reproduces_the_policy():
         actor.load_actor_params({**snapshot, "critic/x": np.zeros(1)})
 
 
+def test_the_actor_side_policy_holds_the_actor_alone_and_acts_like_the_learner():
+    learner = RLPDAgent(D, A, small_config(), np.random.default_rng(0))
+    learner.update(random_batch(np.random.default_rng(1), 16))
+    policy = rlpd.Policy(D, A, small_config(), np.random.default_rng(5))
+    assert not hasattr(policy, "critic") and not hasattr(policy, "critic_opt")
+    policy.load_actor_params(learner.actor_params())
+    obs = np.random.default_rng(2).standard_normal((4, D)).astype(np.float32)
+    np.testing.assert_array_equal(policy.act(obs, deterministic=True), learner.act(obs, deterministic=True))
+    np.testing.assert_array_equal(policy.act(obs, np.random.default_rng(3)), learner.act(obs, np.random.default_rng(3)))
+    # a snapshot of another size is refused whole, and the policy stays as it was
+    before = policy.act(obs, deterministic=True)
+    other = RLPDAgent(D, A, small_config(hidden_dims=(8, 8)), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="do not fit"):
+        policy.load_actor_params(other.actor_params())
+    np.testing.assert_array_equal(policy.act(obs, deterministic=True), before)
+
+
 def test_config_for_task_uses_the_paper_discounts():
     assert RLPDConfig.for_task("flip").discount == 0.985
     assert RLPDConfig.for_task("insert").discount == 0.97
