@@ -11,6 +11,13 @@ mean, so we fit the mean with MSE and act with it (deterministic). The network i
     policy = train_bc(features, actions, rng=rng)            # (N, D), (N, A) arrays
     policy = train_bc(demo_buffer, obs_keys=keys, rng=rng)   # or straight from a ReplayBuffer
     action = policy.act(features)                            # (D,) -> (A,), (B, D) -> (B, A)
+
+From pixels, the policy owns an image encoder (``vision.PixelEncoder``: the frozen backbone, then
+the trainable spatial embedding and bottleneck, as RLPD's), trained through the BC loss with the
+same random crop, so that BC and RL differ only in the objective:
+
+    policy = train_bc(obs, actions, encoder=PixelEncoder(space, rng), crop_rng=rng2, rng=rng)
+    action = policy.act({k: (B, ...) arrays})                # -> (B, A)
 """
 import dataclasses
 import json
@@ -56,14 +63,28 @@ class BCPolicy:
     """A deterministic policy features -> action in [-1, 1].
 
     Args: obs_dim D, act_dim A, config BCConfig, rng (initial weights), obs_keys (optional: the
-    observation entries whose concatenation are the features, so ``act`` also takes obs dicts).
+    observation entries whose concatenation are the features, so ``act`` also takes obs dicts),
+    encoder (optional: an image encoder such as ``vision.PixelEncoder``, ``.encode(obs, crop_rng)
+    -> Tensor (B, D)``; then observations are dicts of batches and D is its feature size).
     """
 
-    def __init__(self, obs_dim, act_dim, config, rng, obs_keys=None):
+    def __init__(self, obs_dim, act_dim, config, rng, obs_keys=None, encoder=None):
         self.obs_dim, self.act_dim, self.config = int(obs_dim), int(act_dim), config
         self.obs_keys = None if obs_keys is None else list(obs_keys)
+        self.encoder = encoder
         self.net = nn.MLP([self.obs_dim, *config.hidden_dims, self.act_dim], rng, layer_norm=config.layer_norm,
                           activation=config.activation, final_activation="tanh")
+
+    def parameters(self):
+        """What BC trains: the MLP, and the encoder's trainable layers (the backbone is frozen)."""
+        return self.net.parameters() + (list(self.encoder.parameters()) if self.encoder is not None else [])
+
+    def mean(self, obs, crop_rng=None):
+        """The policy's action as a Tensor (B, A) (with a graph), from features (B, D) or, with an
+        encoder, an observation dict of batches (cropped when ``crop_rng`` is given)."""
+        if self.encoder is not None:
+            return self.net(self.encoder.encode(obs, crop_rng))
+        return self.net(nn.Tensor(self._features(obs)))
 
     def _features(self, obs):
         if isinstance(obs, dict):
@@ -77,17 +98,22 @@ class BCPolicy:
         return x
 
     def act(self, features):
-        """(D,) -> (A,) or (B, D) -> (B, A) float32 in [-1, 1] (an obs dict works with obs_keys)."""
-        x = self._features(features)
+        """(D,) -> (A,) or (B, D) -> (B, A) float32 in [-1, 1] (an obs dict works with obs_keys);
+        with an encoder: a dict of (B, ...) batches -> (B, A), never cropped."""
         with nn.no_grad():
+            if self.encoder is not None:
+                return self.mean(features).data
+            x = self._features(features)
             a = self.net(nn.Tensor(x[None] if x.ndim == 1 else x)).data
         return a[0] if x.ndim == 1 else a
 
     def state_dict(self):
-        """{name: array}: the weights, plus dims, keys and config as JSON (no pickle)."""
+        """{name: array}: the weights (and the encoder's), plus dims, keys and config as JSON (no pickle)."""
         d = {f"net/{k}": v for k, v in self.net.state_dict().items()}
+        if self.encoder is not None:
+            d.update({f"encoder/{k}": v for k, v in self.encoder.state_dict().items()})
         d["meta"] = np.array([json.dumps({"obs_dim": self.obs_dim, "act_dim": self.act_dim,
-                                          "obs_keys": self.obs_keys,
+                                          "obs_keys": self.obs_keys, "encoder": self.encoder is not None,
                                           "config": dataclasses.asdict(self.config)})])
         return d
 
@@ -96,7 +122,14 @@ class BCPolicy:
         if (meta.get("obs_dim"), meta.get("act_dim")) != (self.obs_dim, self.act_dim):
             raise ValueError(f"BCPolicy.load_state_dict: saved dims {(meta.get('obs_dim'), meta.get('act_dim'))}, "
                              f"this policy has {(self.obs_dim, self.act_dim)}")
+        if bool(meta.get("encoder", False)) != (self.encoder is not None):
+            raise ValueError("BCPolicy.load_state_dict: the saved policy "
+                             f"{'reads images through an encoder' if meta.get('encoder') else 'has no encoder'}, "
+                             f"this one {'has one' if self.encoder is not None else 'has none'}; build it with "
+                             f"{'encoder=vision.PixelEncoder(observation_space, rng)' if meta.get('encoder') else 'encoder=None'}")
         self.net.load_state_dict({k[4:]: v for k, v in d.items() if k.startswith("net/")})
+        if self.encoder is not None:
+            self.encoder.load_state_dict({k[8:]: v for k, v in d.items() if k.startswith("encoder/")})
         self.obs_keys = meta.get("obs_keys", self.obs_keys)
 
     def save(self, path):
@@ -104,15 +137,17 @@ class BCPolicy:
         nn.write_npz(path, self.state_dict())
 
     @classmethod
-    def load(cls, path):
-        """A policy rebuilt from a file written by ``save`` (or ``np.savez(**state_dict())``)."""
+    def load(cls, path, encoder=None):
+        """A policy rebuilt from a file written by ``save`` (or ``np.savez(**state_dict())``);
+        a policy from pixels needs its ``encoder`` built again (same observation space), the
+        weights come from the file."""
         with np.load(path, allow_pickle=False) as f:
             d = {k: f[k] for k in f.files}
         if "meta" not in d:
             raise ValueError(f"BCPolicy.load: {path} has no 'meta' entry; not a saved BC policy")
         meta = json.loads(str(d["meta"][0]))
         policy = cls(meta["obs_dim"], meta["act_dim"], BCConfig(**meta["config"]),
-                     np.random.default_rng(0), meta["obs_keys"])
+                     np.random.default_rng(0), meta["obs_keys"], encoder=encoder)
         policy.load_state_dict(d)
         return policy
 
@@ -143,7 +178,29 @@ def _demo_arrays(data, actions, obs_keys):
     return x, a
 
 
-def train_bc(data, actions=None, obs_keys=None, config=None, rng=None, steps=None, log_every=0):
+def _image_demo_arrays(data, actions, encoder):
+    """(obs dict of (N, ...) arrays, actions (N, A) float32) for a policy with an image encoder."""
+    if hasattr(data, "transitions"):
+        data = data.transitions()
+    if isinstance(data, dict) and "action" in data:
+        data, actions = data["obs"], data["action"]
+    if not isinstance(data, dict) or actions is None:
+        raise ValueError("train_bc with an encoder: need an observation dict of (N, ...) arrays and actions (N, A)")
+    keys = list(encoder.cameras) + list(encoder.proprio_keys)
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise ValueError(f"train_bc: the observations lack {missing}, which the encoder reads")
+    obs, a = {k: np.asarray(data[k]) for k in keys}, np.asarray(actions, dtype=np.float32)
+    if a.ndim != 2 or len(a) == 0 or any(len(v) != len(a) for v in obs.values()):
+        raise ValueError(f"train_bc: need N > 0 observations of each entry and actions (N, A), got "
+                         f"{ {k: v.shape for k, v in obs.items()} } and {a.shape}")
+    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1):
+        raise ValueError("train_bc: the demonstrated actions must be finite and in [-1, 1]")
+    return obs, a
+
+
+def train_bc(data, actions=None, obs_keys=None, config=None, rng=None, steps=None, log_every=0,
+             encoder=None, crop_rng=None):
     """Fit a BCPolicy to demonstrations.
 
     Args:
@@ -153,6 +210,9 @@ def train_bc(data, actions=None, obs_keys=None, config=None, rng=None, steps=Non
         config: BCConfig (default: BCConfig()). ``steps`` overrides config.steps.
         rng: np.random.Generator for the weights and the minibatches (required).
         log_every: print the loss every this many steps (0: quiet).
+        encoder: an image encoder (``vision.PixelEncoder``) trained with the policy: then data is an
+            observation dict with the cameras it reads. crop_rng: Generator for its random crop
+            on every batch (None: no augmentation).
     Returns: BCPolicy, with ``.losses`` the per-step training loss (list of floats).
     """
     if not isinstance(rng, np.random.Generator):
@@ -160,14 +220,20 @@ def train_bc(data, actions=None, obs_keys=None, config=None, rng=None, steps=Non
     config = BCConfig() if config is None else config
     if steps is not None:
         config = dataclasses.replace(config, steps=int(steps))
-    x, a = _demo_arrays(data, actions, obs_keys)
-    policy = BCPolicy(x.shape[1], a.shape[1], config, rng, obs_keys)
-    opt = nn.Adam(policy.net.parameters(), lr=config.lr)
+    if encoder is None:
+        x, a = _demo_arrays(data, actions, obs_keys)
+        policy = BCPolicy(x.shape[1], a.shape[1], config, rng, obs_keys)
+        batch = lambda rows: x[rows]  # noqa: E731  (features (B, D))
+    else:
+        x, a = _image_demo_arrays(data, actions, encoder)
+        policy = BCPolicy(encoder.feature_dim, a.shape[1], config, rng, obs_keys, encoder=encoder)
+        batch = lambda rows: {k: v[rows] for k, v in x.items()}  # noqa: E731  ({k: (B, ...)})
+    opt = nn.Adam(policy.parameters(), lr=config.lr)
     policy.losses = []
     for step in range(config.steps):
-        rows = rng.integers(0, len(x), size=min(config.batch_size, len(x)))  # (B,)
+        rows = rng.integers(0, len(a), size=min(config.batch_size, len(a)))  # (B,)
         # ---- ALGO LOGIC: regress the demonstrated actions ----
-        loss = bc_loss(policy.net(nn.Tensor(x[rows])), a[rows])
+        loss = bc_loss(policy.mean(batch(rows), crop_rng), a[rows])
         if not np.isfinite(loss.data):
             raise FloatingPointError(f"train_bc: the loss is {float(loss.data)} at step {step}")
         opt.zero_grad()

@@ -2,7 +2,7 @@
 
     python -m minihil.train --task flip                    # the paper's system: cameras + learned reward
     python -m minihil.train --task insert --obs state --seed 0
-    python -m minihil.train --task flip --obs state --algo bc   # the BC baseline on the same demos
+    python -m minihil.train --task flip --algo bc          # the BC baseline on the same demos (pixels)
     python -m minihil.train --resume runs/<folder>         # continue from its checkpoint
 
 By default the policy sees the wrist and side cameras (as backbone codes, ``vision.CachedFeaturesEnv``)
@@ -62,7 +62,7 @@ class TrainConfig:
     reward: typing.Optional[str] = None
     """training reward: classifier (the task's learned reward classifier; needs pixels) or env (the simulator's ground truth); default classifier with pixels, env with state. Evaluation always uses the ground truth"""
     algo: str = "rlpd"
-    """rlpd (HIL-SERL) or bc (behaviour cloning on the same demos, the baseline)"""
+    """rlpd (HIL-SERL) or bc (behaviour cloning on the same demos, the baseline; from pixels it trains the same image encoder as RLPD's)"""
     seed: int = 0
     """seed of every random stream (env, demos, human, agent, actor sampling, batch sampling)"""
     steps: typing.Optional[int] = None
@@ -163,9 +163,6 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if by_obs["reward"] == "classifier" and not pixels:
         raise ValueError("--reward classifier needs --obs pixels (the classifier reads camera images); "
                          "with --obs state use --reward env")
-    if cfg.algo == "bc" and pixels:
-        raise ValueError("--algo bc learns from state vectors only (minihil.bc has no image encoder); "
-                         "use --obs state for the BC baseline")
     steps = PAPER_STEPS[cfg.task] if cfg.steps is None else cfg.steps
     human = PAPER_HUMAN[cfg.task] if cfg.human is None else cfg.human
     out = cfg.out or os.path.join(
@@ -668,9 +665,15 @@ def train_bc(run: Run) -> dict:
     overrides = {"batch_size": cfg.batch_size,
                  "hidden_dims": None if cfg.hidden is None else (cfg.hidden, cfg.hidden)}
     bc_cfg = dataclasses.replace(bc.BCConfig(), **{k: v for k, v in overrides.items() if v is not None})
+    encoder = None
+    if cfg.obs == "pixels":  # the same image encoder as RLPD's, trained by the BC loss (with crop)
+        from minihil import vision
+        encoder = vision.PixelEncoder(run.env.observation_space, run.rngs["bc"],
+                                      backbone=getattr(run.env, "backbone", None))
+    crop_rng = run.rngs["crop"] if cfg.obs == "pixels" and cfg.augment != "none" else None
     # ---------------- ALGO LOGIC: behaviour cloning on the demonstrations ----------------
-    policy = bc.train_bc(obs, actions, obs_keys=run.keys, config=bc_cfg, steps=cfg.bc_steps,
-                         rng=run.rngs["bc"])
+    policy = bc.train_bc(obs, actions, obs_keys=None if encoder else run.keys, config=bc_cfg, steps=cfg.bc_steps,
+                         rng=run.rngs["bc"], encoder=encoder, crop_rng=crop_rng, log_every=max(1, cfg.bc_steps // 5))
     # ------------------------------------------------------------------------------------
     policy.save(os.path.join(run.dir, "bc_policy.npz"))
     wall = time.time() - run.clock

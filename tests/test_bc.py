@@ -70,3 +70,40 @@ def test_same_seed_same_policy_and_save_load_round_trip(tmp_path):
 def test_bad_demonstrations_raise_value_error(x, a, match):
     with pytest.raises(ValueError, match=match):
         bc.train_bc(x, a, config=SMALL, rng=np.random.default_rng(0))
+
+
+def _tiny_pixel_setup(rng):
+    """A tiny frozen backbone and an encoder over one 16x16 camera: BC must learn from the image
+    which way to move (a bright square on the left: +0.5, on the right: -0.5)."""
+    from minihil import vision
+    net = vision.Backbone(np.random.default_rng(0), channels=(4, 8))
+    bb = vision.FrozenBackbone(net, 16, np.ones(8, np.float32))
+    space = {"wrist": Box((16, 16, 3), np.uint8, 0, 255)}
+    images = rng.integers(60, 120, (256, 16, 16, 3), dtype=np.uint8)
+    left = rng.random(256) < 0.5
+    images[left, 5:11, 1:7] = 250
+    images[~left, 5:11, 9:15] = 250
+    actions = np.where(left, 0.5, -0.5).astype(np.float32)[:, None]  # (N, 1)
+    encoder = vision.PixelEncoder(space, np.random.default_rng(1), backbone=bb, bottleneck_dim=32, proprio=())
+    return images, actions, encoder
+
+
+def test_bc_from_pixels_trains_its_encoder_and_saves_it(tmp_path):
+    rng = np.random.default_rng(0)
+    images, actions, encoder = _tiny_pixel_setup(rng)
+    before = {k: v.copy() for k, v in encoder.state_dict().items()}
+    cfg = bc.BCConfig(hidden_dims=(32, 32), lr=3e-3, batch_size=32, steps=150)
+    policy = bc.train_bc({"wrist": images}, actions, config=cfg, rng=np.random.default_rng(2),
+                         encoder=encoder, crop_rng=np.random.default_rng(3))
+    assert np.mean(policy.losses[-10:]) < 0.2 * np.mean(policy.losses[:10])
+    assert any(not np.array_equal(before[k], v) for k, v in encoder.state_dict().items())  # trained too
+    pred = policy.act({"wrist": images})
+    assert pred.shape == (256, 1) and np.mean(np.sign(pred) == np.sign(actions)) > 0.95
+    policy.save(tmp_path / "p.npz")
+    _, _, other_encoder = _tiny_pixel_setup(np.random.default_rng(5))
+    again = bc.BCPolicy.load(tmp_path / "p.npz", encoder=other_encoder)
+    np.testing.assert_array_equal(again.act({"wrist": images}), pred)
+    with pytest.raises(ValueError, match="encoder"):
+        bc.BCPolicy.load(tmp_path / "p.npz")
+    with pytest.raises(ValueError, match="lack"):
+        bc.train_bc({"side": images}, actions, config=cfg, rng=np.random.default_rng(2), encoder=encoder)

@@ -170,11 +170,9 @@ def test_bad_settings_are_refused_with_a_clear_message(tmp_path, capsys):
     assert train.main(["--task", "flip", "--obs", "state", "--reward", "classifier",
                        "--out", str(tmp_path / "p")]) == 1
     assert "--obs pixels" in capsys.readouterr().err  # the classifier reads camera images
-    assert train.main(["--task", "flip", "--algo", "bc", "--out", str(tmp_path / "b")]) == 1
-    assert "--obs state" in capsys.readouterr().err  # BC has no image encoder
     assert train.main(["--task", "flip", "--obs", "state", "--augment", "pixels", "--out", str(tmp_path / "a")]) == 1
     assert "needs --obs pixels" in capsys.readouterr().err  # nothing to crop in a state vector
-    assert not (tmp_path / "p").exists() and not (tmp_path / "b").exists() and not (tmp_path / "a").exists()
+    assert not (tmp_path / "p").exists() and not (tmp_path / "a").exists()
 
 
 def test_resume_refuses_a_run_whose_reward_classifier_changed(tmp_path, monkeypatch, capsys):
@@ -201,6 +199,23 @@ def test_bc_baseline_uses_the_same_demos_and_the_same_eval_format(smoke, tmp_pat
     assert sorted(bc) == sorted(rl) and bc["algo"] == "bc" and bc["env_transitions"] == 0
     assert bc["demo_transitions"] == rl["demo_transitions"]  # same seed: the same demonstrations
     assert (out / "bc_policy.npz").is_file() and (out / "config.json").is_file()
+
+
+def test_bc_from_pixels_trains_the_image_encoder_and_evaluates_like_rl(tmp_path):
+    from minihil import bc, vision
+    out = tmp_path / "bcpx"
+    assert train.main(["--task", "flip", "--algo", "bc", "--demos", "1", "--bc-steps", "10", "--hidden", "16",
+                       "--batch-size", "8", "--eval-trials", "1", "--no-gif", "--out", str(out)]) == 0
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["algo"] == "bc" and ev["obs"] == "pixels" and ev["eval_trials"] == 1
+    env = train.make_env(train.load_run_config(str(out)), evaluation=True)
+    with pytest.raises(ValueError, match="encoder"):  # a pixel policy needs its encoder rebuilt
+        bc.BCPolicy.load(out / "bc_policy.npz")
+    policy = bc.BCPolicy.load(out / "bc_policy.npz", encoder=vision.PixelEncoder(env.observation_space, np.random.default_rng(9)))
+    obs, _ = env.reset(seed=0)
+    a = policy.act({k: np.asarray(v)[None] for k, v in obs.items()})
+    assert a.shape == (1,) + env.action_space.shape and np.all(np.abs(a) <= 1)
+    env.close()
 
 
 def test_pixel_run_trains_from_camera_codes_with_the_classifier_reward(tmp_path):
