@@ -119,12 +119,12 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
     from minihil import env as envs
     from minihil import human
 
+    if not 0.0 <= wander <= 1.0:
+        raise ValueError(f"wander is the fraction of the negatives from random motion, in [0, 1]; got {wander}")
     env = envs.make(task, obs="pixels", image_size=image_size, cameras=tuple(views))
     expert = human.make_expert(task, rng=np.random.default_rng(rng.integers(2 ** 31)))
     frames = {v: [] for v in views}
     labels, episodes = [], []
-    if not 0.0 <= wander <= 1.0:
-        raise ValueError(f"wander is the fraction of the negatives from random motion, in [0, 1]; got {wander}")
     expert_negatives = negatives - int(round(wander * negatives))
 
     def record(obs, info, ep):
