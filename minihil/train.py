@@ -360,7 +360,8 @@ def save_policy(run) -> None:
 
 
 def _load_npz(path) -> dict:
-    """All arrays of a checkpoint file; ValueError naming the file when it cannot be read."""
+    """All arrays of a run file (checkpoint part or policy.npz); ValueError naming the file when it
+    cannot be read."""
     try:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}
