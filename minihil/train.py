@@ -88,7 +88,7 @@ class TrainConfig:
     batch_size: typing.Optional[int] = None
     """transitions per update, half demo half RL; default RLPDConfig's (256)"""
     augment: str = "codes"
-    """random crop of the camera views on every update (pixels): codes (shift the cached backbone feature map by up to one cell, i.e. 4 px: cheap, the default), pixels (the paper's crop of the images with 4-px edge padding, then the frozen backbone on every batch: several times slower; the buffers then hold images), none"""
+    """random crop of the camera views on every update (pixels): codes (shift the cached backbone feature map by up to one cell, i.e. 4 px: cheap, the default), pixels (the paper's crop of the images with 4-px edge padding, then the frozen backbone on every batch: a flip run took 6x the wall time, README Figures; the buffers then hold images), none (no augmentation)"""
     num_qs: typing.Optional[int] = None
     """critics in the ensemble; default RLPDConfig's 10 (RLPD) with state, 2 with pixels, the ensemble of the official HIL-SERL code, so that a pixel run fits a laptop CPU"""
     hidden: typing.Optional[int] = None
