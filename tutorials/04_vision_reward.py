@@ -240,6 +240,8 @@ insert_env.close()
 #    classifier get those right, and what does a false positive there do to RL?
 # 2. The feature-map crop shifts by whole cells (4 pixels). Which image shifts does it not
 #    produce, and why might that matter less for a frozen backbone than for a trained one?
+#    (Measured on flip, README "Figures": both crops reach 1.00, but the pixel crop learns faster
+#    per transition; without any crop RL reaches 0.37. What does the crop buy the critic?)
 # 3. Replace the learned spatial embedding by a global average over positions. What information
 #    does the policy lose about where the pancake is?
 # 4. Section 6: the peg part-way down the slot looks almost like the peg seated. Why does a second
