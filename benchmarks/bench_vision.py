@@ -3,6 +3,7 @@
     python benchmarks/bench_vision.py                     # costs and memory (~1 min)
     python benchmarks/bench_vision.py --augmentation      # + classifier trained with each crop (~10 min)
     python benchmarks/bench_vision.py --classifiers       # + shipped classifiers on fresh rollouts (~2 min)
+    python benchmarks/bench_vision.py --reward-env        # + insert's training env with 2 vs 1 classifier views
 
 1. Backbone cost per image (batch 1, 2 = one env step with two cameras, 256).
 2. Encoder cost per learner update (batch 256, two cameras, obs with gradient + next obs without):
@@ -14,9 +15,11 @@
    and wall time, also on fresh episodes with more action noise.
 5. (--classifiers) The shipped reward classifiers judged against the simulator on fresh episodes
    (seeds never used to train them; the expert with action noise 0.3 in every other episode).
+6. (--reward-env) What insert's second wrist view costs: steps per second of the training env
+   with the shipped classifier (wrist + wrist2) and with a wrist-only one.
 
 The crops compared in RL are ``python -m minihil.train --task flip --steps 6000 --augment
-{codes,pixels}`` (README, Figures).
+{codes,pixels,none}`` (README, Figures).
 """
 import argparse
 import time
@@ -141,11 +144,38 @@ def shipped_classifiers(episodes, seed):
               f"negatives), FN {fn} ({fn / max(y.sum(), 1):.3f} of positives)")
 
 
+def reward_env_cost(steps=300):
+    """Steps per second of insert's training env: the shipped classifier (wrist + wrist2, wrist2
+    rendered and coded only for the reward) against a wrist-only classifier (untrained: the cost
+    does not depend on the weights)."""
+    from minihil import env as envs
+    from minihil import reward
+
+    def rate(env):
+        env.reset(seed=0)
+        a = np.zeros(env.action_space.shape, np.float32)
+        t = time.perf_counter()
+        for i in range(steps):
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                env.reset(seed=i)
+        return steps / (time.perf_counter() - t)
+
+    bb = vision.load_backbone()
+    two = reward.make_pixel_env("insert")
+    wrist_only = reward.RewardClassifier(("wrist",), np.random.default_rng(0), backbone=bb)
+    one = reward.ClassifierRewardEnv(vision.CachedFeaturesEnv(envs.make("insert", obs="pixels", image_size=bb.image_size), bb),
+                                     wrist_only)
+    print(f"6. insert training env ({steps} zero-action steps): classifier on wrist + wrist2 "
+          f"{rate(two):.0f} steps/s, on wrist only {rate(one):.0f} steps/s")
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--augmentation", action="store_true", help="also compare the crops on the classifier")
     p.add_argument("--classifiers", action="store_true", help="also test the shipped classifiers on fresh episodes")
     p.add_argument("--episodes", type=int, default=30, help="fresh episodes per task for --classifiers")
+    p.add_argument("--reward-env", action="store_true", help="also time insert's training env with each classifier")
     p.add_argument("--task", default="flip")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
@@ -156,6 +186,8 @@ def main():
         augmentation(args.task, args.seed)
     if args.classifiers:
         shipped_classifiers(args.episodes, args.seed)
+    if args.reward_env:
+        reward_env_cost()
 
 
 if __name__ == "__main__":

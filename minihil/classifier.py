@@ -119,8 +119,7 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
     from minihil import env as envs
     from minihil import human
 
-    if not 0.0 <= wander <= 1.0:
-        raise ValueError(f"wander is the fraction of the negatives from random motion, in [0, 1]; got {wander}")
+    check_wander(wander)
     env = envs.make(task, obs="pixels", image_size=image_size, cameras=tuple(views))
     expert = human.make_expert(task, rng=np.random.default_rng(rng.integers(2 ** 31)))
     frames = {v: [] for v in views}
@@ -181,6 +180,12 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
             f"({int((~labels & ~from_expert).sum())} of them wandering); "
             f"kept {int(data['label'].sum())} and {int((1 - data['label']).sum())}")
     return data
+
+
+def check_wander(wander):
+    """Refuse a ``wander`` fraction outside [0, 1]."""
+    if not 0.0 <= wander <= 1.0:
+        raise ValueError(f"--wander is the fraction of the negatives from random motion, in [0, 1]; got {wander}")
 
 
 def wander_actions(act_dim, steps, rng, smooth=0.8):
@@ -328,10 +333,9 @@ def run(cfg, argv=None, log=print):
     if cfg.task not in DEFAULT_VIEWS:
         raise ValueError(f"unknown task {cfg.task!r}; known tasks: {', '.join(DEFAULT_VIEWS)}")
     views = tuple(v for v in cfg.views.split(",") if v) or DEFAULT_VIEWS[cfg.task]
-    if not 0.0 <= cfg.wander <= 1.0:
-        raise ValueError(f"--wander is the fraction of the negatives from random motion, in [0, 1]; got {cfg.wander}")
+    check_wander(cfg.wander)  # now, not after minutes of collecting
     if cfg.hard_policy:
-        check_policy_run(cfg.hard_policy, cfg.task)  # now, not after minutes of collecting
+        check_policy_run(cfg.hard_policy, cfg.task)
     rng = np.random.default_rng(cfg.seed)
     backbone = vision.load_backbone()
     log(f"classifier[{cfg.task}]: collecting ~{cfg.positives} positive and ~{cfg.negatives} negative frames "

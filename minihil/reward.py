@@ -96,10 +96,7 @@ def fingerprint(clf):
     """A short hash of a classifier's weights, threshold and views: a training run records the
     reward it was trained with (config.json), so that a resume on another reward fails clearly."""
     h = hashlib.sha256(json.dumps([list(clf.views), clf.threshold]).encode())
-    for k, v in sorted(clf.state_dict().items()):
-        h.update(k.encode())
-        h.update(np.ascontiguousarray(v).tobytes())
-    return h.hexdigest()[:16]
+    return vision.hash_arrays(clf.state_dict(), h).hexdigest()[:16]
 
 
 def save_classifier(path, clf):

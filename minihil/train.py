@@ -264,11 +264,16 @@ def make_agent(env, keys: list, obs_mode: str, config, rng, crop_rng=None, polic
     act_dim = env.action_space.shape[0]
     cls = rlpd.Policy if policy_only else rlpd.RLPDAgent
     if obs_mode == "pixels":
-        from minihil import vision
-        backbone = getattr(env, "backbone", None)  # CachedFeaturesEnv's; images: the shipped one
-        enc = vision.PixelEncoder(env.observation_space, rng, backbone=backbone, augment_rng=crop_rng)
+        enc = make_pixel_encoder(env, rng, crop_rng)
         return cls(enc.feature_dim, act_dim, config, rng, encoder=enc)
     return cls(encoders.obs_dim(env.observation_space, keys), act_dim, config, rng)
+
+
+def make_pixel_encoder(env, rng, crop_rng=None):
+    """The policy's image encoder (Section 3.3) for a pixel env, on its backbone: RLPD's and BC's."""
+    from minihil import vision
+    backbone = getattr(env, "backbone", None)  # CachedFeaturesEnv's; images: the shipped one
+    return vision.PixelEncoder(env.observation_space, rng, backbone=backbone, augment_rng=crop_rng)
 
 
 def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int):
@@ -666,11 +671,8 @@ def train_bc(run: Run) -> dict:
     overrides = {"batch_size": cfg.batch_size,
                  "hidden_dims": None if cfg.hidden is None else (cfg.hidden, cfg.hidden)}
     bc_cfg = dataclasses.replace(bc.BCConfig(), **{k: v for k, v in overrides.items() if v is not None})
-    encoder = None
-    if cfg.obs == "pixels":  # the same image encoder as RLPD's, trained by the BC loss (with crop)
-        from minihil import vision
-        encoder = vision.PixelEncoder(run.env.observation_space, run.rngs["bc"],
-                                      backbone=getattr(run.env, "backbone", None))
+    # From pixels: the same image encoder as RLPD's, trained by the BC loss (with the crop).
+    encoder = make_pixel_encoder(run.env, run.rngs["bc"]) if cfg.obs == "pixels" else None
     crop_rng = run.rngs["crop"] if cfg.obs == "pixels" and cfg.augment != "none" else None
     # ---------------- ALGO LOGIC: behaviour cloning on the demonstrations ----------------
     policy = bc.train_bc(obs, actions, obs_keys=None if encoder else run.keys, config=bc_cfg, steps=cfg.bc_steps,

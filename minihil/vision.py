@@ -198,12 +198,19 @@ class FrozenBackbone:
     def fingerprint(self):
         """A short hash of the weights and code scale: models trained on these features (the
         reward classifier) record it, so that loading them on another backbone fails clearly."""
-        h = hashlib.sha256()
-        for k, v in sorted(self.net.state_dict().items()):
-            h.update(k.encode())
-            h.update(np.ascontiguousarray(v, np.float32).tobytes())
+        h = hash_arrays(self.net.state_dict())
         h.update(self.code_scale.tobytes())
         return h.hexdigest()[:16]
+
+
+def hash_arrays(named, h=None):
+    """Feed {name: array} into a sha256 (``h``, or a new one), names sorted, values as float32
+    bytes; returns it. What the backbone's and the classifier's fingerprints are made of."""
+    h = hashlib.sha256() if h is None else h
+    for k, v in sorted(named.items()):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(v, np.float32).tobytes())
+    return h
 
 
 def read_npz_with_meta(path, kind, fix, expected_format=None):
