@@ -17,16 +17,104 @@ A settings class reads like this; the string literal under a field is its help t
 Supported field types: ``int``, ``float``, ``str``, ``bool`` (``--flag`` / ``--no-flag``) and
 ``Optional[...]`` of those (``None`` as the default usually means "the paper's value"). Field
 ``some_name`` is the flag ``--some-name``. Layer 0: standard library only.
+
+A number's allowed range sits with its field, in one place: ``steps: int = cli.field(1000, low=1)``
+(``cli.field`` is ``dataclasses.field`` with the range in its metadata). The parser refuses a value
+outside it with argparse's usage error naming the flag, ``--help`` prints it, and ``check(cfg)``
+applies the same ranges to a settings object built in Python. Floats must always be finite (NaN and
+inf are refused whatever the range).
 """
 import argparse
 import ast
 import dataclasses
 import inspect
+import math
 import textwrap
 import types
 import typing
 
 SUPPORTED = (int, float, str, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """Allowed values of a number: ``low <= x <= high`` (``None``: no bound); ``low_open``: ``x > low``."""
+    low: typing.Optional[float] = None
+    high: typing.Optional[float] = None
+    low_open: bool = False
+
+    def text(self) -> str:
+        """How ``--help`` and errors say it: ``>= 0``, ``> 0``, ``in [0, 1]``."""
+        lo = None if self.low is None else ("> " if self.low_open else ">= ") + f"{self.low:g}"
+        if self.high is None:
+            return lo or "any finite number"
+        if self.low is None:
+            return f"<= {self.high:g}"
+        return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}]"
+
+    def problem(self, value) -> typing.Optional[str]:
+        """What is wrong with ``value`` (None when it is allowed)."""
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"must be a finite number ({self.text()}), got {value}"
+        if ((self.low is not None and (value <= self.low if self.low_open else value < self.low))
+                or (self.high is not None and value > self.high)):
+            return f"must be {self.text()}, got {value}"
+        return None
+
+
+FINITE = Range()  # every float field without a stated range: finite, nothing more
+
+
+def field(default=dataclasses.MISSING, *, low=None, high=None, low_open=False, **kw):
+    """``dataclasses.field`` of a number with its allowed range (see ``Range``), e.g.
+    ``utd: float = cli.field(1.0, low=0, low_open=True, high=100)``."""
+    metadata = dict(kw.pop("metadata", {}) or {}, range=Range(low, high, low_open))
+    return dataclasses.field(default=default, metadata=metadata, **kw)
+
+
+def field_range(f: dataclasses.Field, kind) -> typing.Optional[Range]:
+    """A field's Range: the one given to ``field``; floats without one must still be finite."""
+    r = f.metadata.get("range")
+    return r if r is not None else (FINITE if kind is float else None)
+
+
+def flag(name: str) -> str:
+    """Field ``some_name`` -> ``--some-name``."""
+    return "--" + name.replace("_", "-")
+
+
+def check(cfg) -> None:
+    """Apply every field's range (and finiteness of floats) to a settings object; ValueError naming
+    the flag and what it expects. ``None`` (the paper's value) always passes."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        kind, optional = field_type(hints[f.name], f.name)
+        if value is None and optional:
+            continue
+        if kind in (int, float) and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise ValueError(f"{flag(f.name)} must be a number ({kind.__name__}), got {value!r}")
+        if kind is int and not isinstance(value, int):
+            raise ValueError(f"{flag(f.name)} must be a whole number, got {value!r}")
+        r = field_range(f, kind)
+        problem = r.problem(float(value) if kind is float else value) if r is not None else None
+        if problem:
+            raise ValueError(f"{flag(f.name)} {problem}")
+
+
+def _typed(kind, r: typing.Optional[Range]):
+    """argparse's ``type=``: parse, then refuse values outside the range (argparse names the flag)."""
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid {kind.__name__} value: {text!r}") from None
+        problem = r.problem(value) if r is not None else None
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
+        return value
+    parse.__name__ = kind.__name__  # argparse's own messages name the type
+    return parse
 
 
 def field_docs(cls) -> dict:
@@ -108,18 +196,21 @@ def dataclass_parser(cls, prog=None, description=None, choices=None,
     hints = typing.get_type_hints(cls)
     for f in fields:
         kind, _ = field_type(hints[f.name], f.name)
-        flag = "--" + f.name.replace("_", "-")
+        name = flag(f.name)
         default = _default(f)
         extra = {"required": True} if default is dataclasses.MISSING else {"default": default}
         if suppress_defaults:
             extra = {"default": argparse.SUPPRESS}
         # (argparse %-formats help strings, and prints no default for an empty help)
         text = (docs.get(f.name) or kind.__name__).replace("%", "%%")
+        r = field_range(f, kind) if kind in (int, float) else None
+        if r is not None and r is not FINITE:
+            text += f"; {r.text()}"
         if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=text, dest=f.name, **extra)
+            parser.add_argument(name, action=argparse.BooleanOptionalAction, help=text, dest=f.name, **extra)
         else:
             allowed = choices.get(f.name)
-            parser.add_argument(flag, type=kind, help=text, dest=f.name,
+            parser.add_argument(name, type=kind if r is None else _typed(kind, r), help=text, dest=f.name,
                                 choices=None if allowed is None else list(allowed), **extra)
     return parser
 

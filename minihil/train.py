@@ -15,17 +15,15 @@ Sections 3.3 and 3.5); the simulator's ground truth only judges the evaluation.
    and every ``sync_every`` steps sends a ParamSnapshot back to the actor.
 3. Evaluate the final policy alone on ``eval_trials`` fresh seeds, by ground truth.
 
-The run folder holds config.json, metrics.csv (see ``minihil.metrics`` for each column),
-learning_curves.png, eval.json, rollout.gif, policy.npz (the final policy, ``load_policy``) and
-checkpoint/ (what ``--resume`` needs).
+The run folder holds config.json, metrics.csv and learner.csv (see ``minihil.metrics`` for each
+column), learning_curves.png, eval.json, rollout.gif, policy.npz (the final policy, ``load_policy``)
+and checkpoint/ (what ``--resume`` needs); ``minihil.runfolder`` writes and checks every one of them.
 """
 import argparse
 import contextlib
 import dataclasses
-import json
 import os
 import shlex
-import shutil
 import sys
 import time
 import typing
@@ -39,7 +37,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402  (after the thread setting)
 
-from minihil import cli  # noqa: E402
+from minihil import cli, runfolder  # noqa: E402
+from minihil.runfolder import CHECKPOINT, POLICY  # noqa: E402,F401  (names kept for callers)
 from minihil.actor import EVAL_SEED_BASE  # noqa: E402  (evaluation seeds are EVAL_SEED_BASE + i)
 
 # "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
@@ -63,58 +62,60 @@ class TrainConfig:
     """training reward: classifier (the task's learned reward classifier; needs pixels) or env (the simulator's ground truth); default classifier with pixels, env with state. Evaluation always uses the ground truth"""
     algo: str = "rlpd"
     """rlpd (HIL-SERL) or bc (behaviour cloning on the same demos, the baseline; from pixels it trains the same image encoder as RLPD's)"""
-    seed: int = 0
+    seed: int = cli.field(0, low=0)
     """seed of every random stream (env, demos, human, agent, actor sampling, batch sampling)"""
-    steps: typing.Optional[int] = None
+    steps: typing.Optional[int] = cli.field(None, low=0)
     """online env transitions (interventions included); default the paper's: flip 25000, insert 32000"""
-    demos: int = 20
+    demos: int = cli.field(20, low=0, high=10_000)
     """successful expert demonstrations put in the demo buffer before training"""
     human: typing.Optional[str] = None
     """who may intervene: scripted or none; default none for flip, scripted for insert"""
-    expert_skill: typing.Optional[float] = None
+    expert_skill: typing.Optional[float] = cli.field(None, low=0, low_open=True, high=1)
     """skill of the scripted expert (demos and interventions); default the expert's own"""
     out: typing.Optional[str] = None
     """run folder; default runs/<task>-<obs>-<algo>-seed<seed>-<time>"""
     resume: typing.Optional[str] = None
     """run folder to continue from its checkpoint (settings are taken from its config.json)"""
-    eval_trials: int = 100
-    """evaluation episodes after training, on seeds never used in training"""
-    utd: typing.Optional[float] = None
+    eval_trials: int = cli.field(100, low=0, high=100_000)
+    """evaluation episodes after training, on seeds never used in training (0: no evaluation; a later --resume RUN --eval-trials N evaluates the finished run)"""
+    utd: typing.Optional[float] = cli.field(None, low=0, low_open=True, high=100)
     """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 1.0 with state; 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
-    learning_starts: int = 100
+    learning_starts: int = cli.field(100, low=0)
     """online transitions before the first update"""
-    random_steps: int = 0
+    random_steps: int = cli.field(0, low=0)
     """first online steps taken uniformly at random (0: the demos seed exploration)"""
-    batch_size: typing.Optional[int] = None
+    batch_size: typing.Optional[int] = cli.field(None, low=2, high=65_536)
     """transitions per update, half demo half RL; default RLPDConfig's (256)"""
     augment: str = "codes"
     """random crop of the camera views on every update (pixels): codes (shift the cached backbone feature map by up to one cell, i.e. 4 px: cheap, the default), pixels (the paper's crop of the images with 4-px edge padding, then the frozen backbone on every batch: a flip run took 6x the wall time, README Figures; the buffers then hold images), none (no augmentation)"""
-    num_qs: typing.Optional[int] = None
+    num_qs: typing.Optional[int] = cli.field(None, low=2, high=100)
     """critics in the ensemble; default RLPDConfig's 10 (RLPD) with state, 2 with pixels, the ensemble of the official HIL-SERL code, so that a pixel run fits a laptop CPU"""
-    hidden: typing.Optional[int] = None
+    hidden: typing.Optional[int] = cli.field(None, low=1, high=8192)
     """width of the two hidden layers of actor and critics; default RLPDConfig's (256)"""
-    buffer_capacity: typing.Optional[int] = None
+    buffer_capacity: typing.Optional[int] = cli.field(None, low=1)
     """transitions each buffer keeps; default steps + demo transitions (keep everything)"""
-    send_every: int = 10
+    send_every: int = cli.field(10, low=1)
     """most transitions per actor message (a message never spans two episodes)"""
-    sync_every: int = 10
+    sync_every: int = cli.field(10, low=1)
     """online transitions between parameter snapshots sent to the actor"""
-    itv_p_start: float = 0.1
+    itv_p_start: float = cli.field(0.1, low=0, high=1)
     """scripted human: takeover chance per off-course step at running success 0"""
-    itv_max_steps: int = 10
+    itv_max_steps: int = cli.field(10, low=1)
     """scripted human: N, the longest takeover in steps"""
-    itv_max_per_episode: int = 20
+    itv_max_per_episode: int = cli.field(20, low=0)
     """scripted human: cap on intervened steps per episode"""
-    itv_off_course: float = 0.25
+    itv_off_course: float = cli.field(0.25, low=0)
     """scripted human: RMS action gap to the expert that counts as off course"""
-    bc_steps: int = 2000
+    bc_steps: int = cli.field(2000, low=1)
     """--algo bc: gradient steps on the demos"""
-    checkpoint_every: int = 5000
+    checkpoint_every: int = cli.field(5000, low=1)
     """online transitions between checkpoints (taken at the next episode end)"""
-    log_every: int = 1000
-    """online transitions between progress lines"""
+    log_every: int = cli.field(1000, low=1)
+    """online transitions between learner.csv rows and progress lines (a progress line also comes at least every 10 s)"""
     gif: bool = True
     """save rollout.gif of the first evaluation episode"""
+    overwrite: bool = False
+    """start a new run in an --out folder that already holds one (its run files are deleted first)"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -145,18 +146,13 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     """Fill the ``None`` settings with the paper's per-task (and per-observation) values; check the rest."""
     if cfg.task not in PAPER_STEPS:
         raise ValueError(f"unknown task {cfg.task!r}; known tasks: {sorted(PAPER_STEPS)}")
-    for name, value in (("steps", cfg.steps), ("demos", cfg.demos), ("eval_trials", cfg.eval_trials),
-                        ("send_every", cfg.send_every), ("sync_every", cfg.sync_every)):
-        if value is not None and value < (0 if name in ("demos", "eval_trials", "steps") else 1):
-            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    cli.check(cfg)  # every number against its field's range (TrainConfig), NaN and inf refused
     if cfg.obs not in ("state", "pixels"):
         raise ValueError(f"--obs must be pixels or state, got {cfg.obs!r}")
     if cfg.augment not in CHOICES["augment"]:
         raise ValueError(f"--augment must be one of {', '.join(CHOICES['augment'])}, got {cfg.augment!r}")
     if cfg.augment != "codes" and cfg.obs != "pixels":
         raise ValueError(f"--augment {cfg.augment} crops camera views; it needs --obs pixels")
-    if cfg.utd is not None and cfg.utd <= 0:
-        raise ValueError(f"--utd must be positive, got {cfg.utd}")
     pixels = cfg.obs == "pixels"
     by_obs = {name: (getattr(cfg, name) if getattr(cfg, name) is not None else values[pixels])
               for name, values in OBS_DEFAULTS.items()}
@@ -187,6 +183,7 @@ def rng_states(rngs: dict) -> dict:
 
 
 def set_rng_states(rngs: dict, states: dict) -> None:
+    """Restore every stream (``runfolder.read_state`` has checked each saved state)."""
     for name, rng in rngs.items():
         rng.bit_generator.state = states[name]
 
@@ -328,96 +325,58 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
 
 
 # ----------------------------------------------------------------------------------------------
-# Checkpoints: a folder of .npz files and one JSON, replaced as a whole so that a crash while
-# saving leaves the previous one intact.
+# Checkpoints and the final policy (the files themselves: ``minihil.runfolder``).
 
-CHECKPOINT = "checkpoint"
-POLICY = "policy.npz"  # the final policy, written when training ends (``save_policy``)
-
-
-def save_checkpoint(run_dir, learner, actor, snapshot, rngs, counters: dict) -> None:
-    """Agent + buffers + the actor's policy snapshot + rng states + counters, no pickle."""
-    final = os.path.join(run_dir, CHECKPOINT)
-    tmp, old = final + ".tmp", final + ".old"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    np.savez(os.path.join(tmp, "learner.npz"), **learner.state_dict())
-    np.savez(os.path.join(tmp, "actor.npz"), **actor.state_dict(), **{f"snapshot/{k}": v for k, v in snapshot.items()})
-    learner.buffers["demo"].save(os.path.join(tmp, "demo_buffer.npz"))
-    learner.buffers["rl"].save(os.path.join(tmp, "rl_buffer.npz"))
-    with open(os.path.join(tmp, "state.json"), "w") as f:
-        json.dump({"counters": counters, "rng_states": rng_states(rngs)}, f)
-    if os.path.exists(final):
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
+_load_npz = runfolder.load_npz  # (the old name, kept for callers)
 
 
 def save_policy(run) -> None:
     """The final policy (what the evaluation measures) as ``policy.npz``: a ParamSnapshot of the
-    learner's actor (and encoder). The checkpoint may be older: it is taken at episode ends."""
+    learner's actor (and encoder), written atomically."""
     from minihil.actor import pack_params
     snapshot = pack_params(run.learner.version, run.learner.agent.actor_params())
-    tmp = os.path.join(run.dir, POLICY + ".tmp.npz")
-    np.savez(tmp, **snapshot)
-    os.replace(tmp, os.path.join(run.dir, POLICY))
+    runfolder.save_npz(os.path.join(run.dir, POLICY), snapshot)
 
 
-def _load_npz(path) -> dict:
-    """All arrays of a run file (checkpoint part or policy.npz); ValueError naming the file when it
-    cannot be read."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
-    except Exception as e:  # zipfile.BadZipFile, EOFError, OSError, ValueError (pickled object)...
-        raise ValueError(f"run file {path} cannot be read ({type(e).__name__}: {e}); "
-                         f"it is damaged or not written by minihil.train") from None
-
-
-def load_checkpoint(run_dir, learner, actor, rngs) -> dict:
-    """Restore what ``save_checkpoint`` wrote; returns ``(counters, the actor's snapshot)``."""
+def restore_checkpoint(run, point: dict) -> None:
+    """Load a checkpoint that ``runfolder.check_resume`` has read and checked into the run's
+    learner, actor and random streams (nothing on disk changes)."""
     from minihil.actor import unpack_obs
-    path = os.path.join(run_dir, CHECKPOINT)
-    if not os.path.isdir(path) and os.path.isdir(path + ".old"):
-        path = path + ".old"  # a crash between the two renames
-    if not os.path.isdir(path):
-        raise ValueError(f"--resume {run_dir}: no {CHECKPOINT}/ folder there to continue from")
-    learner.load_state_dict(_load_npz(os.path.join(path, "learner.npz")))
-    learner.buffers["demo"].load(os.path.join(path, "demo_buffer.npz"))
-    learner.buffers["rl"].load(os.path.join(path, "rl_buffer.npz"))
-    actor_state = _load_npz(os.path.join(path, "actor.npz"))
-    actor.load_state_dict(actor_state)
-    snapshot = unpack_obs("snapshot", actor_state)
-    actor.load_params(snapshot)
-    with open(os.path.join(path, "state.json")) as f:
-        state = json.load(f)
-    set_rng_states(rngs, state["rng_states"])
-    return state["counters"], snapshot
+    learner, actor = run.learner, run.actor
+    try:
+        learner.load_state_dict(point["learner"])
+        for name in ("demo", "rl"):
+            learner.buffers[name].load(os.path.join(point["path"], f"{name}_buffer.npz"))
+        actor.load_state_dict(point["actor"])
+        run.snapshot = unpack_obs("snapshot", point["actor"])
+        actor.load_params(run.snapshot)
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"--resume {run.dir}: its checkpoint does not fit the run's settings "
+                         f"({type(e).__name__}: {e})") from None
+    set_rng_states(run.rngs, point["state"]["rng_states"])
+    run.counters = dict(point["state"]["counters"])
 
 
 # ----------------------------------------------------------------------------------------------
 # Evaluation: the policy alone, deterministic, on seeds never used in training.
 
 def run_eval(cfg: TrainConfig, act, run_dir, counters: dict) -> dict:
+    """Evaluate ``act`` on ``cfg.eval_trials`` fresh seeds (ground truth, no human); write eval.json
+    (README "eval.json" documents each field) and rollout.gif; return eval.json's dict."""
     from minihil.actor import evaluate
-    from minihil.metrics import finite_or_none, write_gif
+    from minihil.metrics import eval_summary, write_gif
+    from minihil.progress import Ticker, WatchedEnv
     env = make_env(cfg, evaluation=True)  # success judged by the simulator, never the classifier
     seeds = [EVAL_SEED_BASE + i for i in range(cfg.eval_trials)]
-    result = evaluate(env, act, seeds, record=1 if cfg.gif else 0)
+    watched = WatchedEnv(env, Ticker("eval", cfg.eval_trials, "episodes"))
+    result = evaluate(watched, act, seeds, record=1 if cfg.gif else 0)
+    watched.ticker.done()
     if cfg.gif and result["frames"]:
-        write_gif(os.path.join(run_dir, "rollout.gif"), result["frames"][0], fps=1.0 / env.dt)
-    ok = result["success"]
-    cycle = result["length"][ok] * env.dt
+        write_gif(os.path.join(run_dir, runfolder.GIF), result["frames"][0], fps=1.0 / env.dt)
     summary = {"algo": cfg.algo, "task": cfg.task, "obs": cfg.obs, "seed": cfg.seed,
-               "success_rate": float(ok.mean()) if len(ok) else None,
-               "eval_trials": int(len(ok)),
-               "mean_cycle_time_s": finite_or_none(cycle.mean()) if len(cycle) else None,
-               "eval_seeds": [seeds[0], seeds[-1]] if seeds else [],
-               **counters}
+               **eval_summary(seeds, result["success"], result["length"], env.dt), **counters}
     env.close()
-    with open(os.path.join(run_dir, "eval.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    runfolder.write_json(os.path.join(run_dir, runfolder.EVAL), summary)
     return summary
 
 
@@ -439,13 +398,15 @@ class Run:
     counters: dict = None
     snapshot: dict = None  # the ParamSnapshot the actor holds (saved with checkpoints)
     clock: float = 0.0  # time.time() at which this process started the run
+    learner_log: object = None  # learner.csv (metrics.LearnerLog)
+    capacity: int = 0  # transitions each buffer keeps
 
 
 def build_run(cfg: TrainConfig, clock: float) -> Run:
     from minihil.actor import Actor
     from minihil.buffers import sample_symmetric
     from minihil.learner import Learner
-    from minihil.metrics import EpisodeLog
+    from minihil.metrics import EpisodeLog, LearnerLog
 
     env = make_env(cfg)
     keys = policy_keys(env.observation_space, cfg.obs)
@@ -456,6 +417,8 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     act_dim = env.action_space.shape[0]
     agent_cfg = agent_config(cfg)
     capacity = cfg.buffer_capacity or (cfg.steps + env.max_steps * cfg.demos + 1000)
+    check_memory(capacity, {k: env.observation_space[k] for k in keys}, act_dim)
+    run.capacity = capacity
     demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
     rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
     crop_rng = run.rngs["crop"] if cfg.augment != "none" else None
@@ -467,8 +430,26 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     policy_copy = make_agent(env, keys, cfg.obs, agent_cfg, np.random.default_rng(0), policy_only=True)
     run.actor = Actor(env, make_human(cfg, run.rngs), policy_copy, run.featurize, keys, run.rngs,
                       random_steps=cfg.random_steps)
-    run.log = EpisodeLog(os.path.join(run.dir, "metrics.csv"), dt=env.dt)
+    run.log = EpisodeLog(os.path.join(run.dir, runfolder.METRICS), dt=env.dt)
+    run.learner_log = LearnerLog(os.path.join(run.dir, runfolder.LEARNER))
     return run
+
+
+def check_memory(capacity: int, spaces: dict, act_dim: int, limit: int | None = None) -> None:
+    """Refuse a budget whose two replay buffers would not fit in this machine's memory, before
+    allocating them (``--steps 1e11`` would ask for terabytes). Per buffer: ``capacity`` transitions
+    (action, reward, mask, done, two frame indices) and ``capacity * 1.25`` frames."""
+    frame = sum(int(np.prod(b.shape)) * np.dtype(b.dtype).itemsize for b in spaces.values())
+    need = 2 * (capacity * (4 * act_dim + 4 + 4 + 1 + 1 + 16) + (capacity + capacity // 4 + 2) * frame)
+    if limit is None:
+        try:
+            limit = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (ValueError, OSError, AttributeError):
+            return  # (no way to ask this OS: let the allocation decide)
+    if need > limit:
+        raise ValueError(f"--steps / --buffer-capacity: the two replay buffers of {capacity:,} transitions "
+                         f"each would need {need / 2**30:,.1f} GiB, more than this machine's "
+                         f"{limit / 2**30:,.1f} GiB of memory; lower --steps or set a smaller --buffer-capacity")
 
 
 def elapsed(run: Run) -> float:
@@ -477,28 +458,35 @@ def elapsed(run: Run) -> float:
 
 
 def checkpoint(run: Run) -> None:
+    """Save the run as it is now (at an episode end, or at the end of the budget)."""
     run.counters.update(env_transitions=run.actor.steps, episodes=run.actor.episodes,
-                        updates=run.learner.updates, wall_seconds=elapsed(run))
-    save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, run.rngs, run.counters)
+                        updates=run.learner.updates, wall_seconds=elapsed(run),
+                        episode_cut=not run.actor.at_episode_boundary)
+    state = {"counters": {k: v for k, v in run.counters.items() if k != "wall_seconds_before"},
+             "rng_states": rng_states(run.rngs), "learner_interval": run.learner_log.interval,
+             "buffer_capacity": run.capacity}
+    runfolder.save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, state)
 
 
 def demonstrations(run: Run) -> tuple:
     """``(episodes, demo_transitions)``: the scripted expert's successful episodes (Section 3.5)."""
+    from minihil.progress import Ticker, WatchedEnv
     episodes, attempts = [], 0
     if run.cfg.demos > 0:
         expert = make_expert(run.cfg, run.rngs["demo"])
-        episodes, attempts = collect_demos(run.env, expert, run.cfg.demos, run.rngs["demo"], run.keys)
+        watched = WatchedEnv(run.env, Ticker("demos", run.cfg.demos, "successful"), count="successes")
+        episodes, attempts = collect_demos(watched, expert, run.cfg.demos, run.rngs["demo"], run.keys)
     n = int(sum(len(ep["action"]) for ep in episodes))
     print(f"demos: {len(episodes)} successful of {attempts} expert episodes, {n} transitions", flush=True)
     return episodes, n
 
 
-def start(run: Run) -> None:
-    """Fill the demo buffer and save checkpoint 0, or restore the run's checkpoint."""
-    from minihil.metrics import read_csv
-    if run.cfg.resume:
-        run.counters, run.snapshot = load_checkpoint(run.dir, run.learner, run.actor, run.rngs)
-        run.log.restore(read_csv(run.log.path)[:run.counters["episodes"]])
+def start(run: Run, point: dict | None) -> None:
+    """Fill the demo buffer and save checkpoint 0, or continue from the checked checkpoint ``point``
+    (already loaded by ``restore_checkpoint``): the logs are cut back to its step."""
+    if point is not None:
+        run.log.restore(point["metrics"])
+        run.learner_log.restore(point["learner_log"], point["state"].get("learner_interval"))
         print(f"resuming {run.dir} at step {run.counters['env_transitions']} "
               f"(episode {run.counters['episodes']}, {run.learner.updates} updates)", flush=True)
     else:
@@ -511,22 +499,25 @@ def start(run: Run) -> None:
                         "intervention_transitions": 0, "updates": 0, "wall_seconds": 0.0,
                         "last_sync": 0, "next_checkpoint": run.cfg.checkpoint_every}
     run.counters["wall_seconds_before"] = run.counters["wall_seconds"]
-    if not run.cfg.resume:
+    if point is None:
         checkpoint(run)
 
 
 def learn(run: Run) -> None:
     """The loop of Fig. 2 until ``cfg.steps`` online transitions: actor -> learner -> actor."""
+    from minihil.progress import Ticker
     cfg, actor, learner, counters = run.cfg, run.actor, run.learner, run.counters
-    progress = Progress(cfg, actor.steps)
+    ticker = Ticker("step", cfg.steps, "transitions", start=actor.steps)
+    next_row = (actor.steps // cfg.log_every + 1) * cfg.log_every
     stats = {}
     while actor.steps < cfg.steps:
         message = actor.collect(min(cfg.send_every, cfg.steps - actor.steps))
         learner.ingest(message)  # routing: interventions to both buffers (Section 3.4)
         counters["intervention_transitions"] += int(message["intervened"].sum())
+        n, n_updates = len(message["action"]), 0
         # ---------------- ALGO LOGIC: RLPD updates at the update-to-data ratio ----------------
         if learner.received >= cfg.learning_starts:
-            n = len(message["action"])  # updates: multiples of 1/utd crossed by this message
+            # updates: multiples of 1/utd crossed by this message
             n_updates = int(cfg.utd * learner.received) - int(cfg.utd * (learner.received - n))
             try:
                 stats = learner.update(n_updates) or stats
@@ -543,47 +534,41 @@ def learn(run: Run) -> None:
             actor.load_params(run.snapshot)  # learner -> actor: the only way weights travel
             counters["last_sync"] = actor.steps
         # ------------------------------------------------------------------------------------
+        run.learner_log.add(stats if n_updates else {}, n_updates, n)
         for success, length, itv in zip(message["episode/success"], message["episode/length"],
                                         message["episode/intervened_steps"]):
             run.log.add(actor.steps, bool(success), int(length), int(itv))
+        row_due = actor.steps >= next_row or actor.steps >= cfg.steps
+        if row_due:
+            run.learner_log.row(actor.steps, learner.updates)
+            next_row = (actor.steps // cfg.log_every + 1) * cfg.log_every
         if actor.at_episode_boundary and actor.steps >= counters["next_checkpoint"]:
             run.log.write()
             counters["next_checkpoint"] = actor.steps + cfg.checkpoint_every
             checkpoint(run)
-        progress.maybe_print(actor, learner, run.log, stats)
-    # The last checkpoint is at the last episode end: an episode cut off by the budget is not in it.
-    if actor.at_episode_boundary:
+        ticker.update(actor.steps, progress_text(actor, learner, run.log, stats), force=row_due)
+    # The final checkpoint, at the end of the budget even when it cuts an episode: a later
+    # --resume --steps M (more) starts a new episode there (the cut one has no metrics row).
+    if counters.get("env_transitions") != actor.steps or counters.get("episode_cut") is None:
         checkpoint(run)
 
 
-class Progress:
-    """The progress line: steps, episodes, success and intervention rates, steps per second."""
-
-    def __init__(self, cfg, step):
-        self.cfg, self.t, self.step = cfg, time.time(), step
-        self.next = (step // cfg.log_every + 1) * cfg.log_every
-
-    def maybe_print(self, actor, learner, log, stats):
-        if actor.steps < self.next and actor.steps < self.cfg.steps:
-            return
-        now = time.time()
-        last = log.rows[-1] if log.rows else {}
-        losses = " ".join(f"{k} {v:.3g}" for k, v in stats.items() if k in ("loss/critic", "q/mean", "alpha"))
-        print(f"step {actor.steps:6d}/{self.cfg.steps} | episodes {actor.episodes:4d} | "
-              f"success(20) {last.get('avg20/success') or 0:.2f} | "
-              f"intervention(20) {last.get('avg20/intervention_rate') or 0:.2f} | "
-              f"{(actor.steps - self.step) / max(now - self.t, 1e-9):.0f} steps/s | "
-              f"updates {learner.updates} | {losses}", flush=True)
-        self.t, self.step = now, actor.steps
-        self.next = (actor.steps // self.cfg.log_every + 1) * self.cfg.log_every
+def progress_text(actor, learner, log, stats) -> str:
+    """The training part of a progress line: episodes, success and intervention rates, losses."""
+    last = log.rows[-1] if log.rows else {}
+    losses = " ".join(f"{k} {v:.3g}" for k, v in stats.items() if k in ("loss/critic", "q/mean", "alpha"))
+    return (f"episodes {actor.episodes} | success(20) {last.get('avg20/success') or 0:.2f} | "
+            f"intervention(20) {last.get('avg20/intervention_rate') or 0:.2f} | "
+            f"updates {learner.updates}" + (f" | {losses}" if losses else ""))
 
 
-def finish_curves(run: Run) -> None:
+def finish_curves(run: Run, evaluation: dict | None = None) -> None:
+    """learning_curves.png from metrics.csv's rows, with the evaluation's result once there is one."""
     from minihil.metrics import plot_curves
     run.log.write()
     c = run.cfg
-    plot_curves(os.path.join(run.dir, "learning_curves.png"), run.log.rows,
-                title=f"{c.task} {c.obs} {c.algo} seed {c.seed}: running averages over 20 episodes")
+    plot_curves(os.path.join(run.dir, runfolder.CURVES), run.log.rows, evaluation=evaluation,
+                title=f"{c.task} {c.obs} {c.algo} seed {c.seed}: running averages over 20 training episodes")
 
 
 def reward_record(env) -> dict | None:
@@ -596,48 +581,100 @@ def reward_record(env) -> dict | None:
             "threshold": clf.threshold, "date_utc": clf.meta.get("date_utc")}
 
 
-def write_config(run: Run, command: str) -> None:
-    """config.json: resolved settings and the exact command line (resumes are appended).
-    A resume must train on the same reward classifier as the run began with."""
-    path = os.path.join(run.dir, "config.json")
-    if run.cfg.resume:
-        with open(path) as f:
-            config = json.load(f)
-        before, now = config.get("reward_classifier"), reward_record(run.env)
-        if before is not None and (now is None or now["fingerprint"] != before["fingerprint"]):
-            raise ValueError(f"--resume {run.dir}: the run was trained on the reward classifier {before}, "
-                             f"but the one found now is {now}; restore that classifier file to continue")
-        config.setdefault("resumed", []).append({"command": command, "steps": run.cfg.steps})
+def check_reward(run: Run, config: dict) -> None:
+    """A resume must train on the same reward classifier as the run began with."""
+    before, now = config.get("reward_classifier"), reward_record(run.env)
+    if before is not None and (now is None or not isinstance(before, dict)
+                               or now["fingerprint"] != before.get("fingerprint")):
+        raise ValueError(f"--resume {run.dir}: the run was trained on the reward classifier {before}, "
+                         f"but the one found now is {now}; restore that classifier file to continue")
+
+
+def write_config(run: Run, command: str, saved: dict | None = None) -> None:
+    """config.json (atomically): resolved settings and the exact command line; a resume appends
+    its command to ``saved`` (the config it read)."""
+    if saved is not None:
+        config = dict(saved)
+        config["resumed"] = list(config.get("resumed") or []) + [{"command": command, "steps": run.cfg.steps}]
     else:
         config = {"train": dataclasses.asdict(run.cfg), "command": command, "policy_keys": run.keys,
                   "reward_classifier": reward_record(run.env)}
         if run.cfg.algo == "rlpd":
             config["agent"] = dataclasses.asdict(run.learner.agent.config)
-    with open(path, "w") as f:
-        json.dump(config, f, indent=2)
+    runfolder.write_json(os.path.join(run.dir, runfolder.CONFIG), config)
+
+
+def prepare_out(cfg: TrainConfig) -> None:
+    """A new run's folder: refused when it already holds a run (unless ``--overwrite``)."""
+    out = cfg.out
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out} is a file, not a folder")
+    found = runfolder.holds_run(out) if os.path.isdir(out) else []
+    if found and not cfg.overwrite:
+        raise ValueError(f"--out {out} already holds a run ({', '.join(found)}); continue it with "
+                         f"--resume {out}, choose another --out, or give --overwrite to replace it")
+
+
+def finished(point: dict, cfg: TrainConfig) -> bool:
+    """The checkpoint is at the end of ``cfg.steps`` and already evaluated with these settings."""
+    state = point["state"]
+    ev = state.get("evaluation")
+    return (state["counters"]["env_transitions"] >= cfg.steps and isinstance(ev, dict)
+            and ev.get("eval_trials") == cfg.eval_trials)
 
 
 def train(cfg: TrainConfig, argv=None) -> dict:
-    """Run one experiment into ``cfg.out`` (or continue ``cfg.resume``); returns eval.json's dict."""
+    """Run one experiment into ``cfg.out`` (or continue ``cfg.resume``); returns eval.json's dict
+    (the counters alone with ``eval_trials`` 0)."""
     clock = time.time()  # wall time counts from here: demonstrations included
     cfg = resolve(cfg)
     run_dir = cfg.resume or cfg.out
-    if not cfg.resume and os.path.exists(os.path.join(run_dir, CHECKPOINT)):
-        raise ValueError(f"{run_dir} already holds a run; continue it with --resume {run_dir} "
-                         f"or choose another --out")
+    command = " ".join(shlex.quote(a) for a in ["python", "-m", "minihil.train"] +
+                       list(sys.argv[1:] if argv is None else argv))
+    point = None
+    if cfg.resume:  # read and check the whole folder before anything in it changes
+        from minihil.metrics import EPISODE_COLUMNS, LEARNER_COLUMNS
+        if cfg.algo != "rlpd":
+            raise ValueError(f"--resume {run_dir}: a {cfg.algo} run trains in one go and has no checkpoint")
+        point = runfolder.check_resume(run_dir, STREAMS, EPISODE_COLUMNS, LEARNER_COLUMNS)
+        at = point["state"]["counters"]["env_transitions"]
+        if cfg.steps < at:
+            raise ValueError(f"--steps {cfg.steps}: the run {run_dir} is already at step {at}; "
+                             f"give --steps {at} or more")
+        if finished(point, cfg):
+            print(f"{run_dir}: already trained to step {at} and evaluated on {cfg.eval_trials} trials; "
+                  f"nothing to do (give --steps above {at} to train longer, or another --eval-trials "
+                  f"to evaluate again)", flush=True)
+            return runfolder.read_json(os.path.join(run_dir, runfolder.EVAL), "eval.json") \
+                if cfg.eval_trials else dict(point["state"]["counters"])
+    else:
+        prepare_out(cfg)
+    run = build_run(cfg, clock)  # (nothing is written yet)
+    if point is not None:
+        check_reward(run, point["config"])
+        restore_checkpoint(run, point)
+    elif cfg.overwrite:
+        runfolder.clear_run(run_dir)
     os.makedirs(run_dir, exist_ok=True)
-    run = build_run(cfg, clock)
-    write_config(run, " ".join(shlex.quote(a) for a in ["python", "-m", "minihil.train"] +
-                               list(sys.argv[1:] if argv is None else argv)))
+    write_config(run, command, point["config"] if point else None)
     if cfg.algo == "bc":
         return train_bc(run)
-    if cfg.resume and os.path.exists(os.path.join(run_dir, POLICY)):
+    if point is not None and run.actor.steps < cfg.steps and os.path.exists(os.path.join(run_dir, POLICY)):
         os.remove(os.path.join(run_dir, POLICY))  # training goes on: the checkpoint is the newest policy
-    start(run)
+    start(run, point)
     learn(run)
     finish_curves(run)
     wall = elapsed(run)
     save_policy(run)
+    c = run.counters
+    counters = {"env_transitions": run.actor.steps, "demo_transitions": c["demo_transitions"],
+                "intervention_transitions": c["intervention_transitions"], "episodes": run.actor.episodes,
+                "updates": run.learner.updates, "wall_seconds": wall}
+    if cfg.eval_trials == 0:
+        print(f"eval: skipped (--eval-trials 0); {wall:.0f} s of training -> {run.dir}", flush=True)
+        runfolder.update_state(run.dir, evaluation={"eval_trials": 0})
+        run.env.close()
+        return counters
     # ---------------- evaluation: the final policy alone, deterministic ----------------
     agent, featurize, keys = run.learner.agent, run.featurize, run.keys
 
@@ -645,16 +682,16 @@ def train(cfg: TrainConfig, argv=None) -> dict:
         batch = {k: np.asarray(obs[k])[None] for k in keys}  # a batch of one
         return np.asarray(agent.act(featurize(batch), None, True))[0]
 
-    c = run.counters
     no_crop = agent.encoder.no_crop() if agent.encoder is not None else contextlib.nullcontext()
     with no_crop:  # the learner's encoder, without its training augmentation
-        summary = run_eval(cfg, act, run.dir, {
-            "env_transitions": run.actor.steps, "demo_transitions": c["demo_transitions"],
-            "intervention_transitions": c["intervention_transitions"], "episodes": run.actor.episodes,
-            "updates": run.learner.updates, "wall_seconds": wall})
+        summary = run_eval(cfg, act, run.dir, counters)
+    finish_curves(run, evaluation=summary)
+    runfolder.update_state(run.dir, evaluation={"eval_trials": cfg.eval_trials,
+                                                "success_rate": summary["success_rate"]})
+    cycle = summary["mean_cycle_time_s"]
     print(f"eval: success {summary['success_rate']:.2f} over {summary['eval_trials']} trials, "
-          f"mean cycle time {summary['mean_cycle_time_s']} s; {wall:.0f} s of training -> {run.dir}",
-          flush=True)
+          f"mean cycle time {'-' if cycle is None else f'{cycle:.2f}'} s; {wall:.0f} s of training "
+          f"-> {run.dir}", flush=True)
     run.env.close()
     return summary
 
@@ -684,9 +721,13 @@ def train_bc(run: Run) -> dict:
     def act(obs):
         return np.asarray(policy.act(run.featurize({k: np.asarray(obs[k])[None] for k in run.keys})))[0]
 
-    summary = run_eval(cfg, act, run.dir, {"env_transitions": 0, "demo_transitions": n,
-                                           "intervention_transitions": 0, "episodes": 0,
-                                           "updates": cfg.bc_steps, "wall_seconds": wall})
+    counters = {"env_transitions": 0, "demo_transitions": n, "intervention_transitions": 0,
+                "episodes": 0, "updates": cfg.bc_steps, "wall_seconds": wall}
+    if cfg.eval_trials == 0:
+        print(f"eval: skipped (--eval-trials 0) -> {run.dir}", flush=True)
+        run.env.close()
+        return counters
+    summary = run_eval(cfg, act, run.dir, counters)
     print(f"eval: success {summary['success_rate']:.2f} over {summary['eval_trials']} trials -> "
           f"{run.dir}", flush=True)
     run.env.close()
@@ -698,17 +739,30 @@ def train_bc(run: Run) -> dict:
 RESUMABLE = {"resume", "steps", "eval_trials", "log_every", "checkpoint_every", "gif"}
 
 
+def saved_config(run_dir: str) -> TrainConfig:
+    """The TrainConfig in a run folder's config.json, checked (not resolved); ValueError naming the
+    file when it is missing, damaged or holds settings this version does not know."""
+    path = os.path.join(run_dir, runfolder.CONFIG)
+    saved = runfolder.read_config(run_dir)["train"]
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(saved) - names)
+    if unknown:
+        raise ValueError(f"{path} is not a minihil run's config: unknown settings {unknown}")
+    try:
+        cfg = TrainConfig(**saved)
+        cli.check(cfg)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path} is not a minihil run's config ({e})") from None
+    for name, allowed in CHOICES.items():
+        value = getattr(cfg, name)
+        if value is not None and value not in allowed:
+            raise ValueError(f"{path}: setting {name!r} is {value!r}, expected one of {allowed}")
+    return cfg
+
+
 def load_run_config(run_dir: str) -> TrainConfig:
     """The resolved TrainConfig a run folder was made with (its config.json)."""
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise ValueError(f"{run_dir}: no config.json there (not a minihil run folder?)")
-    try:
-        with open(path) as f:
-            saved = json.load(f)["train"]
-        return resolve(TrainConfig(**saved))
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise ValueError(f"{path} is not a minihil run's config ({type(e).__name__}: {e})") from None
+    return resolve(saved_config(run_dir))
 
 
 def load_policy(run_dir: str) -> tuple:
@@ -754,18 +808,15 @@ def load_policy(run_dir: str) -> tuple:
 
 def config_for_resume(run_dir: str, cfg: TrainConfig, given: set) -> TrainConfig:
     """The run's saved settings, with only the few that may change on resume taken from ``cfg``."""
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
+    if not os.path.isfile(os.path.join(run_dir, runfolder.CONFIG)):
         raise ValueError(f"--resume {run_dir}: no config.json there (not a minihil run folder?)")
-    with open(path) as f:
-        saved = json.load(f)["train"]
     changed = sorted(given - RESUMABLE)
     if changed:
         raise ValueError(f"--resume keeps the run's settings; only {sorted(RESUMABLE - {'resume'})} "
                          f"may be given again, got {changed}")
-    saved.update({name: getattr(cfg, name) for name in given})
-    saved["resume"] = run_dir
-    return TrainConfig(**saved)
+    saved = saved_config(run_dir)
+    return dataclasses.replace(saved, resume=run_dir, overwrite=False,
+                               **{name: getattr(cfg, name) for name in given - {"resume"}})
 
 
 def main(argv=None) -> int:
@@ -776,6 +827,9 @@ def main(argv=None) -> int:
         train(cfg, argv)
     except (TrainingStopped, ValueError) as err:
         print(f"minihil.train: {err}", file=sys.stderr, flush=True)
+        return 1
+    except OSError as err:  # a full disk, a folder without write permission, ...
+        print(f"minihil.train: {err.strerror or err}: {err.filename or ''}", file=sys.stderr, flush=True)
         return 1
     return 0
 

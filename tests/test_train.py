@@ -163,8 +163,9 @@ def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_p
 
 
 def test_bad_settings_are_refused_with_a_clear_message(tmp_path, capsys):
-    assert train.main(["--task", "insert", "--steps", "-5", "--out", str(tmp_path / "x")]) == 1
-    assert "--steps" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # argparse's usage error, naming the flag and its range
+        train.main(["--task", "insert", "--steps", "-5", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2 and "--steps: must be >= 0, got -5" in capsys.readouterr().err
     assert train.main(["--resume", str(tmp_path / "nowhere")]) == 1
     assert "config.json" in capsys.readouterr().err
     assert train.main(["--task", "flip", "--obs", "state", "--reward", "classifier",
