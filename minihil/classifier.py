@@ -284,44 +284,44 @@ class ClassifierConfig:
     """task: flip or insert"""
     views: str = ""
     """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist,wrist2)"""
-    positives: int = 200
+    positives: int = cli.field(200, low=1)
     """success frames to collect (the paper: about 200)"""
-    negatives: int = 1000
+    negatives: int = cli.field(1000, low=1)
     """other frames to collect (the paper: about 1000)"""
-    holdout: float = 0.2
+    holdout: float = cli.field(0.2, low=0, high=0.9)
     """fraction of the episodes held out for evaluation (whole episodes, so no near-duplicate leaks)"""
-    steps: int = 1000
+    steps: int = cli.field(1000, low=0)
     """Adam steps"""
-    batch_size: int = 64
+    batch_size: int = cli.field(64, low=2, high=65_536)
     """frames per step, half positives and half negatives"""
-    lr: float = 3e-4
+    lr: float = cli.field(3e-4, low=0, low_open=True, high=1)
     """Adam learning rate (the paper: 3e-4)"""
-    hidden: int = 256
+    hidden: int = cli.field(256, low=1, high=8192)
     """hidden units of the MLP head"""
-    threshold: float = DEFAULT_THRESHOLD
+    threshold: float = cli.field(DEFAULT_THRESHOLD, low=0, low_open=True, high=1)
     """success threshold on the predicted probability (0.7-0.85 in the official code)"""
     augment: str = "codes"
     """random crop on 'codes' (cached feature map, 1 cell = 4 px), 'pixels' (the paper's, slower) or 'none'"""
     hard_examples: bool = False
     """after training, roll out fresh episodes, add the frames it got wrong, retrain"""
-    hard_episodes: int = 20
+    hard_episodes: int = cli.field(20, low=0)
     """at most this many fresh expert episodes (with twice the noise), and up to as many again of random motion (--wander), are searched for hard examples"""
     hard_policy: str = ""
     """a pixel training run's folder (minihil.train --out): also roll out its policy and add the
     frames the classifier gets wrong there (the paper's extra false-positive data; fixes a reward
     the policy has learnt to hack)"""
-    hard_policy_episodes: int = 20
+    hard_policy_episodes: int = cli.field(20, low=0)
     """episodes of that policy to search"""
-    noise: float = 0.15
+    noise: float = cli.field(0.15, low=0, high=10)
     """action noise of the expert in half of the data episodes (more failures and near-misses)"""
-    wander: float = 0.3
+    wander: float = cli.field(0.3, low=0, high=1)
     """fraction of the negatives taken from episodes of smooth random motion over the workspace
     (where an exploring policy goes and the expert never does)"""
-    hold_steps: int = 2
+    hold_steps: int = cli.field(2, low=0)
     """steps kept after each success (few per episode: positives from many episodes, many places)"""
-    image_size: int = 64
+    image_size: int = cli.field(64, low=16, high=1024)
     """camera image side in pixels"""
-    seed: int = 0
+    seed: int = cli.field(0, low=0)
     """seed of every random choice"""
     out: str = ""
     """output file (default: minihil/weights/classifier_<task>.npz, where train finds it)"""

@@ -102,13 +102,30 @@ def check(cfg) -> None:
             raise ValueError(f"{flag(f.name)} {problem}")
 
 
+def ranged(kind, low=None, high=None, low_open=False):
+    """An argparse ``type=`` for a hand-written parser: ``kind`` (int or float) within the range,
+    floats finite; e.g. ``add_argument("--skill", type=cli.ranged(float, 0, 1, low_open=True))``."""
+    return _typed(kind, Range(low, high, low_open))
+
+
+def _whole_float(text):
+    """``"1e6"`` -> ``1000000``; None when ``text`` is not a whole number written as a float."""
+    try:
+        x = float(text)
+    except ValueError:
+        return None
+    return int(x) if math.isfinite(x) and x.is_integer() else None
+
+
 def _typed(kind, r: typing.Optional[Range]):
     """argparse's ``type=``: parse, then refuse values outside the range (argparse names the flag)."""
     def parse(text):
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"invalid {kind.__name__} value: {text!r}") from None
+            value = _whole_float(text) if kind is int else None  # "1e6" for an int: 1000000
+            if value is None:
+                raise argparse.ArgumentTypeError(f"invalid {kind.__name__} value: {text!r}") from None
         problem = r.problem(value) if r is not None else None
         if problem:
             raise argparse.ArgumentTypeError(problem)

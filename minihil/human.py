@@ -190,11 +190,14 @@ def evaluate(task, episodes=50, skill=DEFAULT_SKILL, seed=0):
 if __name__ == "__main__":
     import argparse
 
+    from minihil import cli
+
     parser = argparse.ArgumentParser(description="Measure the scripted experts (state mode).")
-    parser.add_argument("--episodes", type=int, default=50, help="episodes per task (default 50)")
-    parser.add_argument("--seed", type=int, default=0, help="first reset seed and expert seed (default 0)")
-    parser.add_argument("--skill", type=float, nargs="+", default=[DEFAULT_SKILL, 1.0],
-                        help="skills to measure (default 0.5 1.0)")
+    parser.add_argument("--episodes", type=cli.ranged(int, 1), default=50, help="episodes per task, >= 1 (default 50)")
+    parser.add_argument("--seed", type=cli.ranged(int, 0), default=0,
+                        help="first reset seed and expert seed, >= 0 (default 0)")
+    parser.add_argument("--skill", type=cli.ranged(float, 0, 1, low_open=True), nargs="+",
+                        default=[DEFAULT_SKILL, 1.0], help="skills to measure, each in (0, 1] (default 0.5 1.0)")
     args = parser.parse_args()
     for task in ("flip", "insert"):
         for skill in args.skill:

@@ -243,14 +243,28 @@ def font(size: int):
             return ImageFont.load_default()
 
 
-def nice_ticks(lo: float, hi: float, n: int = 5) -> list:
-    """About ``n`` round tick values (steps of 1, 2 or 5 times a power of ten) covering [lo, hi]."""
+def nice_ticks(lo: float, hi: float, n: int = 5, cover: bool = False) -> list:
+    """About ``n`` round tick values (steps of 1, 2 or 5 times a power of ten) within [lo, hi];
+    with ``cover`` the last tick is at or above ``hi`` (an axis that holds every value)."""
     span = hi - lo if hi > lo else 1.0
     raw = span / max(n, 1)
     mag = 10 ** math.floor(math.log10(raw))
     step = next(m * mag for m in (1, 2, 5, 10) if m * mag >= raw)
     first = math.ceil(lo / step - 1e-9) * step
-    return [round(first + i * step, 10) for i in range(int((hi - first) / step + 1e-9) + 1)]
+    count = (math.ceil((hi - first) / step - 1e-9) if cover else int((hi - first) / step + 1e-9)) + 1
+    return [round(first + i * step, 10) for i in range(count)]
+
+
+def _wrap(text: str, width_of, width: float) -> list:
+    """``text`` in lines no wider than ``width`` pixels (``width_of(line)`` measures one)."""
+    lines, line = [], ""
+    for word in text.split():
+        trial = f"{line} {word}".strip()
+        if line and width_of(trial) > width:
+            lines.append(line)
+            trial = word
+        line = trial
+    return lines + ([line] if line else [])
 
 
 def _tick_text(v: float) -> str:
@@ -282,20 +296,28 @@ def plot_curves(path, rows, panels=(("avg20/success", "success rate", ""),
     w, h = size
     f_title, f_label, f_tick = font(18), font(15), font(13)
     top = 32 if title else 6
-    bottom = 34 if note else 6
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    lines = _wrap(note, lambda t: measure.textlength(t, font=f_tick), w - 24) if note else []
+    bottom = 8 + 18 * len(lines)
     img = Image.new("RGB", (w, h + top + bottom), "white")
     draw = ImageDraw.Draw(img)
     if title:
         draw.text((12, 7), title, fill="black", font=f_title)
-    if note:
-        draw.text((12, top + h + 10), note if len(note) < 180 else note[:177] + "...", fill=(70, 70, 70), font=f_tick)
+    lx = w - 380  # the legend, top right
+    draw.line([(lx, 17), (lx + 24, 17)], fill="blue", width=2)
+    draw.text((lx + 30, 9), "training episodes", fill="black", font=f_tick)
+    draw.polygon([(lx + 190, 11), (lx + 196, 17), (lx + 190, 23), (lx + 184, 17)], fill=(210, 30, 30))
+    draw.text((lx + 202, 9), "evaluation (final policy)", fill="black", font=f_tick)
+    for j, line in enumerate(lines):
+        draw.text((12, top + h + 4 + 18 * j), line, fill=(70, 70, 70), font=f_tick)
     pw = w // len(panels)
-    xs_all = [r[x] for r in rows if r.get(x) is not None]
+    ev = evaluation or {}
+    xs_all = [r[x] for r in rows if r.get(x) is not None] + (
+        [ev["env_transitions"]] if x == "step" and ev.get("env_transitions") else [])
     x0, x1 = (0.0, max(xs_all)) if xs_all else (0.0, 1.0)
     x1 = x1 if x1 > x0 else x0 + 1.0
-    ev = evaluation or {}
     for i, (column, name, unit) in enumerate(panels):
-        left, right = i * pw + 62, (i + 1) * pw - 16
+        left, right = i * pw + 62, (i + 1) * pw - 26
         upper, lower = top + 30, top + h - 48
         pts = [(r[x], r[column]) for r in rows if r.get(x) is not None and r.get(column) is not None]
         ys = [p[1] for p in pts]
@@ -303,7 +325,7 @@ def plot_curves(path, rows, panels=(("avg20/success", "success rate", ""),
             ev.get("mean_cycle_time_s") if column.endswith("cycle_time_s") else None)
         if column.endswith("cycle_time_s"):
             top_value = max(ys + ([mark] if mark is not None else []), default=1.0)
-            y_ticks = nice_ticks(0.0, top_value * 1.1)
+            y_ticks = nice_ticks(0.0, top_value * 1.05, cover=True)
         else:  # rates
             y_ticks = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
         y0, y1 = 0.0, max(y_ticks[-1], 1e-9)
@@ -365,8 +387,8 @@ def follow_camera(env):
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.lookat[:] = (p + other) / 2
-    cam.distance = float(np.clip(0.5 + 1.6 * np.linalg.norm(p - other), 0.55, 1.6))
-    cam.azimuth, cam.elevation = 135.0, -25.0
+    cam.distance = float(np.clip(0.45 + 1.6 * np.linalg.norm(p - other), 0.55, 1.6))  # metres
+    cam.azimuth, cam.elevation = 135.0, -28.0  # degrees: from the front left, looking down
     return cam
 
 

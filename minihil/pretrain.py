@@ -37,23 +37,23 @@ POSITION_KEY = {"flip": "object_pos", "insert": "slot_bottom_in_tcp"}
 @dataclasses.dataclass
 class PretrainConfig:
     """Settings of ``python -m minihil.pretrain`` (every field is a command-line flag)."""
-    expert_episodes: int = 16
+    expert_episodes: int = cli.field(16, low=0)
     """expert episodes per task (its actions plus Gaussian noise of a per-episode size)"""
-    random_episodes: int = 4
+    random_episodes: int = cli.field(4, low=0)
     """episodes of uniformly random actions per task"""
-    hold_steps: int = 8
+    hold_steps: int = cli.field(8, low=0)
     """steps the arm holds still after a success (success frames for the success head)"""
-    steps: int = 1200
+    steps: int = cli.field(1200, low=0)
     """Adam steps"""
-    batch_size: int = 32
+    batch_size: int = cli.field(32, low=1, high=65_536)
     """frames per step (split evenly between the task x camera groups)"""
-    lr: float = 1e-3
+    lr: float = cli.field(1e-3, low=0, low_open=True, high=1)
     """Adam learning rate"""
-    image_size: int = 64
+    image_size: int = cli.field(64, low=16, high=1024)
     """camera image side in pixels (the encoder's input size)"""
     channels: str = "16,32"
     """backbone channels of its two stages"""
-    seed: int = 0
+    seed: int = cli.field(0, low=0)
     """seed of every random choice (episodes, noise, initial weights, batches)"""
     out: str = vision.DEFAULT_WEIGHTS
     """where to write the weights (.npz; a .json with the same provenance is written next to it)"""

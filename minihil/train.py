@@ -507,7 +507,7 @@ def learn(run: Run) -> None:
     """The loop of Fig. 2 until ``cfg.steps`` online transitions: actor -> learner -> actor."""
     from minihil.progress import Ticker
     cfg, actor, learner, counters = run.cfg, run.actor, run.learner, run.counters
-    ticker = Ticker("step", cfg.steps, "transitions", start=actor.steps)
+    ticker = Ticker("train", cfg.steps, "transitions", start=actor.steps)
     next_row = (actor.steps // cfg.log_every + 1) * cfg.log_every
     stats = {}
     while actor.steps < cfg.steps:
