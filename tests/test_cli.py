@@ -112,3 +112,29 @@ def test_the_commands_keep_their_flags_and_defaults():
         classifier.parse_args(["--augment", "mixup"])
     assert pretrain.parse_args([]) == pretrain.PretrainConfig()
     assert pretrain.parse_args(["--channels", "8,16", "--steps", "3"]).channels == "8,16"
+    for parse, argv in ((classifier.parse_args, ["--holdout", "1"]), (classifier.parse_args, ["--lr", "nan"]),
+                        (pretrain.parse_args, ["--batch-size", "0"]), (pretrain.parse_args, ["--lr=-1"])):
+        with pytest.raises(SystemExit):
+            parse(argv)
+
+
+def test_field_ranges_are_refused_with_the_flag_named(capsys):
+    @dataclasses.dataclass
+    class Toy:
+        rate: float = cli.field(0.5, low=0, high=1)
+        """a rate"""
+        n: int = cli.field(3, low=1)
+        """a count"""
+        free: float = 1.0
+        """any finite float"""
+
+    assert cli.parse_dataclass(Toy, ["--rate", "1", "--n", "1"]) == Toy(1.0, 1)
+    for argv, text in ((["--rate", "1.5"], "--rate: must be in [0, 1], got 1.5"),
+                       (["--n", "0"], "--n: must be >= 1, got 0"), (["--free=-inf"], "--free: must be a finite")):
+        with pytest.raises(SystemExit):
+            cli.parse_dataclass(Toy, argv)
+        assert text in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--rate must be in"):
+        cli.check(Toy(rate=-0.1))
+    with pytest.raises(ValueError, match="--free must be a number"):
+        cli.check(Toy(free="x"))

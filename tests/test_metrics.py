@@ -4,7 +4,9 @@ import pytest
 from PIL import Image
 
 import minihil  # noqa: F401
-from minihil.metrics import EPISODE_COLUMNS, EpisodeLog, plot_curves, read_csv, write_gif
+from minihil.metrics import (EPISODE_COLUMNS, LEARNER_COLUMNS, EpisodeLog, LearnerLog, annotate, nice_ticks,
+                             plot_curves, read_csv, write_gif)
+from minihil.runfolder import read_rows
 
 
 def fill(log, n=25):
@@ -52,16 +54,49 @@ def test_bad_episode_length_is_refused(tmp_path):
         EpisodeLog(tmp_path / "m.csv", dt=0.1).add(step=0, success=True, length=0, intervened_steps=0)
 
 
-def test_plot_draws_each_curve(tmp_path):
+def test_plot_draws_each_curve_with_ticks_grid_and_the_evaluation(tmp_path):
     log = EpisodeLog(tmp_path / "metrics.csv", dt=0.1)
     fill(log)
-    plot_curves(tmp_path / "curves.png", log.rows, title="test", size=(600, 200))
-    img = np.asarray(Image.open(tmp_path / "curves.png").convert("RGB"))
-    assert img.shape == (220, 600, 3)
-    blue = (img[..., 2] > 200) & (img[..., 0] < 80)
-    for panel in range(3):  # every panel holds a line
-        assert blue[:, panel * 200:(panel + 1) * 200].sum() > 20
+    plot_curves(tmp_path / "curves.png", log.rows, title="test", size=(900, 300),
+                evaluation={"success_rate": 0.5, "mean_cycle_time_s": 2.0, "eval_trials": 10,
+                            "env_transitions": 2500})
+    img = np.asarray(Image.open(tmp_path / "curves.png").convert("RGB")).astype(int)
+    assert img.shape[1] == 900 and img.shape[0] > 300  # title and the explanation lines around the panels
+    blue = (img[..., 2] > 200) & (img[..., 0] < 80) & (img[..., 1] < 80)
+    red = (img[..., 0] > 180) & (img[..., 1] < 60) & (img[..., 2] < 60)
+    red[:32] = False  # (the legend, in the title line)
+    grid = (img[..., 0] == 225) & (img[..., 1] == 225) & (img[..., 2] == 225)
+    for panel in range(3):  # every panel holds a line and a grid
+        cols = slice(panel * 300, (panel + 1) * 300)
+        assert blue[:, cols].sum() > 20 and grid[:, cols].sum() > 200
+    assert red[:, :300].sum() > 30 and red[:, 300:600].sum() > 30  # the evaluation marked
+    assert red[:, 600:].sum() == 0  # (not on the intervention panel)
     plot_curves(tmp_path / "empty.png", [])  # no episodes yet: empty axes, no error
+
+
+def test_nice_ticks():
+    assert nice_ticks(0, 1) == [0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    assert nice_ticks(0, 3000, 4) == [0, 1000, 2000, 3000]
+    assert nice_ticks(0, 4.6, cover=True)[-1] >= 4.6 and nice_ticks(0, 4.6)[-1] <= 4.6
+
+
+def test_learner_log_rows_are_means_over_the_interval(tmp_path):
+    log = LearnerLog(tmp_path / "learner.csv")
+    log.add({"loss/critic": 1.0, "alpha": 0.1}, n_updates=2, n_transitions=10)
+    log.add({"loss/critic": 4.0, "alpha": 0.4}, n_updates=1, n_transitions=10)
+    row = log.row(step=20, updates=3)
+    assert row["loss/critic"] == pytest.approx(2.0) and row["alpha"] == pytest.approx(0.2)
+    assert row["updates_per_transition"] == pytest.approx(3 / 20) and row["q/mean"] is None
+    log.add({}, n_updates=0, n_transitions=5)  # before learning starts: empty cells, utd 0
+    assert log.row(step=25, updates=3)["updates_per_transition"] == 0.0
+    rows = read_rows(tmp_path / "learner.csv", LEARNER_COLUMNS)
+    assert [r["step"] for r in rows] == [20, 25] and rows[0]["loss/critic"] == pytest.approx(2.0)
+
+
+def test_annotate_draws_on_the_frame():
+    frame = np.full((120, 160, 3), 128, np.uint8)
+    out = annotate(frame, "step 7  success", good=True)
+    assert out.shape == frame.shape and (out[:12] != 128).any() and (out[60:] == 128).all()
 
 
 def test_gif_has_every_frame(tmp_path):
