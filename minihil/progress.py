@@ -80,10 +80,12 @@ class WatchedEnv:
         if terminated or truncated:
             self.episodes += 1
             self.successes += int(bool(info.get("success", False)))
-            done = self.successes if self.count == "successes" else self.episodes
-            other = (f"{self.episodes} episodes tried" if self.count == "successes"
-                     else f"success so far {self.successes / self.episodes:.2f}")
-            self.ticker.update(done, other)
+        done = self.successes if self.count == "successes" else self.episodes
+        if self.count == "successes":
+            other = f"{self.episodes} episodes tried"
+        else:
+            other = f"success so far {self.successes / self.episodes:.2f}" if self.episodes else ""
+        self.ticker.update(done, other)  # (prints only when EVERY_S has passed: a long episode too)
         return result
 
     def render(self):

@@ -121,6 +121,24 @@ def holds_run(folder) -> list:
     return [name for name in RUN_FILES if os.path.exists(os.path.join(folder, name))]
 
 
+def check_new_folder(out, overwrite: bool) -> None:
+    """A new run's folder: refused when it is a file, or already holds a run (unless ``overwrite``)."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out} is a file, not a folder")
+    found = holds_run(out) if os.path.isdir(out) else []
+    if found and not overwrite:
+        raise ValueError(f"--out {out} already holds a run ({', '.join(found)}); continue it with "
+                         f"--resume {out}, choose another --out, or give --overwrite to replace it")
+
+
+def finished(state: dict, steps: int, eval_trials: int) -> bool:
+    """The checkpoint (its state.json) is at the end of ``steps`` and already evaluated on
+    ``eval_trials`` trials (0: evaluation skipped): a resume has nothing to do."""
+    ev = state.get("evaluation")
+    return (state["counters"]["env_transitions"] >= steps and isinstance(ev, dict)
+            and ev.get("eval_trials") == eval_trials)
+
+
 def clear_run(folder) -> None:
     """Remove a run's files (only the names a run writes; anything else in the folder stays)."""
     for name in holds_run(folder):
@@ -243,6 +261,13 @@ def read_state(path, streams) -> dict:
     wall = counters.get("wall_seconds")
     if isinstance(wall, bool) or not isinstance(wall, (int, float)) or not math.isfinite(wall) or wall < 0:
         raise ValueError(f"{path}: wall_seconds must be a finite number >= 0, got {wall!r}")
+    interval = state.get("learner_interval")  # learner.csv's open interval (absent in older runs)
+    if interval is not None:
+        sums = interval.get("sums") if isinstance(interval, dict) else None
+        if (not isinstance(sums, dict) or not _whole(interval.get("updates")) or not _whole(interval.get("transitions"))
+                or not all(isinstance(k, str) and isinstance(v, (int, float)) and not isinstance(v, bool)
+                           and math.isfinite(v) for k, v in sums.items())):
+            raise ValueError(f"{path}: 'learner_interval' is damaged, got {str(interval)[:120]}")
     for name in streams:
         if name not in rngs:
             raise ValueError(f"{path}: no saved state for the random stream {name!r}")
@@ -280,7 +305,9 @@ def check_checkpoint(run_dir, streams) -> dict:
     is loaded: ``{"path", "state", "learner", "actor", "demo_buffer", "rl_buffer"}`` (arrays)."""
     path = checkpoint_path(run_dir)
     if not os.path.isdir(path):
-        raise ValueError(f"--resume {run_dir}: no {CHECKPOINT}/ folder there to continue from")
+        raise ValueError(f"--resume {run_dir}: no {CHECKPOINT}/ folder there to continue from (the run stopped "
+                         f"before its first checkpoint was complete); start it again with its command "
+                         f"(config.json) and --overwrite")
     for name in CHECKPOINT_FILES:
         if not os.path.isfile(os.path.join(path, name)):
             raise ValueError(f"{os.path.join(path, name)} is missing; the checkpoint is incomplete")

@@ -604,25 +604,6 @@ def write_config(run: Run, command: str, saved: dict | None = None) -> None:
     runfolder.write_json(os.path.join(run.dir, runfolder.CONFIG), config)
 
 
-def prepare_out(cfg: TrainConfig) -> None:
-    """A new run's folder: refused when it already holds a run (unless ``--overwrite``)."""
-    out = cfg.out
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out {out} is a file, not a folder")
-    found = runfolder.holds_run(out) if os.path.isdir(out) else []
-    if found and not cfg.overwrite:
-        raise ValueError(f"--out {out} already holds a run ({', '.join(found)}); continue it with "
-                         f"--resume {out}, choose another --out, or give --overwrite to replace it")
-
-
-def finished(point: dict, cfg: TrainConfig) -> bool:
-    """The checkpoint is at the end of ``cfg.steps`` and already evaluated with these settings."""
-    state = point["state"]
-    ev = state.get("evaluation")
-    return (state["counters"]["env_transitions"] >= cfg.steps and isinstance(ev, dict)
-            and ev.get("eval_trials") == cfg.eval_trials)
-
-
 def train(cfg: TrainConfig, argv=None) -> dict:
     """Run one experiment into ``cfg.out`` (or continue ``cfg.resume``); returns eval.json's dict
     (the counters alone with ``eval_trials`` 0)."""
@@ -641,14 +622,19 @@ def train(cfg: TrainConfig, argv=None) -> dict:
         if cfg.steps < at:
             raise ValueError(f"--steps {cfg.steps}: the run {run_dir} is already at step {at}; "
                              f"give --steps {at} or more")
-        if finished(point, cfg):
-            print(f"{run_dir}: already trained to step {at} and evaluated on {cfg.eval_trials} trials; "
-                  f"nothing to do (give --steps above {at} to train longer, or another --eval-trials "
-                  f"to evaluate again)", flush=True)
-            return runfolder.read_json(os.path.join(run_dir, runfolder.EVAL), "eval.json") \
-                if cfg.eval_trials else dict(point["state"]["counters"])
+        if runfolder.finished(point["state"], cfg.steps, cfg.eval_trials):
+            try:  # (a missing or damaged eval.json is made again below: no training, a new evaluation)
+                summary = runfolder.read_json(os.path.join(run_dir, runfolder.EVAL), "eval.json") \
+                    if cfg.eval_trials else dict(point["state"]["counters"])
+            except ValueError:
+                summary = None
+            if summary is not None:
+                print(f"{run_dir}: already trained to step {at} and evaluated on {cfg.eval_trials} trials; "
+                      f"nothing to do (give --steps above {at} to train longer, or another --eval-trials "
+                      f"to evaluate again)", flush=True)
+                return summary
     else:
-        prepare_out(cfg)
+        runfolder.check_new_folder(cfg.out, cfg.overwrite)
     run = build_run(cfg, clock)  # (nothing is written yet)
     if point is not None:
         check_reward(run, point["config"])

@@ -106,3 +106,17 @@ def test_gif_has_every_frame(tmp_path):
     assert gif.n_frames == 5 and gif.size == (12, 8)
     with pytest.raises(ValueError):
         write_gif(tmp_path / "b.gif", [])
+
+
+def test_progress_lines_come_at_least_every_interval_with_elapsed_and_eta(monkeypatch, capsys):
+    from minihil import progress
+    now = {"t": 1000.0}
+    monkeypatch.setattr(progress.time, "time", lambda: now["t"])
+    ticker = progress.Ticker("eval", 100, "episodes")
+    for done in range(1, 41):
+        now["t"] += 1.0  # one episode a second
+        ticker.update(done, "x")
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4  # at 10, 20, 30 and 40 s
+    assert lines[0] == "eval: 10/100 episodes | elapsed 0:10 | ETA 1:30 | x"
+    assert progress.clock(3725) == "1:02:05"
