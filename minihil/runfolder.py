@@ -113,6 +113,9 @@ def read_config(run_dir) -> dict:
     config = read_json(path, "a minihil run's config")
     if not isinstance(config.get("train"), dict):
         raise ValueError(f"{path} is not a minihil run's config: it has no 'train' settings")
+    clf = config.get("reward_classifier")
+    if clf is not None and not (isinstance(clf, dict) and isinstance(clf.get("fingerprint"), str)):
+        raise ValueError(f"{path}: 'reward_classifier' must be null or a record with a fingerprint, got {clf!r}")
     return config
 
 
@@ -356,10 +359,16 @@ def check_metrics(run_dir, columns, episodes: int, last_step: int) -> list:
     return rows
 
 
-def check_learner_log(run_dir, columns, last_step: int) -> list:
-    """learner.csv's rows up to the checkpoint's step (an older run without one: none)."""
-    rows = read_rows(os.path.join(run_dir, LEARNER), columns, required=False)
-    return [r for r in rows if r["step"] is not None and r["step"] <= last_step]
+def check_learner_log(run_dir, columns, last_step: int, expected=None) -> list:
+    """learner.csv's rows up to the checkpoint's step; refused by name when it holds fewer than
+    the ``expected`` rows state.json counted (``None``: a run from before learner.csv, no check)."""
+    path = os.path.join(run_dir, LEARNER)
+    rows = read_rows(path, columns, required=bool(expected))
+    rows = [r for r in rows if r["step"] is not None and r["step"] <= last_step]
+    if expected is not None and len(rows) < expected:
+        raise ValueError(f"{path} holds {len(rows)} rows up to step {last_step}, but the checkpoint counted "
+                         f"{expected}; the file was cut or replaced (restore it, or start a new run)")
+    return rows
 
 
 def check_resume(run_dir, streams, episode_columns, learner_columns) -> dict:
@@ -372,5 +381,8 @@ def check_resume(run_dir, streams, episode_columns, learner_columns) -> dict:
     c = point["state"]["counters"]
     point["config"] = config
     point["metrics"] = check_metrics(run_dir, episode_columns, c["episodes"], c["env_transitions"])
-    point["learner_log"] = check_learner_log(run_dir, learner_columns, c["env_transitions"])
+    rows = point["state"].get("learner_rows")
+    if rows is not None and not _whole(rows):
+        raise ValueError(f"{os.path.join(point['path'], STATE)}: 'learner_rows' must be a whole number, got {rows!r}")
+    point["learner_log"] = check_learner_log(run_dir, learner_columns, c["env_transitions"], rows)
     return point

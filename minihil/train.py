@@ -464,6 +464,7 @@ def checkpoint(run: Run) -> None:
                         episode_cut=not run.actor.at_episode_boundary)
     state = {"counters": {k: v for k, v in run.counters.items() if k != "wall_seconds_before"},
              "rng_states": rng_states(run.rngs), "learner_interval": run.learner_log.interval,
+             "learner_rows": len(run.learner_log.rows),
              "buffer_capacity": run.capacity}
     runfolder.save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, state)
 
@@ -586,7 +587,7 @@ def check_reward(run: Run, config: dict) -> None:
     before, now = config.get("reward_classifier"), reward_record(run.env)
     if before is not None and (now is None or not isinstance(before, dict)
                                or now["fingerprint"] != before.get("fingerprint")):
-        raise ValueError(f"--resume {run.dir}: the run was trained on the reward classifier {before}, "
+        raise ValueError(f"--resume {run.dir}: its config.json says the run was trained on the reward classifier {before}, "
                          f"but the one found now is {now}; restore that classifier file to continue")
 
 

@@ -214,7 +214,8 @@ DAMAGES = [
     ("checkpoint/demo_buffer.npz", "truncate"), ("checkpoint/rl_buffer.npz", "truncate"),
     ("checkpoint/rl_buffer.npz", "garbage"), ("checkpoint/rl_buffer.npz", swap_rl_buffer),
     ("metrics.csv", "delete"), ("metrics.csv", "empty"), ("metrics.csv", cut_metrics),
-    ("metrics.csv", bad_middle_line), ("learner.csv", bad_middle_line),
+    ("metrics.csv", bad_middle_line), ("learner.csv", bad_middle_line), ("learner.csv", cut_metrics),
+    ("learner.csv", "delete"), ("config.json", edit_json(lambda c: c.update(reward_classifier=-1))),
 ]
 
 
