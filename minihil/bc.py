@@ -141,14 +141,15 @@ class BCPolicy:
         """A policy rebuilt from a file written by ``save`` (or ``np.savez(**state_dict())``);
         a policy from pixels needs its ``encoder`` built again (same observation space), the
         weights come from the file."""
-        with np.load(path, allow_pickle=False) as f:
-            d = {k: f[k] for k in f.files}
-        if "meta" not in d:
-            raise ValueError(f"BCPolicy.load: {path} has no 'meta' entry; not a saved BC policy")
-        meta = json.loads(str(d["meta"][0]))
-        policy = cls(meta["obs_dim"], meta["act_dim"], BCConfig(**meta["config"]),
-                     np.random.default_rng(0), meta["obs_keys"], encoder=encoder)
-        policy.load_state_dict(d)
+        d = nn.read_npz(path, "BC policy", "save it again with BCPolicy.save", expect={"meta": (None, "U")})
+        try:
+            meta = json.loads(str(d["meta"].reshape(-1)[0]))
+            policy = cls(meta["obs_dim"], meta["act_dim"], BCConfig(**meta["config"]),
+                         np.random.default_rng(0), meta["obs_keys"], encoder=encoder)
+            policy.load_state_dict(d)
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+            raise ValueError(f"BC policy {path}: its metadata or weights do not describe a BC policy "
+                             f"({type(e).__name__}: {e}); save it again with BCPolicy.save") from None
         return policy
 
 

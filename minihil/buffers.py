@@ -38,6 +38,8 @@ import threading
 
 import numpy as np
 
+from minihil.npzfile import read_npz
+
 FORMAT_VERSION = 1
 
 
@@ -304,11 +306,17 @@ class ReplayBuffer:
         saved transitions must fit (``capacity`` and ``frame_capacity``). On any mismatch a
         ValueError says what differs and the buffer is left unchanged.
         """
-        with np.load(path, allow_pickle=False) as f:
-            if "meta" not in f.files:
-                raise ValueError(f"ReplayBuffer.load: {path} has no 'meta' entry; not a saved ReplayBuffer")
-            meta = json.loads(str(f["meta"][0]))
-            data = {name: f[name] for name in f.files if name != "meta"}
+        # Every file problem (missing, empty, truncated, absurd shapes, objects, NaN/inf) is a
+        # ValueError naming the file, raised before anything here changes (npzfile.read_npz).
+        data = read_npz(path, "ReplayBuffer.load: replay buffer",
+                        expect={"meta": (None, "U")})
+        try:
+            meta = json.loads(str(data.pop("meta").reshape(-1)[0]))
+            if not isinstance(meta, dict):
+                raise ValueError(f"a JSON {type(meta).__name__}, expected an object")
+        except (ValueError, IndexError) as e:
+            raise ValueError(f"ReplayBuffer.load: {path} has no valid 'meta' entry ({e}); "
+                             f"not a saved ReplayBuffer") from None
         needed = ["obs_idx", "next_idx", "action", "reward", "mask", "done"]
         missing = [name for name in needed + [f"frames/{k}" for k in self.keys] if name not in data]
         if missing:

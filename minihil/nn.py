@@ -24,6 +24,7 @@ from minihil.autodiff import (  # noqa: F401
     matmul, max_pool2d, maximum, mean, minimum, mul, no_grad, power, relu, reshape, sigmoid,
     softplus, sqrt, square, stack, sub, sum_, tanh, transpose)
 from minihil.optim import Adam, pack_parameters, polyak_update, split_work  # noqa: F401
+from minihil.npzfile import read_npz  # noqa: F401  (re-exported: every loader's checks)
 
 
 # ========================================== modules =============================================
@@ -62,7 +63,10 @@ class Module:
 
     def load_state_dict(self, state):
         """Copy arrays into the parameters in place (so optimizer buffers stay attached).
-        Checks every name and shape first: on a mismatch nothing is changed."""
+        Checks every name, shape, dtype (real numbers) and finiteness first: on a mismatch a
+        ValueError names the parameter and nothing is changed."""
+        if not isinstance(state, dict):
+            raise TypeError(f"load_state_dict: expected a dict of arrays, got {type(state).__name__}")
         params = self.named_parameters()
         missing, unexpected = sorted(set(params) - set(state)), sorted(set(state) - set(params))
         if missing or unexpected:
@@ -70,9 +74,12 @@ class Module:
         for k, p in params.items():
             if np.shape(state[k]) != p.shape:
                 raise ValueError(f"load_state_dict: {k} has shape {np.shape(state[k])}, expected {p.shape}")
-            if not np.issubdtype(np.asarray(state[k]).dtype, np.number):
-                raise ValueError(f"load_state_dict: {k} has dtype {np.asarray(state[k]).dtype}, "
-                                 f"expected numbers")
+            a = np.asarray(state[k])
+            if a.dtype.kind not in "fiu":
+                raise ValueError(f"load_state_dict: {k} has dtype {a.dtype}, expected real numbers")
+            if not np.isfinite(a).all():
+                raise ValueError(f"load_state_dict: {k} holds non-finite values (NaN or inf); "
+                                 f"expected finite weights")
         for k, p in params.items():
             np.copyto(p.data, state[k], casting="unsafe")
 
@@ -81,6 +88,32 @@ class Module:
         for p in self.parameters():
             p.data, p._gbuf, p._has_grad = p.data.astype(dtype), np.zeros(p.shape, dtype), False
         return self
+
+
+MAX_DIM = 1 << 20           # widths, channels, kernel sizes and ensemble sizes a layer accepts
+MAX_LAYER_SIZE = 1 << 28    # weights in one layer (1 GiB of float32): larger is a typo, not a net
+
+
+def _check_dims(layer, **dims):
+    """TypeError/ValueError naming the layer and argument unless every dim is an int in
+    1..MAX_DIM (bool refused); ValueError when the layer would hold more than MAX_LAYER_SIZE
+    weights. Returns the dims as Python ints, in order."""
+    out = []
+    for name, n in dims.items():
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+            raise TypeError(f"{layer}: {name} must be an int, got {type(n).__name__} {n!r}")
+        if not 1 <= n <= MAX_DIM:
+            raise ValueError(f"{layer}: {name} must be in 1..{MAX_DIM}, got {n}")
+        out.append(int(n))
+    if np.prod(out, dtype=np.float64) > MAX_LAYER_SIZE:
+        raise ValueError(f"{layer}: {dict(zip(dims, out))} makes more than {MAX_LAYER_SIZE} weights")
+    return out
+
+
+def _check_eps(layer, eps):
+    if isinstance(eps, bool) or not isinstance(eps, (int, float, np.floating)) or not 0 < eps < 1:
+        raise ValueError(f"{layer}: eps must be a number in (0, 1), got {eps!r}")
+    return float(eps)
 
 
 def _uniform(rng, fan_in, shape):
@@ -95,6 +128,7 @@ class Linear(Module):
     """y = x @ W + b. x: (..., in_f) -> (..., out_f); W: (in_f, out_f), b: (out_f,)."""
 
     def __init__(self, in_f, out_f, rng, bias=True):
+        in_f, out_f = _check_dims("Linear", in_f=in_f, out_f=out_f)
         self.W = Parameter(_uniform(rng, in_f, (in_f, out_f)))
         self.b = Parameter(_uniform(rng, in_f, (out_f,))) if bias else None
 
@@ -108,6 +142,7 @@ class EnsembleLinear(Module):
     W: (E, in_f, out_f), b: (E, 1, out_f): no weight is shared between members."""
 
     def __init__(self, E, in_f, out_f, rng, bias=True):
+        E, in_f, out_f = _check_dims("EnsembleLinear", E=E, in_f=in_f, out_f=out_f)
         self.E = E
         self.W = Parameter(_uniform(rng, in_f, (E, in_f, out_f)))
         self.b = Parameter(_uniform(rng, in_f, (E, 1, out_f))) if bias else None
@@ -124,6 +159,10 @@ class LayerNorm(Module):
     ensemble=E one per member of shape (E, 1, D) for inputs (E, B, D)."""
 
     def __init__(self, dim, ensemble=None, eps=1e-5):
+        dim, = _check_dims("LayerNorm", dim=dim)
+        if ensemble is not None:
+            ensemble, _ = _check_dims("LayerNorm", ensemble=ensemble, dim=dim)
+        eps = _check_eps("LayerNorm", eps)
         shape = (dim,) if ensemble is None else (ensemble, 1, dim)
         self.gamma = Parameter(np.ones(shape, np.float32))
         self.beta = Parameter(np.zeros(shape, np.float32))
@@ -137,7 +176,11 @@ class Conv2d(Module):
     """Convolution on NHWC input: (B, H, W, in_c) -> (B, Ho, Wo, out_c); W: (k, k, in_c, out_c)."""
 
     def __init__(self, in_c, out_c, k, stride=1, padding=0, rng=None, bias=True):
-        self.stride, self.padding = stride, padding
+        in_c, out_c, k, stride = _check_dims("Conv2d", in_c=in_c, out_c=out_c, k=k, stride=stride)
+        _check_dims("Conv2d", weights=in_c * k * k * out_c)
+        if isinstance(padding, bool) or not isinstance(padding, (int, np.integer)) or not 0 <= padding <= MAX_DIM:
+            raise ValueError(f"Conv2d: padding must be an int in 0..{MAX_DIM}, got {padding!r}")
+        self.stride, self.padding = stride, int(padding)
         self.W = Parameter(_uniform(rng, in_c * k * k, (k, k, in_c, out_c)))
         self.b = Parameter(_uniform(rng, in_c * k * k, (out_c,))) if bias else None
 
@@ -149,7 +192,10 @@ class GroupNorm(Module):
     """group_norm with learned per-channel scale and shift: (B, H, W, C) -> same shape."""
 
     def __init__(self, num_groups, channels, eps=1e-5):
-        self.num_groups, self.eps = num_groups, eps
+        num_groups, channels = _check_dims("GroupNorm", num_groups=num_groups, channels=channels)
+        if channels % num_groups:
+            raise ValueError(f"GroupNorm: channels ({channels}) must be a multiple of num_groups ({num_groups})")
+        self.num_groups, self.eps = num_groups, _check_eps("GroupNorm", eps)
         self.gamma = Parameter(np.ones(channels, np.float32))
         self.beta = Parameter(np.zeros(channels, np.float32))
 
@@ -161,7 +207,7 @@ ACTIVATIONS = {"tanh": tanh, "relu": relu, "sigmoid": sigmoid, None: lambda x: x
 
 
 def _activation(name):
-    if name not in ACTIVATIONS:
+    if name is not None and not isinstance(name, str) or name not in ACTIVATIONS:
         raise ValueError(f"unknown activation {name!r}; expected one of {sorted(map(str, ACTIVATIONS))}")
     return ACTIVATIONS[name]
 
@@ -171,8 +217,9 @@ class MLP(Module):
     the last layer is a plain Linear (then final_activation if given). (..., in) -> (..., out)."""
 
     def __init__(self, sizes, rng, layer_norm=True, activation="tanh", final_activation=None):
-        if len(sizes) < 2:
-            raise ValueError(f"MLP: sizes must list at least [in, out], got {sizes}")
+        if isinstance(sizes, (str, bytes)) or not hasattr(sizes, "__len__") or len(sizes) < 2:
+            raise ValueError(f"MLP: sizes must list at least [in, out], got {sizes!r}")
+        sizes = [_check_dims("MLP", **{f"sizes[{i}]": n})[0] for i, n in enumerate(sizes)]
         self.act, self.final_act = _activation(activation), _activation(final_activation)
         self.activation = activation
         self.layers = [self._linear(i, o, rng) for i, o in zip(sizes[:-1], sizes[1:])]
@@ -202,7 +249,7 @@ class EnsembleMLP(MLP):
     x: (B, in) or (E, B, in) -> (E, B, out)."""
 
     def __init__(self, E, sizes, rng, layer_norm=True, activation="tanh", final_activation=None):
-        self.E = E
+        self.E, = _check_dims("EnsembleMLP", E=E)
         super().__init__(sizes, rng, layer_norm, activation, final_activation)
 
     def _linear(self, i, o, rng):
@@ -231,8 +278,16 @@ def save(path, module):
 
 
 def load(path, module):
-    """Load an .npz written by save into module (in place). Never unpickles anything."""
-    with np.load(path, allow_pickle=False) as f:
-        state = {k: f[k] for k in f.files}
+    """Load an .npz written by save into module (in place). Never unpickles anything.
+
+    The file is checked by ``npzfile.read_npz`` before the module is touched: it must hold
+    exactly the module's parameter names, with their shapes (checked on the headers, before any
+    array is read), as finite floating-point numbers. Otherwise a ValueError names the file and
+    what differs, and the module is unchanged."""
+    if not isinstance(module, Module):
+        raise TypeError(f"nn.load: module must be an nn.Module, got {type(module).__name__}")
+    expect = {k: (p.shape, "f") for k, p in module.named_parameters().items()}
+    state = read_npz(path, "network weights", "save it again with nn.save(path, module) from a "
+                     "module of the same architecture", expect=expect, allow_extra=False)
     module.load_state_dict(state)
     return module

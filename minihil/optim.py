@@ -11,6 +11,7 @@ the optimizer.
 This file knows nothing about the autodiff: parameters are objects with ``.data`` (ndarray),
 ``._gbuf`` (ndarray of the same shape), ``._has_grad`` (bool) and ``.name``.
 """
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 
@@ -77,6 +78,23 @@ def pack_parameters(params):
     return unique, data, grad
 
 
+def _real(x):
+    """True for a real number that is not a bool (Python or NumPy)."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_))
+
+
+def _check_hyper(lr, betas, eps):
+    """Adam's hyperparameters as floats, or a ValueError naming the bad one and its range."""
+    if not (_real(lr) and math.isfinite(lr) and 0 < lr <= 1):
+        raise ValueError(f"Adam: lr must be a finite number in (0, 1], got {lr!r}")
+    if (isinstance(betas, (str, bytes)) or not hasattr(betas, "__len__") or len(betas) != 2
+            or not all(_real(b) and 0 <= b < 1 for b in betas)):
+        raise ValueError(f"Adam: betas must be two numbers in [0, 1), got {betas!r}")
+    if not (_real(eps) and 0 < eps < 1):
+        raise ValueError(f"Adam: eps must be a number in (0, 1), got {eps!r}")
+    return float(lr), (float(betas[0]), float(betas[1])), float(eps)
+
+
 class Adam:
     """Adam with bias correction:  m = b1 m + (1-b1) g;  v = b2 v + (1-b2) g^2;
     w -= lr * (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps).
@@ -84,8 +102,7 @@ class Adam:
     A non-finite gradient raises ValueError naming the parameter, before anything is changed."""
 
     def __init__(self, params, lr=3e-4, betas=(0.9, 0.999), eps=1e-8):
-        if not lr > 0:
-            raise ValueError(f"Adam: lr must be positive, got {lr}")
+        lr, betas, eps = _check_hyper(lr, betas, eps)
         self.params, self._data, self._grad = pack_parameters(list(params))
         self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
         self.m, self.v = np.zeros_like(self._data), np.zeros_like(self._data)
@@ -137,16 +154,27 @@ class Adam:
         return {"m": self.m.copy(), "v": self.v.copy(), "t": np.array(self.t)}
 
     def load_state_dict(self, state):
-        if state["m"].shape != self.m.shape or state["v"].shape != self.v.shape:
-            raise ValueError(f"Adam.load_state_dict: moments of shape {state['m'].shape}, "
+        """Restore ``state_dict()``; ValueError (nothing changed) unless it holds "m" and "v" of
+        this optimizer's size, finite, v >= 0, and a step count t >= 0."""
+        missing = [k for k in ("m", "v", "t") if k not in state]
+        if missing:
+            raise ValueError(f"Adam.load_state_dict: missing {missing}; expected a dict from state_dict()")
+        m, v, t = (np.asarray(state[k]) for k in ("m", "v", "t"))
+        if m.shape != self.m.shape or v.shape != self.v.shape:
+            raise ValueError(f"Adam.load_state_dict: moments of shape {m.shape}, {v.shape}, "
                              f"expected {self.m.shape}")
-        self.m[...], self.v[...], self.t = state["m"], state["v"], int(state["t"])
+        if m.dtype.kind != "f" or v.dtype.kind != "f" or not (np.isfinite(m).all() and np.isfinite(v).all()) \
+                or (v < 0).any():
+            raise ValueError("Adam.load_state_dict: moments must be finite floats (and v >= 0)")
+        if t.shape != () or t.dtype.kind not in "iu" or not 0 <= int(t) < 2**62:
+            raise ValueError(f"Adam.load_state_dict: t must be an integer step count >= 0, got {t!r}")
+        self.m[...], self.v[...], self.t = m, v, int(t)
 
 
 def polyak_update(target, source, tau):
     """Soft target update  target <- (1 - tau) target + tau source,  in place, per parameter.
     target, source: Modules with the same parameter names and shapes (or lists of parameters)."""
-    if not 0.0 <= tau <= 1.0:
+    if not _real(tau) or not 0.0 <= tau <= 1.0:
         raise ValueError(f"polyak_update: tau must be in [0, 1], got {tau}")
     t_params = target.named_parameters() if hasattr(target, "named_parameters") else dict(enumerate(target))
     s_params = source.named_parameters() if hasattr(source, "named_parameters") else dict(enumerate(source))

@@ -107,11 +107,37 @@ def save_classifier(path, clf):
     nn.write_npz(path, dict(meta=np.array(json.dumps(meta)), **clf.state_dict()))
 
 
+MAX_WIDTH = 4096  # hidden and bottleneck widths a classifier file may ask for (256 by default)
+
+
+def _check_meta(path, meta, hint):
+    """ValueError naming the file unless its metadata has every key the model needs, well typed
+    (checked before any layer is allocated from it)."""
+    problems = []
+    views = meta.get("views")
+    if not (isinstance(views, list) and views and all(isinstance(v, str) and v for v in views)
+            and len(set(views)) == len(views)):
+        problems.append(f"'views' must be a non-empty list of distinct camera names, got {views!r}")
+    for key in ("hidden", "bottleneck_dim"):
+        n = meta.get(key)
+        if not (isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= MAX_WIDTH):
+            problems.append(f"{key!r} must be an integer in 1..{MAX_WIDTH}, got {n!r}")
+    t = meta.get("threshold")
+    if not (isinstance(t, (int, float)) and not isinstance(t, bool) and 0.0 < t < 1.0):
+        problems.append(f"'threshold' must be a number in (0, 1), got {t!r}")
+    if problems:
+        raise ValueError(f"reward classifier {path}: bad metadata: {'; '.join(problems)}; {hint}")
+
+
 def load_classifier(task_or_path, backbone=None):
     """A RewardClassifier from a task name (its default path) or a file path.
 
-    Raises ValueError naming the file when it is missing, unreadable, of another format, made on
-    another backbone, or its arrays do not fit."""
+    Raises ValueError naming the file when it is missing, empty, truncated, unreadable, holds
+    non-finite weights, is of another format, made on another backbone, its metadata lacks a key
+    or its arrays do not fit; TypeError when ``task_or_path`` is neither a str nor a path."""
+    if not isinstance(task_or_path, (str, os.PathLike)):
+        raise TypeError(f"load_classifier: expected a task name {sorted(DEFAULT_VIEWS)} or a path, "
+                        f"got {type(task_or_path).__name__}")
     path = default_path(task_or_path) if task_or_path in DEFAULT_VIEWS else os.fspath(task_or_path)
     hint = "train one with `python -m minihil.classifier --task <task>`"
     arrays, meta = vision.read_npz_with_meta(path, "reward classifier", hint, expected_format=CLASSIFIER_FORMAT)
@@ -119,6 +145,7 @@ def load_classifier(task_or_path, backbone=None):
     if meta.get("backbone_fingerprint") != backbone.fingerprint():
         raise ValueError(f"reward classifier {path} was trained on another backbone (fingerprint "
                          f"{meta.get('backbone_fingerprint')}, current {backbone.fingerprint()}); {hint}")
+    _check_meta(path, meta, hint)
     clf = RewardClassifier(meta["views"], np.random.default_rng(0), backbone=backbone, hidden=meta["hidden"],
                            threshold=meta["threshold"], bottleneck_dim=meta["bottleneck_dim"])
     try:

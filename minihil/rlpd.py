@@ -562,8 +562,11 @@ class RLPDAgent(Policy):
 
     def load(self, path):
         """Load a file written by ``save``."""
-        with np.load(path, allow_pickle=False) as f:
-            self.load_state_dict({k: f[k] for k in f.files})
+        d = nn.read_npz(path, "RLPD agent", "save it again with RLPDAgent.save")
+        try:
+            self.load_state_dict(d)
+        except (KeyError, TypeError, ValueError, IndexError, OverflowError) as e:
+            raise ValueError(f"RLPD agent {path}: does not fit this agent ({type(e).__name__}: {e})") from None
 
 
 def _optimizer_state(opt):

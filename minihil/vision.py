@@ -41,7 +41,6 @@ import contextlib
 import hashlib
 import json
 import os
-import zipfile
 
 import numpy as np
 
@@ -220,17 +219,12 @@ def read_npz_with_meta(path, kind, fix, expected_format=None):
     kind: what the file is, for the messages ("backbone weights"); fix: what to do about a bad
     file ("regenerate it with ..."); expected_format: when given, ``meta["format"]`` must equal it.
     Returns ``(arrays {name: ndarray} without "meta", meta dict)``. Raises ValueError naming the
-    file and the problem when it is missing, not a readable .npz, has no valid JSON ``meta`` entry,
-    or is of another format.
+    file and the problem when it is missing, empty, truncated, not a readable .npz, holds
+    non-finite numbers or objects (``npzfile.read_npz``), has no valid JSON ``meta`` entry, or is
+    of another format.
     """
+    arrays = nn.read_npz(path, kind, fix)   # every file problem -> ValueError naming the file
     path = os.fspath(path)
-    if not os.path.exists(path):
-        raise ValueError(f"{kind} {path}: not found; {fix}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as e:
-        raise ValueError(f"{kind} {path}: not a readable .npz file ({e}); {fix}") from None
     try:
         meta = json.loads(str(arrays.pop("meta")))
         if not isinstance(meta, dict):
