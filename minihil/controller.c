@@ -153,6 +153,7 @@ int mh_wrench_to_torque(int n, const double* J, const double F[6], const double*
     double t = bias[i] + tau0[i];
     for (int r = 0; r < 6; r++) t += J[r * n + i] * (F[r] - y[r]);
     tau[i] = clip(t, -tau_max[i], tau_max[i]);
+    if (!isfinite(tau[i])) return -5; /* never hand MuJoCo a NaN/inf torque */
   }
   return 0;
 }

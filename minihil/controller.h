@@ -40,7 +40,8 @@ void mh_impedance_wrench(const double e[6], const double de[6], const double gai
 
 /* tau (n) = clip(J^T F + bias + N (kp_null (q_null - q) - kd_null dq), +-tau_max),
  * N = I - J^T (J J^T + damping^2 I)^-1 J. J is 6 x n row-major (rows: linear, angular).
- * Returns 0, or -1 if n is not in 1..MH_MAX_ARM, -2 if J J^T + damping^2 I is not positive definite. */
+ * Returns 0, or -1 if n is not in 1..MH_MAX_ARM, -2 if J J^T + damping^2 I is not positive definite,
+ * -5 if a torque is NaN or inf (tau is then partly written; the caller must not use it). */
 int mh_wrench_to_torque(int n, const double* J, const double F[6], const double* bias,
                         const double* q, const double* dq, const double* posture, double damping,
                         double* tau);

@@ -26,6 +26,7 @@ import glob
 import hashlib
 import math
 import os
+import threading
 from dataclasses import dataclass
 from typing import Optional, Sequence, Union
 
@@ -170,10 +171,45 @@ class ControllerParams:
     """Damping of the pseudo-inverse in the nullspace projector."""
 
 
+# Accepted ranges of every gain and limit: (low, high, low inclusive?). Values outside them are
+# refused (ValueError), so that the torques computed from them stay finite: the largest force the
+# law can command is kp*delta + 2 kd delta f + |F_ff| <= 1e7 + 2e9 + 1e6 N, far below overflow.
+# They are wide (a real Franka uses kp_pos ~ 2000 N/m); the point is to refuse typos and inf.
+PARAM_RANGES = {
+    "kp_pos": (0.0, 1e6, True), "kd_pos": (0.0, 1e5, True),         # N/m, N s/m
+    "kp_rot": (0.0, 1e5, True), "kd_rot": (0.0, 1e4, True),         # N m/rad, N m s/rad
+    "delta_pos": (0.0, 10.0, False), "delta_rot": (0.0, np.pi, False),   # m, rad (> 0)
+    "kp_null": (0.0, 1e5, True), "kd_null": (0.0, 1e4, True),       # N m/rad, N m s/rad
+    "q_null": (-1e3, 1e3, True),                                    # rad
+    "tau_max": (0.0, np.inf, False),                                # N m (> 0; inf: no limit)
+    "pinv_damping": (0.0, 1e3, False),                              # (> 0)
+}
+MAX_POSITION = 1e6  # m: a reference position further than 1000 km from the origin is refused
+MAX_WRENCH = 1e6    # N and N m: a larger feedforward wrench is refused (a 1e308 one overflows)
+MAX_SUBSTEPS = 2**31 - 1  # ticks per run() call (a C int)
+
+
+def _is_real_array(x) -> bool:
+    """True when x converts to an array of real numbers (bool, complex, str, objects refused)."""
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError):
+        return False
+    return a.dtype.kind in "fiu"
+
+
 def _axes(x, n: int, name: str) -> np.ndarray:
+    """A gain or limit as a float64 (n,) array: a number (for every axis) or n numbers, inside
+    PARAM_RANGES[name]; TypeError for non-numbers, ValueError for a wrong length or range."""
+    if not _is_real_array(x):
+        raise TypeError(f"ControllerParams.{name} must be a real number or {n} real numbers, got {x!r}")
     a = np.broadcast_to(np.asarray(x, dtype=np.float64), (n,)) if np.ndim(x) == 0 else np.asarray(x, np.float64)
     if a.shape != (n,) or np.any(np.isnan(a)):
         raise ValueError(f"ControllerParams.{name} must be a number or {n} numbers, got {x!r}")
+    lo, hi, closed = PARAM_RANGES[name]
+    if np.any(a > hi) or np.any(a < lo) or (not closed and np.any(a == lo)):
+        raise ValueError(f"ControllerParams.{name} must lie in {'[' if closed else '('}{lo}, {hi}], "
+                         f"got {x!r}")
     return a.copy()
 
 
@@ -186,10 +222,8 @@ def pack_gains(params: ControllerParams, f_ctrl: float) -> np.ndarray:
     g[0:3], g[3:6] = _axes(params.kp_pos, 3, "kp_pos"), _axes(params.kp_rot, 3, "kp_rot")
     g[6:9], g[9:12] = _axes(params.kd_pos, 3, "kd_pos"), _axes(params.kd_rot, 3, "kd_rot")
     g[12:15], g[15:18] = _axes(params.delta_pos, 3, "delta_pos"), _axes(params.delta_rot, 3, "delta_rot")
-    if np.any(g[12:18] <= 0):
-        raise ValueError(f"ControllerParams.delta_pos/delta_rot must be > 0, got {g[12:18]}")
     g[18] = f_ctrl
-    g[19] = float(params.pinv_damping)
+    g[19] = _axes(params.pinv_damping, 1, "pinv_damping")[0]
     return g
 
 
@@ -199,7 +233,9 @@ def pack_gains(params: ControllerParams, f_ctrl: float) -> np.ndarray:
 # Return codes of mh_run / mh_wrench_to_torque (controller.h), as messages.
 MH_RUN_ERRORS = {-1: f"n_arm must be in 1..min(nv, nu, {MAX_ARM_DOF})",
                  -2: "J J^T + damping^2 I is not positive definite (a NaN in the state or Jacobian?)",
-                 -3: "the site id is out of range", -4: "mode must be 0 (impedance) or 1 (wrench)"}
+                 -3: "the site id is out of range", -4: "mode must be 0 (impedance) or 1 (wrench)",
+                 -5: "a torque came out NaN or inf (the state of the simulation is not finite?); "
+                     "nothing was written to data.ctrl at that tick"}
 REBUILD_HINT = ("rebuild it with `pip install -e .` from the minihil repository (or "
                 "`pip install -e . --no-build-isolation` when cffi, setuptools and mujoco are "
                 "already installed), or use Controller(..., backend=\"numpy\")")
@@ -283,15 +319,41 @@ class Controller:
     quantities (site_xpos, sensordata, ...) still describe the state before the last
     integration; call ``mujoco.mj_forward`` (or ``mj_kinematics``) before reading them.
 
-    The C backend releases the GIL while it runs (cffi does so for every call), so other Python
-    threads keep running; none of them may touch this model/data meanwhile. MuJoCo errors raised
-    inside the C loop (e.g. mjData's arena too small) abort the process instead of raising.
+    Thread safety: a Controller is not thread-safe. The C backend releases the GIL while it runs
+    (cffi does so for every call), so other Python threads keep running; none of them may touch
+    this model/data meanwhile. A second ``run`` on the same Controller while one is running
+    raises RuntimeError instead of racing it (a non-blocking lock); two Controllers on one MjData,
+    or a setter called during ``run``, are not detected. MuJoCo errors raised inside the C loop
+    (e.g. mjData's arena too small) abort the process instead of raising.
+
+    Bad arguments raise before anything reaches C: TypeError for a wrong type (model not an
+    MjModel, data not an MjData of that model, site not a str, n_arm not an int, params not a
+    ControllerParams), ValueError for a wrong value (an unknown site, an n_arm the model cannot
+    drive, a gain outside PARAM_RANGES, a non-finite or absurd setpoint).
     """
 
     def __init__(self, model, data, site: str, n_arm: int, params: Optional[ControllerParams] = None,
                  backend: str = "c"):
         import mujoco
 
+        if not isinstance(model, mujoco.MjModel):
+            raise TypeError(f"Controller: model must be a mujoco.MjModel, got {type(model).__name__}")
+        if not isinstance(data, mujoco.MjData):
+            raise TypeError(f"Controller: data must be a mujoco.MjData, got {type(data).__name__}")
+        if data.model._address != model._address and _sizes(data.model) != _sizes(model):
+            # (C would index data's arrays with model's sizes: a crash, not an error)
+            raise ValueError("Controller: data was made for another model (mujoco.MjData(model) is needed)")
+        if not isinstance(site, str):
+            raise TypeError(f"Controller: site must be a site name (str), got {type(site).__name__} {site!r}")
+        if isinstance(n_arm, (bool, np.bool_)) or not isinstance(n_arm, (int, np.integer)):
+            raise TypeError(f"Controller: n_arm must be an int, got {type(n_arm).__name__} {n_arm!r}")
+        if params is not None and not isinstance(params, ControllerParams):
+            raise TypeError(f"Controller: params must be a ControllerParams or None, got {type(params).__name__}")
+        if not isinstance(backend, str) or backend not in ("c", "numpy"):
+            raise ValueError(f"Controller: backend must be 'c' or 'numpy', got {backend!r}")
+        if not (math.isfinite(model.opt.timestep) and model.opt.timestep > 0):
+            raise ValueError(f"Controller: model.opt.timestep must be finite and > 0, got {model.opt.timestep}")
+        self._lock = threading.Lock()        # held by run(): a second concurrent run is refused
         self.model, self.data = model, data
         self.site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
         if self.site_id < 0:
@@ -299,8 +361,6 @@ class Controller:
             raise ValueError(f"Controller: no site named {site!r}; the model has sites {names}")
         _check_arm(model, int(n_arm))
         self.n_arm = int(n_arm)
-        if backend not in ("c", "numpy"):
-            raise ValueError(f"Controller: backend must be 'c' or 'numpy', got {backend!r}")
         self.backend = backend
         self._lib = load_extension().lib if backend == "c" else None
         n = self.n_arm
@@ -325,14 +385,15 @@ class Controller:
 
     # -- setpoints (10 Hz, from the policy) ---------------------------------------------------
     def set_params(self, params: ControllerParams) -> None:
-        """Change gains, limits, posture or mode (takes effect at the next tick)."""
-        if params.mode not in MODES:
+        """Change gains, limits, posture or mode (takes effect at the next tick). Every value is
+        checked against PARAM_RANGES first; on a bad one nothing changes."""
+        if not isinstance(params, ControllerParams):
+            raise TypeError(f"set_params: params must be a ControllerParams, got {type(params).__name__}")
+        if not isinstance(params.mode, str) or params.mode not in MODES:
             raise ValueError(f"ControllerParams.mode must be one of {MODES}, got {params.mode!r}")
         n = self.n_arm
         q_null = self.data.qpos[:n].copy() if params.q_null is None else _axes(params.q_null, n, "q_null")
         tau_max = _axes(params.tau_max, n, "tau_max")
-        if np.any(tau_max <= 0):
-            raise ValueError(f"ControllerParams.tau_max must be > 0, got {tau_max}")
         gains = pack_gains(params, 1.0 / self.model.opt.timestep)
         self._posture[:] = np.concatenate([q_null, _axes(params.kp_null, n, "kp_null"),
                                            _axes(params.kd_null, n, "kd_null"), tau_max])
@@ -341,12 +402,19 @@ class Controller:
         self._mode = MODES.index(params.mode)
 
     def set_impedance_target(self, pos, quat) -> None:
-        """Reference pose of the site, world frame: pos (3,) m, quat (4,) w-x-y-z (normalised here)."""
+        """Reference pose of the site, world frame: pos (3,) m, quat (4,) w-x-y-z (normalised here,
+        at any scale: a 1e200 quaternion is the same rotation as the unit one). TypeError for
+        non-numbers; ValueError for a wrong shape, NaN/inf, |pos| > MAX_POSITION or a zero quat."""
+        if not (_is_real_array(pos) and _is_real_array(quat)):
+            raise TypeError(f"set_impedance_target expects real numbers, got {type(pos).__name__} "
+                            f"and {type(quat).__name__}")
         pos = np.asarray(pos, np.float64)
         quat = np.asarray(quat, np.float64)
         if pos.shape != (3,) or quat.shape != (4,) or not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):
             raise ValueError(f"set_impedance_target expects finite pos (3,) and quat (4,) w-x-y-z, "
                              f"got shapes {pos.shape} and {quat.shape}")
+        if np.any(np.abs(pos) > MAX_POSITION):
+            raise ValueError(f"set_impedance_target: |pos| must be <= {MAX_POSITION} m, got {pos}")
         quat = se3.quat_normalize(quat)  # may raise: write nothing before this
         self._target[:3] = pos
         self._target[3:] = quat
@@ -358,9 +426,13 @@ class Controller:
         the spring-damper (F_ff of the paper). A wrench given in the end-effector frame {b} becomes
         (R f, R tau) in the world frame (same point, rotated axes).
         """
+        if not _is_real_array(wrench):
+            raise TypeError(f"set_wrench expects real numbers (force, torque), got {type(wrench).__name__}")
         w = np.asarray(wrench, np.float64)
         if w.shape != (6,) or not np.all(np.isfinite(w)):
             raise ValueError(f"set_wrench expects a finite (6,) array (force, torque), got shape {w.shape}")
+        if np.any(np.abs(w) > MAX_WRENCH):
+            raise ValueError(f"set_wrench: every entry must be within +-{MAX_WRENCH} N (N m), got {w}")
         self._wrench_ff[:] = w
 
     # Fast paths for the environment's own 10 Hz calls. The checks above (asarray, shapes,
@@ -371,7 +443,7 @@ class Controller:
         """:meth:`set_impedance_target` for trusted float64 arrays pos (3,), quat (4,): no shape
         or finiteness checks, the same normalisation (a zero or NaN quat still raises)."""
         n = math.sqrt(quat @ quat)     # == np.linalg.norm(quat), the same rounding
-        if not n >= se3._EPS:
+        if not se3._EPS <= n < 1e150:  # zero, NaN or about to overflow: the checked path
             self.set_impedance_target(pos, quat)   # raises the checked setter's ValueError
             return
         self._target[:3] = pos
@@ -413,18 +485,31 @@ class Controller:
 
     # -- the 1 kHz loop -----------------------------------------------------------------------
     def run(self, n_substeps: int) -> None:
-        """Run n_substeps ticks of (control law + one physics step); 100 ticks = one 10 Hz policy step."""
-        n_substeps = int(n_substeps)
-        if n_substeps < 0:
-            raise ValueError(f"run: n_substeps must be >= 0, got {n_substeps}")
-        if self._lib is not None:
-            rc = self._lib.mh_run(self._m_ptr, self._d_ptr, self.site_id, self.n_arm, self._mode,
-                                  n_substeps, *self._c_bufs)
-            if rc != 0:
-                raise RuntimeError(f"mh_run failed with code {rc}: {MH_RUN_ERRORS.get(rc, 'unknown code')}")
-            return
-        for _ in range(n_substeps):
-            self._tick_numpy()
+        """Run n_substeps ticks of (control law + one physics step); 100 ticks = one 10 Hz policy step.
+
+        n_substeps: int in 0..MAX_SUBSTEPS (TypeError/ValueError otherwise). RuntimeError when
+        another thread is running this Controller (it is not thread-safe; see the class), or when
+        a tick fails (MH_RUN_ERRORS: e.g. a non-finite torque, which is never written to ctrl).
+        """
+        if isinstance(n_substeps, (bool, np.bool_)) or not isinstance(n_substeps, (int, np.integer)):
+            raise TypeError(f"run: n_substeps must be an int, got {type(n_substeps).__name__} {n_substeps!r}")
+        if not 0 <= n_substeps <= MAX_SUBSTEPS:
+            raise ValueError(f"run: n_substeps must be in 0..{MAX_SUBSTEPS}, got {n_substeps}")
+        if not self._lock.acquire(blocking=False):
+            raise RuntimeError("Controller.run: this Controller is already running in another thread; "
+                               "a Controller (and its MjData) is not thread-safe: give each thread its own "
+                               "model, data and Controller, or serialise the calls")
+        try:
+            if self._lib is not None:
+                rc = self._lib.mh_run(self._m_ptr, self._d_ptr, self.site_id, self.n_arm, self._mode,
+                                      int(n_substeps), *self._c_bufs)
+                if rc != 0:
+                    raise RuntimeError(f"mh_run failed with code {rc}: {MH_RUN_ERRORS.get(rc, 'unknown code')}")
+                return
+            for _ in range(n_substeps):
+                self._tick_numpy()
+        finally:
+            self._lock.release()
 
     def _tick_numpy(self) -> None:
         import mujoco
@@ -442,10 +527,18 @@ class Controller:
             F = self._wrench_ff.copy()
         tau = wrench_to_torque(J, F, d.qfrc_bias[:n], q, dq, post[0:n], post[n:2 * n],
                                post[2 * n:3 * n], post[3 * n:4 * n], g[19])
+        if not np.all(np.isfinite(tau)):   # as mh_run's -5: never hand MuJoCo a NaN torque
+            raise RuntimeError(f"mh_run failed with code -5: {MH_RUN_ERRORS[-5]}")
         d.ctrl[:n] = tau
         self._out_wrench[:] = F
         self._out_tau[:] = tau
         mujoco.mj_step2(m, d)  # actuation, constraints, integration
+
+
+def _sizes(model) -> tuple:
+    """The sizes that fix the layout of an MjData: two models with equal sizes share a layout."""
+    return tuple(int(getattr(model, k)) for k in ("nq", "nv", "nu", "na", "nbody", "njnt", "ngeom",
+                                                  "nsite", "ncam", "nsensordata", "nbuffer", "narena"))
 
 
 def _check_arm(model, n_arm: int) -> None:

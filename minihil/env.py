@@ -306,9 +306,47 @@ def _insert_params(q_home):
 # ---------------------------------------------------------------------------------------------
 # The environment
 # ---------------------------------------------------------------------------------------------
+def _check_int(name, value, lo, hi):
+    """value as an int, TypeError unless it is one (bool refused), ValueError outside lo..hi."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__} {value!r}")
+    if not lo <= value <= hi:
+        raise ValueError(f"{name} must be in {lo}..{hi}, got {value}")
+    return int(value)
+
+
+def _check_seed(seed, where):
+    """None or an int in 0..2**63-1 (what np.random.default_rng accepts), else TypeError/ValueError."""
+    if seed is None:
+        return None
+    return _check_int(f"{where}: seed", seed, 0, 2**63 - 1)
+
+
+def _check_cameras(cameras):
+    """None or a tuple of distinct camera names (strings); the names are checked against the
+    model later. A bare string is refused: cameras="wrist" would read as ("w", "r", ...)."""
+    if cameras is None:
+        return None
+    if isinstance(cameras, (str, bytes)) or not isinstance(cameras, (list, tuple)):
+        raise TypeError(f"cameras must be a list or tuple of camera names, got {type(cameras).__name__} "
+                        f"{cameras!r}")
+    bad = [c for c in cameras if not isinstance(c, str)]
+    if bad:
+        raise TypeError(f"cameras must be names (str), got {bad!r} in {cameras!r}")
+    if len(set(cameras)) != len(cameras):
+        raise ValueError(f"cameras must be distinct names, got {cameras!r}")
+    return tuple(cameras)
+
+
 def make(task: str, obs: str = "state", image_size: int = 64, cameras=None, backend: str = "c",
          max_steps: int = MAX_STEPS, seed=None) -> "Env":
     """Build an environment.
+
+    Bad arguments raise before anything is built: TypeError for a wrong type (a non-str task,
+    a float image_size, a bool seed, cameras that are not a list of names), ValueError for a
+    wrong value (an unknown task, obs mode or camera, image_size outside 8..480, max_steps < 1, a
+    negative seed). Not thread-safe: one Env (its MjData, renderers and generator) belongs to one
+    thread at a time.
 
     task: "flip" or "insert".
     obs: "state" (vectors only, with the object's / target's pose relative to the end effector)
@@ -324,22 +362,31 @@ def make(task: str, obs: str = "state", image_size: int = 64, cameras=None, back
 
 
 class Env:
-    """A Gymnasium-style robot environment without gymnasium (see ``make``)."""
+    """A Gymnasium-style robot environment without gymnasium (see ``make``).
+
+    Not thread-safe: its MjData, renderers, controller and generator belong to one thread at a
+    time (the controller refuses a second concurrent ``run``; nothing else is guarded)."""
 
     dt = 1.0 / CONTROL_HZ
 
     def __init__(self, task, obs="state", image_size=64, cameras=None, backend="c",
                  max_steps=MAX_STEPS, seed=None):
+        if not isinstance(task, str):
+            raise TypeError(f"task must be a str, one of {', '.join(TASKS)}; got {type(task).__name__}")
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
-        if obs not in ("state", "pixels"):
+        if not isinstance(obs, str) or obs not in ("state", "pixels"):
             raise ValueError(f"obs must be 'state' or 'pixels', got {obs!r}")
-        if int(image_size) < 8 or int(image_size) > 480:
-            raise ValueError(f"image_size must be in 8..480 pixels, got {image_size!r}")
-        if int(max_steps) < 1:
-            raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
-        self.task, self.obs_mode, self.max_steps = task, obs, int(max_steps)
-        self.image_size = int(image_size)
+        # 480: the offscreen buffer's height in the MJCF (<global offheight>)
+        image_size = _check_int("image_size (pixels)", image_size, 8, 480)
+        max_steps = _check_int("max_steps", max_steps, 1, 10**9)
+        cameras = _check_cameras(cameras)
+        seed = _check_seed(seed, "make")
+        if not isinstance(backend, str):
+            raise TypeError(f"backend must be 'c' or 'numpy', got {type(backend).__name__}")
+        self.task, self.obs_mode, self.max_steps = task, obs, max_steps
+        self.image_size = image_size
+        self._closed = False
         self.model = build_model(task)
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -379,13 +426,13 @@ class Env:
             self._buf4a, self._buf4b, self._buf9 = np.empty(4), np.empty(4), np.empty(9)
             self.action_space = Box((6,), np.float32, -1.0, 1.0)
         # Cameras: one renderer, reused for every camera and step; none at all in state mode.
-        self.cameras = tuple(cameras) if cameras is not None else ("wrist", "side")
+        self.cameras = cameras if cameras is not None else ("wrist", "side")
         self._renderer, self._cam_ids, self._gif_renderer = None, (), None
         if obs == "pixels":
+            # (every name is a str here: _check_cameras; a None reaching mj_name2id crashes MuJoCo)
             ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras]
             if not self.cameras or min(ids) < 0:
-                known = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)]
-                raise ValueError(f"cameras must be a non-empty subset of {tuple(known)}, "
+                raise ValueError(f"cameras must be a non-empty subset of {self._camera_names()}, "
                                  f"got {cameras!r}")
             self._cam_ids = tuple(ids)
             self._renderer = mujoco.Renderer(m, self.image_size, self.image_size)
@@ -421,6 +468,9 @@ class Env:
     # -- API -----------------------------------------------------------------------------------
     def reset(self, seed=None):
         """Start an episode: (obs, info). ``seed`` reseeds the env's generator; None continues it."""
+        if self._closed:
+            raise RuntimeError(self._closed_message())
+        seed = _check_seed(seed, "reset")
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         m, d = self.model, self.data
@@ -445,17 +495,23 @@ class Env:
         reward is 1.0 on the step that succeeds, else 0.0. terminated: success, or (flip only)
         the object fell off the pan (info["dropped"]); both are true terminal states (a learner's
         mask is 0). truncated: max_steps reached without terminating (a time limit: bootstrap).
-        A bad action (wrong shape, NaN/inf) raises ValueError before anything changes; actions
-        outside [-1, 1] are clipped.
+        A bad action raises before anything changes: TypeError unless it holds real numbers
+        (float or int; bool, complex, str and object arrays are refused), ValueError for a shape
+        other than ``action_space.shape`` or a NaN/inf. Finite actions outside [-1, 1] are clipped.
+        The checks are driven by ``action_space``, so every task gets them.
         """
         if self._t is None:
-            raise RuntimeError("call reset() before step()")
-        a = np.asarray(action, dtype=np.float64)
+            raise RuntimeError(self._closed_message() if self._closed else "call reset() before step()")
+        a = action if isinstance(action, np.ndarray) else np.asarray(action)
+        if a.dtype.kind not in "fiu":
+            raise TypeError(f"{self.task} action must be real numbers (float or int), got dtype "
+                            f"{a.dtype} ({type(action).__name__})")
         if a.shape != self.action_space.shape:
             raise ValueError(f"{self.task} action must have shape {self.action_space.shape}, "
                              f"got {a.shape}")
+        a = a.astype(np.float64)   # a copy: the caller's array is never changed
         if not np.isfinite(a).all():
-            raise ValueError(f"action must be finite, got {a}")
+            raise ValueError(f"{self.task} action must be finite, got {a}")
         a = a.clip(-1.0, 1.0)
         if self.task == "flip":
             self._apply_flip(a)
@@ -476,7 +532,14 @@ class Env:
         return self._observe(), float(success), bool(success or dropped), bool(truncated), info
 
     def render(self, width=320, height=240, camera="side"):
-        """An RGB frame (height, width, 3) uint8 of the scene, for GIFs (not a policy input)."""
+        """An RGB frame (height, width, 3) uint8 of the scene, for GIFs (not a policy input).
+        width in 1..640, height in 1..480 (the MJCF's offscreen buffer), camera a camera name."""
+        if self._closed:
+            raise RuntimeError(self._closed_message())
+        width = _check_int("render: width", width, 1, 640)
+        height = _check_int("render: height", height, 1, 480)
+        if not isinstance(camera, str) or mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            raise ValueError(f"render: camera must be one of {self._camera_names()}, got {camera!r}")
         if self._gif_renderer is None or self._gif_renderer.width != width or self._gif_renderer.height != height:
             if self._gif_renderer is not None:
                 self._gif_renderer.close()
@@ -485,14 +548,25 @@ class Env:
         return self._gif_renderer.render()
 
     def close(self):
-        """Free the renderers (the env can still step in state mode afterwards)."""
+        """Free the renderers. Afterwards reset, step and render raise RuntimeError (rather than
+        return observations without their images); closing again does nothing."""
         for r in (self._renderer, self._gif_renderer):
             if r is not None:
                 r.close()
         self._renderer = self._gif_renderer = None
+        self._closed, self._t = True, None
+
+    def _closed_message(self):
+        return f"this {self.task} env is closed; make a new one with minihil.env.make({self.task!r}, ...)"
+
+    def _camera_names(self):
+        m = self.model
+        return tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam))
 
     def expert_state(self):
         """Privileged ground truth for scripted experts only (policies never see it): a dict."""
+        if self._closed:
+            raise RuntimeError(self._closed_message())
         p, R = self.tcp_pose_world()
         if self.task == "flip":
             obj_p, obj_R = self._obj_world()

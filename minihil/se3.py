@@ -55,9 +55,12 @@ def quat_normalize(q) -> np.ndarray:
     q: (4,) w-x-y-z, nonzero  ->  (4,)
     """
     q = _as_vector(q, 4, "quat")
+    scale = np.max(np.abs(q))
+    if scale > 1e150:  # |q|^2 would overflow to inf (and q / inf to 0): scale it down first
+        q = q / scale
     n = np.linalg.norm(q)
-    if n < _EPS:
-        raise ValueError(f"quat must be nonzero (w, x, y, z), got {q!r}")
+    if not n >= _EPS:
+        raise ValueError(f"quat must be finite and nonzero (w, x, y, z), got {q!r}")
     q = q / n
     return -q if q[0] < 0 else q
 
