@@ -20,7 +20,8 @@ setup(
         "mujoco>=4.0.1,<4.1",
         "pillow>=9.0",
     ],
-    extras_require={"test": ["pytest>=7"]},
+    # gym: the optional Gymnasium adapter (minihil/gym_adapter.py); minihil never imports it.
+    extras_require={"test": ["pytest>=7"], "gym": ["gymnasium>=1.0"]},
     setup_requires=["cffi>=1.15"],
     cffi_modules=["minihil/_build_controller.py:ffibuilder"],
 )
