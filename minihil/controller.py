@@ -443,7 +443,7 @@ class Controller:
         """:meth:`set_impedance_target` for trusted float64 arrays pos (3,), quat (4,): no shape
         or finiteness checks, the same normalisation (a zero or NaN quat still raises)."""
         n = math.sqrt(quat @ quat)     # == np.linalg.norm(quat), the same rounding
-        if not se3._EPS <= n < 1e150:  # zero, NaN or about to overflow: the checked path
+        if not 1e-150 < n < 1e150:  # zero, NaN, or about to over/underflow: the checked path
             self.set_impedance_target(pos, quat)   # raises the checked setter's ValueError
             return
         self._target[:3] = pos

@@ -177,7 +177,8 @@ class Conv2d(Module):
 
     def __init__(self, in_c, out_c, k, stride=1, padding=0, rng=None, bias=True):
         in_c, out_c, k, stride = _check_dims("Conv2d", in_c=in_c, out_c=out_c, k=k, stride=stride)
-        _check_dims("Conv2d", weights=in_c * k * k * out_c)
+        if in_c * k * k * out_c > MAX_LAYER_SIZE:
+            raise ValueError(f"Conv2d: {k}x{k}x{in_c}x{out_c} makes more than {MAX_LAYER_SIZE} weights")
         if isinstance(padding, bool) or not isinstance(padding, (int, np.integer)) or not 0 <= padding <= MAX_DIM:
             raise ValueError(f"Conv2d: padding must be an int in 0..{MAX_DIM}, got {padding!r}")
         self.stride, self.padding = stride, int(padding)

@@ -56,7 +56,7 @@ def quat_normalize(q) -> np.ndarray:
     """
     q = _as_vector(q, 4, "quat")
     scale = np.max(np.abs(q))
-    if scale > 1e150:  # |q|^2 would overflow to inf (and q / inf to 0): scale it down first
+    if scale > 1e150 or 0 < scale < 1e-150:  # |q|^2 would overflow (or underflow): rescale first
         q = q / scale
     n = np.linalg.norm(q)
     if not n >= _EPS:
