@@ -243,6 +243,15 @@ def controller_cases():
         return all("already running" in e for e in errors)
     for backend in ("c", "numpy"):
         cases.append(_case(f"two threads run one Controller ({backend})", lambda b=backend: concurrent(b), None))
+
+    def while_running():   # deterministic: another thread holds the run lock, as during a run
+        held = Controller(model, data, "tcp", 7)
+        held._lock.acquire()
+        try:
+            held.run(1)
+        finally:
+            held._lock.release()
+    cases.append(_case("run while another run holds the Controller", while_running, RuntimeError, "already running"))
     return cases
 
 
