@@ -30,7 +30,10 @@ from minihil.npzfile import read_npz  # noqa: F401  (re-exported: every loader's
 # ========================================== modules =============================================
 
 class Module:
-    """A container of Parameters and sub-modules (found by walking attributes, lists included)."""
+    """A container of Parameters and sub-modules (found by walking attributes, lists included).
+
+    Not thread-safe: a forward/backward in one thread and a load_state_dict or optimizer step in
+    another race on the same arrays (the actor and learner share snapshots, never modules)."""
 
     def __call__(self, *args, **kwargs):
         return self.forward(*args, **kwargs)

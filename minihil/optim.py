@@ -99,7 +99,9 @@ class Adam:
     """Adam with bias correction:  m = b1 m + (1-b1) g;  v = b2 v + (1-b2) g^2;
     w -= lr * (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps).
     A parameter that received no gradient since zero_grad() counts as gradient 0.
-    A non-finite gradient raises ValueError naming the parameter, before anything is changed."""
+    A non-finite gradient raises ValueError naming the parameter, before anything is changed.
+    lr in (0, 1], betas in [0, 1), eps in (0, 1), else ValueError. Not thread-safe (its step
+    splits work over its own threads, but two steps at once race on the same buffers)."""
 
     def __init__(self, params, lr=3e-4, betas=(0.9, 0.999), eps=1e-8):
         lr, betas, eps = _check_hyper(lr, betas, eps)

@@ -258,6 +258,14 @@ def load_backbone(path=None):
     if meta.get("format") != WEIGHTS_FORMAT or meta.get("version") != WEIGHTS_VERSION:
         raise ValueError(f"backbone weights {path} have format {meta.get('format')!r} version "
                          f"{meta.get('version')!r}, expected {WEIGHTS_FORMAT!r} version {WEIGHTS_VERSION}")
+    channels, size = meta.get("channels"), meta.get("image_size")
+    if not (isinstance(channels, list) and len(channels) == 2
+            and all(isinstance(c, int) and not isinstance(c, bool) and 1 <= c <= 4096 for c in channels)):
+        raise ValueError(f"backbone weights {path}: metadata 'channels' must be two integers in 1..4096, "
+                         f"got {channels!r}; {regen}")
+    if not (isinstance(size, int) and not isinstance(size, bool) and 8 <= size <= 480):
+        raise ValueError(f"backbone weights {path}: metadata 'image_size' must be an integer in 8..480, "
+                         f"got {size!r}; {regen}")
     try:
         net = Backbone(np.random.default_rng(0), channels=tuple(meta["channels"]))
         net.load_state_dict({k[4:]: v for k, v in arrays.items() if k.startswith("net/")})

@@ -537,6 +537,28 @@ def test_backbone_loader_refuses_damaged_files(tmp_path, record_property):
            record_property)
 
 
+def test_backbone_loader_refuses_bad_metadata(tmp_path, record_property):
+    good = str(tmp_path / "backbone.npz")
+    vision.save_backbone(good, _small_backbone())
+    arrays = nn.read_npz(good)
+    meta = json.loads(str(arrays["meta"]))
+    cases = []
+    for key, value in [("channels", None), ("channels", [4]), ("channels", [4, 8, 2]), ("channels", "48"),
+                       ("channels", [4, 2**20]), ("channels", [4, 8.0]), ("channels", [0, 8]), ("image_size", None),
+                       ("image_size", "16"), ("image_size", 10**9), ("image_size", 15), ("image_size", 16.0),
+                       ("image_size", True), ("format", "other"), ("version", 99)]:
+        path = str(tmp_path / f"meta_{len(cases)}.npz")
+        nn.write_npz(path, dict(arrays, meta=np.array(json.dumps(dict(meta, **{key: value})))))
+        cases.append(_case(f"backbone meta {key}={value!r}", lambda p=path: vision.load_backbone(p), ValueError,
+                           _re_path(path)))
+    for key in ("channels", "image_size", "format", "version"):
+        path = str(tmp_path / f"nokey_{key}.npz")
+        nn.write_npz(path, dict(arrays, meta=np.array(json.dumps({k: v for k, v in meta.items() if k != key}))))
+        cases.append(_case(f"backbone meta without {key!r}", lambda p=path: vision.load_backbone(p), ValueError,
+                           _re_path(path)))
+    _check(cases, record_property)
+
+
 def test_classifier_loader_refuses_damaged_files_and_metadata(tmp_path, record_property):
     bb = _small_backbone()
     clf = reward.RewardClassifier(("wrist",), _rng(), backbone=bb, hidden=8, bottleneck_dim=8)
