@@ -21,6 +21,8 @@ class Box:
         self.dtype = np.dtype(dtype)
         self.low = np.broadcast_to(np.asarray(low, dtype=self.dtype), self.shape).copy()
         self.high = np.broadcast_to(np.asarray(high, dtype=self.dtype), self.shape).copy()
+        if self.dtype.kind == "f" and (np.isnan(self.low).any() or np.isnan(self.high).any()):
+            raise ValueError(f"Box low and high must not be NaN, got low={low!r}, high={high!r}")
         if np.any(self.low > self.high):
             raise ValueError(f"Box low must be <= high everywhere, got low={low!r}, high={high!r}")
 

@@ -449,3 +449,24 @@ def test_unchecked_setters_store_exactly_what_the_checked_ones_do(arm_model):
             fast.set_impedance_target_unchecked(np.zeros(3), bad)
     for a, b in zip(before, fast.target()):
         np.testing.assert_array_equal(a, b)
+
+
+def test_c_refuses_to_write_a_non_finite_torque():
+    """mh_wrench_to_torque returns -5 (and Controller.run raises) instead of handing MuJoCo a NaN:
+    the last line of defence behind the setters' checks."""
+    ext = C.load_extension()
+    ffi, lib = ext.ffi, ext.lib
+    n = 7
+    J = np.random.default_rng(3).normal(size=(6, n))
+    zeros, posture = np.zeros(n), np.concatenate([np.zeros(n), np.ones(n), np.ones(n), np.full(n, np.inf)])
+    for bad in (np.nan, np.inf, -np.inf):
+        F, tau = np.zeros(6), np.zeros(n)
+        F[2] = bad
+        rc = lib.mh_wrench_to_torque(n, ptr(ffi, J.ravel().copy()), ptr(ffi, F), ptr(ffi, zeros),
+                                     ptr(ffi, zeros), ptr(ffi, zeros), ptr(ffi, posture), 1e-2, ptr(ffi, tau))
+        assert rc == -5, bad
+    F = np.zeros(6)
+    rc = lib.mh_wrench_to_torque(n, ptr(ffi, J.ravel().copy()), ptr(ffi, F), ptr(ffi, zeros), ptr(ffi, zeros),
+                                 ptr(ffi, zeros), ptr(ffi, posture), 1e-2, ptr(ffi, np.zeros(n)))
+    assert rc == 0   # the check is not always on
+    assert "NaN or inf" in C.MH_RUN_ERRORS[-5]
