@@ -106,7 +106,7 @@ def read_npz(path, kind="file", fix="", expect=None, finite=True, allow_extra=Tr
     try:
         size = os.path.getsize(path)
         if size == 0:
-            raise _Refused("the file is empty (0 bytes)")
+            raise _Refused("empty: 0 bytes")
         if not zipfile.is_zipfile(path):
             raise _Refused("not a zip archive (truncated, damaged, or not written by minihil)")
         with zipfile.ZipFile(path) as z:

@@ -113,6 +113,9 @@ MAX_WIDTH = 4096  # hidden and bottleneck widths a classifier file may ask for (
 def _check_meta(path, meta, hint):
     """ValueError naming the file unless its metadata has every key the model needs, well typed
     (checked before any layer is allocated from it)."""
+    missing = [k for k in ("views", "hidden", "threshold", "bottleneck_dim") if k not in meta]
+    if missing:
+        raise ValueError(f"reward classifier {path}: its metadata lacks the keys {missing}; {hint}")
     problems = []
     views = meta.get("views")
     if not (isinstance(views, list) and views and all(isinstance(v, str) and v for v in views)
