@@ -10,7 +10,7 @@
     RUN/checkpoint/          learner.npz, actor.npz, demo_buffer.npz, rl_buffer.npz, state.json:
                              what ``--resume`` needs, replaced as a whole (checkpoint.tmp -> checkpoint)
 
-Two rules keep a run safe. Every file is written to a temporary name, flushed to disk and renamed
+Reading goes through ``npzfile.read_npz`` for every .npz. Two rules keep a run safe. Every file is written to a temporary name, flushed to disk and renamed
 over the old one (``atomic_write``), so a kill leaves the old file or the new one, never half of
 one. And ``check_resume`` reads and cross-checks the whole folder before ``--resume`` changes
 anything: a damaged file is refused by name, and the folder is left as it was.
@@ -23,6 +23,8 @@ import shutil
 import warnings
 
 import numpy as np
+
+from minihil.npzfile import read_npz
 
 CONFIG, METRICS, LEARNER, EVAL = "config.json", "metrics.csv", "learner.csv", "eval.json"
 CURVES, GIF, POLICY, CHECKPOINT, STATE = "learning_curves.png", "rollout.gif", "policy.npz", "checkpoint", "state.json"
@@ -95,14 +97,10 @@ def read_json(path, what="a minihil run file") -> dict:
 
 
 def load_npz(path) -> dict:
-    """All arrays of a run file (checkpoint part or policy.npz); ValueError naming the file when it
-    cannot be read (no pickle: object arrays are refused)."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
-    except Exception as e:  # zipfile.BadZipFile, EOFError, OSError, ValueError (pickled object)...
-        raise ValueError(f"run file {path} cannot be read ({type(e).__name__}: {e}); "
-                         f"it is damaged or not written by minihil.train") from None
+    """All arrays of a run file (checkpoint part or policy.npz), through the one checked reader
+    (``npzfile.read_npz``: no pickle, truncation, absurd shapes and NaN/inf refused); ValueError
+    naming the file."""
+    return read_npz(path, "run file", "it is damaged or not written by minihil.train")
 
 
 def read_config(run_dir) -> dict:
@@ -279,16 +277,10 @@ def read_state(path, streams) -> dict:
 
 
 def _buffer_entries(path) -> dict:
-    """A saved buffer's small entries (meta, action), after reading every entry once: a damaged
-    member fails its zip checksum here, before anything is loaded. The frames are not kept."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            for k in f.files:
-                _ = f[k]
-            return {k: f[k] for k in ("meta", "action") if k in f.files}
-    except Exception as e:
-        raise ValueError(f"run file {path} cannot be read ({type(e).__name__}: {e}); "
-                         f"it is damaged or not written by minihil.train") from None
+    """A saved buffer's small entries (meta, action), after reading and checking every entry once
+    (``load_npz``): a damaged member is refused here, before anything is loaded."""
+    data = load_npz(path)
+    return {k: data[k] for k in ("meta", "action") if k in data}
 
 
 def _buffer_size(path, data: dict) -> int:

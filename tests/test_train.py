@@ -279,7 +279,7 @@ def test_load_policy_acts_like_the_checkpointed_policy(smoke, tmp_path):
         shutil.copytree(older if "checkpoint" in name else smoke, broken)
         data = (broken / name).read_bytes()
         (broken / name).write_bytes(data[: len(data) // 2])
-        with pytest.raises(ValueError, match=os.path.basename(name) + " cannot be read"):
+        with pytest.raises(ValueError, match=os.path.basename(name) + ": not a readable"):
             train.load_policy(str(broken))
 
 
