@@ -109,7 +109,7 @@ class TrainConfig:
     bc_steps: int = cli.field(2000, low=1)
     """--algo bc: gradient steps on the demos"""
     checkpoint_every: int = cli.field(5000, low=1)
-    """online transitions between checkpoints (taken at the next episode end)"""
+    """online transitions between checkpoints (taken at the next episode end); one more at the end of the budget"""
     log_every: int = cli.field(1000, low=1)
     """online transitions between learner.csv rows and progress lines (a progress line also comes at least every 10 s)"""
     gif: bool = True
