@@ -67,6 +67,7 @@ class WatchedEnv:
         self.env, self.ticker, self.count = env, ticker, count
         self.episodes = self.successes = self.t = 0
         self.success = False
+        self._renderer = None  # the GIF's, made on the first render
 
     def reset(self, **kw):
         self.t, self.success = 0, False
@@ -89,10 +90,27 @@ class WatchedEnv:
         return result
 
     def render(self):
+        """The GIF's frame (240, 320, 3) uint8, from this wrapper's own renderer of the env's model
+        (``env.render`` takes only the MJCF's named cameras)."""
+        import mujoco
         from minihil import metrics
-        frame = self.env.render(width=320, height=240, camera=metrics.follow_camera(self.env))
+        cam = metrics.follow_camera(self.env)
+        if isinstance(cam, str):  # no expert_state: the env's fixed side view
+            frame = self.env.render(width=320, height=240, camera=cam)
+        else:
+            if self._renderer is None:
+                self._renderer = mujoco.Renderer(self.env.model, 240, 320)
+            self._renderer.update_scene(self.env.data, camera=cam)
+            frame = self._renderer.render()
         return metrics.annotate(frame, f"step {self.t}" + ("  success" if self.success else ""),
                                 good=self.success)
+
+    def close(self):
+        """Free this wrapper's renderer, then close the env."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.env.close()
 
     def __getattr__(self, name):  # only for attributes not found on the wrapper
         return getattr(self.env, name)

@@ -375,7 +375,7 @@ def run_eval(cfg: TrainConfig, act, run_dir, counters: dict) -> dict:
         write_gif(os.path.join(run_dir, runfolder.GIF), result["frames"][0], fps=1.0 / env.dt)
     summary = {"algo": cfg.algo, "task": cfg.task, "obs": cfg.obs, "seed": cfg.seed,
                **eval_summary(seeds, result["success"], result["length"], env.dt), **counters}
-    env.close()
+    watched.close()
     runfolder.write_json(os.path.join(run_dir, runfolder.EVAL), summary)
     return summary
 

@@ -88,7 +88,10 @@ def test_smoke_run_writes_every_file(smoke):
         assert key in ev, key
     assert ev["eval_trials"] == 2 and 0 <= ev["success_rate"] <= 1
     assert ev["env_transitions"] == 200 and ev["demo_transitions"] > 0 and ev["wall_seconds"] > 0
-    assert Image.open(smoke / "rollout.gif").n_frames > 1
+    gif = Image.open(smoke / "rollout.gif")
+    assert gif.n_frames > 1 and gif.size == (320, 240)
+    first = np.asarray(gif.convert("RGB"))
+    assert first[:12].mean() < 80 and (first[:12] > 200).any()  # the step number on a dark band
     assert Image.open(smoke / "learning_curves.png").size[0] > 100
 
 
