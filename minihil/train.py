@@ -69,8 +69,12 @@ class TrainConfig:
     """online env transitions (interventions included); default the paper's: flip 25000, insert 32000"""
     demos: int = 20
     """successful expert demonstrations put in the demo buffer before training"""
+    demos_from: typing.Optional[str] = None
+    """a demo file recorded with python -m minihil.teleop: its episodes, replayed in the training env, replace the scripted expert's demos (--demos is then not used)"""
     human: typing.Optional[str] = None
-    """who may intervene: scripted or none; default none for flip, scripted for insert"""
+    """who may intervene: scripted, keyboard (you, in the MuJoCo viewer: Enter takes over and gives back; needs a display), spacemouse (pip install -e '.[spacemouse]') or none; default none for flip, scripted for insert"""
+    human_speed: float = 1.0
+    """--human keyboard/spacemouse: the pace of the env as a multiple of real time (1: 10 steps/s, a slower training step is not slowed further); '-' and '=' change it in the viewer"""
     expert_skill: typing.Optional[float] = None
     """skill of the scripted expert (demos and interventions); default the expert's own"""
     out: typing.Optional[str] = None
@@ -124,7 +128,7 @@ class TrainConfig:
 field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
 
 CHOICES = {"task": ("flip", "insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
-           "human": ("scripted", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
+           "human": ("scripted", "keyboard", "spacemouse", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
 
 
 def build_parser(suppress_defaults: bool = False) -> argparse.ArgumentParser:
@@ -155,6 +159,10 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise ValueError(f"--augment must be one of {', '.join(CHOICES['augment'])}, got {cfg.augment!r}")
     if cfg.augment != "codes" and cfg.obs != "pixels":
         raise ValueError(f"--augment {cfg.augment} crops camera views; it needs --obs pixels")
+    if cfg.demos_from is not None and not os.path.isfile(cfg.demos_from):
+        raise ValueError(f"--demos-from {cfg.demos_from}: no such file (record one with python -m minihil.teleop)")
+    if not cfg.human_speed > 0:
+        raise ValueError(f"--human-speed must be > 0, got {cfg.human_speed}")
     if cfg.utd is not None and cfg.utd <= 0:
         raise ValueError(f"--utd must be positive, got {cfg.utd}")
     pixels = cfg.obs == "pixels"
@@ -217,10 +225,15 @@ def make_expert(cfg: TrainConfig, rng):
     return human_lib.make_expert(cfg.task, rng=rng, **kwargs)
 
 
-def make_human(cfg: TrainConfig, rngs):
+def make_human(cfg: TrainConfig, rngs, env=None):
     from minihil.hil import InterventionSchedule, NoHuman, ScriptedHuman
     if cfg.human == "none":
         return NoHuman()
+    if cfg.human in ("keyboard", "spacemouse"):  # a person, in the MuJoCo viewer (minihil.teleop)
+        from minihil import teleop
+        if cfg.human == "spacemouse":
+            return teleop.SpaceMouseHuman(env, cfg.task, speed=cfg.human_speed, viewer=teleop.Viewer(env))
+        return teleop.KeyboardHuman(env, cfg.task, speed=cfg.human_speed)
     schedule = InterventionSchedule(p_start=cfg.itv_p_start, max_steps=cfg.itv_max_steps,
                                     max_per_episode=cfg.itv_max_per_episode,
                                     off_course=cfg.itv_off_course)
@@ -455,7 +468,12 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
         return run
     act_dim = env.action_space.shape[0]
     agent_cfg = agent_config(cfg)
-    capacity = cfg.buffer_capacity or (cfg.steps + env.max_steps * cfg.demos + 1000)
+    if cfg.demos_from:
+        from minihil.teleop import demo_transitions
+        demo_room = demo_transitions(cfg.demos_from)
+    else:
+        demo_room = env.max_steps * cfg.demos
+    capacity = cfg.buffer_capacity or (cfg.steps + demo_room + 1000)
     demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
     rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
     crop_rng = run.rngs["crop"] if cfg.augment != "none" else None
@@ -465,7 +483,7 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     # The actor's policy copy (an rlpd.Policy: no critics) gets its weights only from snapshots;
     # its own init is irrelevant, and it never crops (no crop_rng).
     policy_copy = make_agent(env, keys, cfg.obs, agent_cfg, np.random.default_rng(0), policy_only=True)
-    run.actor = Actor(env, make_human(cfg, run.rngs), policy_copy, run.featurize, keys, run.rngs,
+    run.actor = Actor(env, make_human(cfg, run.rngs, env), policy_copy, run.featurize, keys, run.rngs,
                       random_steps=cfg.random_steps)
     run.log = EpisodeLog(os.path.join(run.dir, "metrics.csv"), dt=env.dt)
     return run
@@ -483,8 +501,16 @@ def checkpoint(run: Run) -> None:
 
 
 def demonstrations(run: Run) -> tuple:
-    """``(episodes, demo_transitions)``: the scripted expert's successful episodes (Section 3.5)."""
+    """``(episodes, demo_transitions)``: the scripted expert's successful episodes (Section 3.5), or
+    with ``--demos-from`` a person's recorded ones, replayed in the training env."""
     episodes, attempts = [], 0
+    if run.cfg.demos_from:
+        from minihil.teleop import replay_demos
+        episodes, prov = replay_demos(run.env, run.cfg.demos_from, run.keys, run.cfg.task)
+        n = int(sum(len(ep["action"]) for ep in episodes))
+        print(f"demos: {len(episodes)} episodes from {run.cfg.demos_from} (recorded by {prov.get('who')} "
+              f"on {prov.get('date_utc')}), {n} transitions", flush=True)
+        return episodes, n
     if run.cfg.demos > 0:
         expert = make_expert(run.cfg, run.rngs["demo"])
         episodes, attempts = collect_demos(run.env, expert, run.cfg.demos, run.rngs["demo"], run.keys)
@@ -656,6 +682,8 @@ def train(cfg: TrainConfig, argv=None) -> dict:
           f"mean cycle time {summary['mean_cycle_time_s']} s; {wall:.0f} s of training -> {run.dir}",
           flush=True)
     run.env.close()
+    if hasattr(run.actor.human, "close"):  # the viewer of a person in the loop
+        run.actor.human.close()
     return summary
 
 

@@ -1,0 +1,526 @@
+"""``python -m minihil.teleop``: a person drives the robot in the MuJoCo viewer (HIL-SERL Section 3.4).
+
+    python -m minihil.teleop --task insert --demos 20 --out demos.npz     # record demonstrations
+    python -m minihil.train --task insert --obs state --demos-from demos.npz --human keyboard
+
+In the paper a person records the 20 demonstrations and, during training, takes over the robot
+when the policy goes wrong. This module is that person's side:
+
+- ``Viewer``: the MuJoCo viewer in passive mode on the env's own model and data, a queue of key
+  presses (the viewer's key callback reports presses only, as GLFW codes; ``minihil.keymap``
+  turns them into actions), the key map and a status line drawn over the scene;
+- ``record``: the command above. Enter starts recording from a fresh start state, the keys drive
+  the robot at 10 steps/s (real time; '-' and '=' give slow motion), an episode ends on success,
+  at the time limit, on Enter (kept) or on F9 (discarded). The demos are saved after every kept
+  episode, as a ``minihil.buffers.ReplayBuffer`` file with the provenance (``save_demos``);
+- ``replay_demos``: what ``train --demos-from`` uses. The file keeps each episode's start seed
+  and actions; the simulation is deterministic, so replaying the actions from the seed in the
+  training env gives that env's observations (state or cameras) and rewards (the simulator's or
+  the classifier's), and the recorded observations check that the replay is the same episode;
+- ``KeyboardHuman`` (and ``SpaceMouseHuman``): the ``minihil.hil.Human`` protocol. The viewer
+  shows the policy acting; Enter takes over and gives back; while a person has control their
+  action is executed and routed as an intervention (demo + RL buffer) by the unchanged loop.
+"""
+import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+
+import dataclasses
+import datetime
+import getpass
+import json
+import os
+import queue
+import sys
+import time
+import typing
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from minihil import cli, keymap
+
+DEMO_FORMAT = "minihil.demos"
+DEMO_VERSION = 1
+SPEEDS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0)  # the paces '-' and '=' step through (x real time)
+EVAL_SEED_BASE = 2 ** 31  # as minihil.actor's: start states drawn below it are training seeds
+
+
+def base_env(env):
+    """The ``minihil.env.Env`` inside wrappers (each wrapper keeps the wrapped env as ``.env``)."""
+    while not hasattr(env, "model") and hasattr(env, "env"):
+        env = env.env
+    if not (hasattr(env, "model") and hasattr(env, "data")):
+        raise ValueError(f"{type(env).__name__} holds no MuJoCo model and data to show")
+    return env
+
+
+# ----------------------------------------------------------------------------------------------
+# The viewer
+
+class Viewer:
+    """The passive MuJoCo viewer on an env's model and data, with a key queue and an overlay.
+
+    The viewer renders in its own thread; ``sync`` (called by the thread that steps the env)
+    copies the simulation to it and is the only call that waits on it (for a copy, not a frame).
+    The viewer's own keys may write into the env's data (Backspace resets it, a mouse drag
+    pushes a body); ``sync`` undoes that, so only the env's actions move the robot.
+    """
+
+    def __init__(self, env, launch=None):
+        import mujoco
+        self._mj = mujoco
+        self.base = base_env(env)
+        self.keys = queue.SimpleQueue()   # (time.perf_counter() of the press, GLFW code)
+        if launch is None:  # tests pass a stand-in
+            import mujoco.viewer
+            launch = mujoco.viewer.launch_passive
+        try:
+            self.handle = launch(self.base.model, self.base.data, key_callback=self._on_key,
+                                 show_left_ui=False, show_right_ui=False)
+        except Exception as e:  # no display, no GLFW: say what is needed
+            raise ValueError(f"cannot open the MuJoCo viewer ({type(e).__name__}: {e}); it needs a "
+                             f"display (DISPLAY={os.environ.get('DISPLAY')!r}; headless: Xvfb :99 & "
+                             f"DISPLAY=:99 MUJOCO_GL=glfw)") from None
+        self._spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        size = mujoco.mj_stateSize(self.base.model, self._spec)
+        self._before, self._after = np.empty(size), np.empty(size)
+
+    def _on_key(self, key):
+        # Runs in the viewer's thread: only a queue put, so a press never waits on the actor.
+        self.keys.put((time.perf_counter(), int(key)))
+
+    def poll(self) -> list:
+        """The key presses since the last call: ``[(time, GLFW code), ...]``, oldest first."""
+        out = []
+        while True:
+            try:
+                out.append(self.keys.get_nowait())
+            except queue.Empty:
+                return out
+
+    def sync(self) -> None:
+        m, d, mj = self.base.model, self.base.data, self._mj
+        mj.mj_getState(m, d, self._before, self._spec)
+        self.handle.sync()
+        mj.mj_getState(m, d, self._after, self._spec)
+        if not np.array_equal(self._before, self._after):  # the viewer reset or pushed something
+            mj.mj_setState(m, d, self._before, self._spec)
+            mj.mj_forward(m, d)
+
+    def show(self, keys_text: tuple, status: tuple) -> None:
+        """Overlay: the key map top left, the status (two columns) bottom left."""
+        mj = self._mj
+        font = mj.mjtFontScale.mjFONTSCALE_150
+        self.handle.set_texts([(font, mj.mjtGridPos.mjGRID_TOPLEFT, *keys_text),
+                               (font, mj.mjtGridPos.mjGRID_BOTTOMLEFT, *status)])
+
+    def running(self) -> bool:
+        return self.handle.is_running()
+
+    def close(self) -> None:
+        self.handle.close()
+
+
+class Pacer:
+    """Holds a loop to at most one step per ``dt / speed`` seconds; when the loop is slower it never
+    waits (a slow training step is not made slower)."""
+
+    def __init__(self, dt: float, speed: float = 1.0):
+        if not speed > 0:
+            raise ValueError(f"speed must be > 0, got {speed!r}")
+        self.dt, self.speed, self._next = float(dt), float(speed), None
+
+    def wait(self) -> None:
+        now = time.perf_counter()
+        if self._next is not None and self._next > now:
+            time.sleep(self._next - now)
+            now = self._next
+        self._next = now + self.dt / self.speed
+
+    def change(self, command: str, top: float) -> None:
+        """'slower': the next pace down in SPEEDS; 'faster': the next up, at most ``top``."""
+        lower = [s for s in SPEEDS if s < self.speed]
+        higher = [s for s in SPEEDS if self.speed < s <= top]
+        if command == "slower" and lower:
+            self.speed = lower[-1]
+        elif command == "faster" and higher:
+            self.speed = higher[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# Demo files: a ReplayBuffer file (minihil.buffers) plus the episodes' seeds and the provenance.
+
+def save_demos(path: str, episodes: list, provenance: dict, observation_space: dict) -> None:
+    """Write demos to ``path`` (.npz, no pickle), replacing it atomically.
+
+    ``episodes``: dicts with ``seed`` (int), ``success`` (bool) and the ``add_batch`` fields
+    ``obs`` {k: (L, ...)}, ``action`` (L, A), ``reward``, ``next_obs``, ``mask``, ``done`` (L,).
+    The file is a ``ReplayBuffer.save`` file (``ReplayBuffer.load`` reads it) whose metadata also
+    holds ``demos`` (the provenance) and whose arrays also hold ``episode_seed``,
+    ``episode_length`` and ``episode_success`` (E,).
+    """
+    from minihil.buffers import ReplayBuffer
+    keys = sorted(observation_space)
+    act_dim = int(provenance["action_dim"])
+    total = int(sum(len(ep["action"]) for ep in episodes))
+    buf = ReplayBuffer(max(total, 1), {k: observation_space[k] for k in keys}, act_dim)
+    for ep in episodes:
+        buf.add_batch(**{f: ep[f] for f in ("obs", "action", "reward", "next_obs", "mask", "done")})
+    tmp = f"{path}.tmp.npz"
+    buf.save(tmp)
+    with np.load(tmp, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"][0]))
+    meta["demos"] = dict(provenance, format=DEMO_FORMAT, version=DEMO_VERSION, episodes=len(episodes),
+                         transitions=total)
+    arrays["meta"] = np.array([json.dumps(meta)])
+    arrays["episode_seed"] = np.array([int(ep["seed"]) for ep in episodes], np.int64)
+    arrays["episode_length"] = np.array([len(ep["action"]) for ep in episodes], np.int64)
+    arrays["episode_success"] = np.array([bool(ep["success"]) for ep in episodes], bool)
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def load_demos(path: str, task: str | None = None, action_dim: int | None = None) -> tuple:
+    """``(episodes, provenance)`` from a demo file; ValueError naming the file when it is missing,
+    damaged, not a demo file, or of another task or action size than asked.
+
+    Each episode: ``seed``, ``success``, ``obs`` {k: (L, ...)}, ``action`` (L, A), ``reward``,
+    ``next_obs``, ``mask``, ``done`` (L,).
+    """
+    from minihil import env as env_lib
+    from minihil.buffers import ReplayBuffer
+    what = f"demo file {path}"
+    if not os.path.isfile(path):
+        raise ValueError(f"{what} does not exist (record one with python -m minihil.teleop)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+        meta = json.loads(str(arrays["meta"][0]))
+    except Exception as e:  # BadZipFile, EOFError, KeyError (no meta), JSONDecodeError, pickled object
+        raise ValueError(f"{what} cannot be read ({type(e).__name__}: {e}); it is damaged or not "
+                         f"written by minihil.teleop") from None
+    prov = meta.get("demos") if isinstance(meta, dict) else None
+    if not isinstance(prov, dict) or prov.get("format") != DEMO_FORMAT:
+        raise ValueError(f"{what} is not a minihil demo file (no '{DEMO_FORMAT}' provenance in its "
+                         f"metadata); record one with python -m minihil.teleop")
+    if prov.get("version") != DEMO_VERSION:
+        raise ValueError(f"{what} has demo format version {prov.get('version')!r}, this minihil "
+                         f"reads version {DEMO_VERSION}")
+    if task is not None and prov.get("task") != task:
+        raise ValueError(f"{what} holds demos of task {prov.get('task')!r}, expected {task!r}")
+    if action_dim is not None and prov.get("action_dim") != int(action_dim):
+        raise ValueError(f"{what} holds actions of size {prov.get('action_dim')!r}, the env's "
+                         f"action has {action_dim} entries")
+    try:
+        space = env_lib.make(prov["task"], obs="state").observation_space
+        buf = ReplayBuffer(max(int(prov["transitions"]), 1), space, int(prov["action_dim"]))
+        buf.load(path)  # checks keys, shapes, dtypes and every array against the metadata
+        lengths = arrays["episode_length"].astype(np.int64)
+        seeds, success = arrays["episode_seed"], arrays["episode_success"]
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"{what} is damaged or of another minihil version ({type(e).__name__}: {e})") from None
+    data = buf.transitions()
+    if lengths.sum() != len(data["action"]) or len(seeds) != len(lengths) or len(success) != len(lengths) \
+            or (lengths < 1).any() or prov.get("transitions") != len(data["action"]):
+        raise ValueError(f"{what}: its {len(lengths)} episode lengths (sum {int(lengths.sum())}) do not "
+                         f"match its {len(data['action'])} transitions")
+    episodes, start = [], 0
+    for seed, length, ok in zip(seeds, lengths, success):
+        sl = slice(start, start + int(length))
+        episodes.append({"seed": int(seed), "success": bool(ok),
+                         "obs": {k: v[sl] for k, v in data["obs"].items()},
+                         "next_obs": {k: v[sl] for k, v in data["next_obs"].items()},
+                         **{f: data[f][sl] for f in ("action", "reward", "mask", "done")}})
+        start += int(length)
+    return episodes, prov
+
+
+def replay_demos(env, path: str, keys: list, task: str) -> tuple:
+    """Replay a demo file's episodes in ``env`` (the training env): ``(episodes, provenance)``.
+
+    Each episode is reset from its recorded seed and driven by its recorded actions, stopping
+    where the training env ends it (e.g. the classifier's success) or where the recording ended
+    (then ``done`` = 1, ``mask`` = 1: a cut, not a termination). The observation entries both the
+    file and ``env`` have are checked against the recording at every step; a difference means
+    another env version or options, and is an error naming the file. Episodes are returned in
+    ``train.collect_demos``' format, with the ``keys`` the buffers store.
+    """
+    recorded, prov = load_demos(path, task=task, action_dim=env.action_space.shape[0])
+    episodes = []
+    for i, rec in enumerate(recorded):
+        obs, _ = env.reset(seed=rec["seed"])
+        rows = []
+        for t, action in enumerate(rec["action"]):
+            for k in set(obs) & set(rec["obs"]):
+                if not np.allclose(obs[k], rec["obs"][k][t], atol=1e-5):
+                    raise ValueError(f"demo file {path}: replaying episode {i} (seed {rec['seed']}) does "
+                                     f"not reproduce its recorded {k!r} at step {t}; it was recorded "
+                                     f"with another version of the env or other env options")
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            last = t == len(rec["action"]) - 1
+            rows.append(({k: obs[k] for k in keys}, action, reward, {k: next_obs[k] for k in keys},
+                         0.0 if terminated else 1.0, float(terminated or truncated or last)))
+            obs = next_obs
+            if terminated or truncated:
+                break
+        o, a, r, o2, m, d = zip(*rows)
+        episodes.append({"obs": {k: np.stack([x[k] for x in o]) for k in keys},
+                         "action": np.stack(a).astype(np.float32), "reward": np.array(r, np.float32),
+                         "next_obs": {k: np.stack([x[k] for x in o2]) for k in keys},
+                         "mask": np.array(m, np.float32), "done": np.array(d, np.float32)})
+    return episodes, prov
+
+
+def demo_transitions(path: str) -> int:
+    """How many transitions a demo file holds (from its metadata; 0 when it cannot be read)."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return int(json.loads(str(f["meta"][0]))["demos"]["transitions"])
+    except Exception:  # load_demos gives the real error later
+        return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Humans at a device (the minihil.hil.Human protocol)
+
+class KeyboardHuman:
+    """A person at the keyboard in the MuJoCo viewer: Enter takes over and gives back control.
+
+    ``intervene`` is called once per env step by the actor. It paces the loop to real time (times
+    ``speed``; '-' and '=' change it: slow motion), reads the key presses queued since the last
+    step, and returns the keys' action while the person has control, else None. The viewer never
+    blocks the actor: key presses wait in a queue, and ``sync`` only copies the state. Each
+    episode starts with the policy in control (a forgotten takeover does not last a whole run).
+
+    ``key_log`` lists ``(press time, time the step using it began, GLFW code)`` for the latency
+    benchmark.
+    """
+
+    def __init__(self, env, task: str, speed: float = 1.0, viewer=None):
+        self.axes = keymap.layout(task, env.action_space.shape[0])
+        self.viewer = viewer if viewer is not None else Viewer(env)
+        self.pacer = Pacer(env.dt, speed)
+        self.top_speed = max(1.0, float(speed))
+        self.help = keymap.help_text(self.axes, "train")
+        self.state = keymap.KeyState.zeros(len(self.axes))
+        self.control = False
+        self.outcomes = deque(maxlen=20)
+        self.episode, self.step, self.intervened = 0, 0, 0
+        self.key_log = []
+
+    def reset(self, rng):
+        self.state = keymap.KeyState.zeros(len(self.axes))
+        self.control = False
+        self.episode += 1
+        self.step = self.intervened = 0
+
+    def intervene(self, env, obs, policy_action):
+        self.pacer.wait()
+        presses = self.viewer.poll()
+        for _, key in presses:
+            self.state, command = keymap.press(self.state, self.axes, key)
+            if command == "toggle":
+                self.control = not self.control
+                self.state = keymap.KeyState.zeros(len(self.axes))  # a takeover starts at rest
+            elif command in ("slower", "faster"):
+                self.pacer.change(command, self.top_speed)
+        action = None
+        if self.control:
+            action, self.state = keymap.next_action(self.state, self.axes)
+            self.intervened += 1
+        self.step += 1
+        who = "YOU have control (Enter: give back)" if self.control else "policy acting (Enter: take over)"
+        rate = f"{np.mean(self.outcomes):.2f}" if self.outcomes else "-"
+        self.viewer.show(self.help, (
+            f"{who}\nepisode {self.episode}, step {self.step}\nyour steps {self.intervened}\n"
+            f"success(20) {rate}\nspeed {self.pacer.speed:g}x", ""))
+        self.viewer.sync()
+        now = time.perf_counter()
+        self.key_log.extend((t, now, key) for t, key in presses)
+        return action
+
+    def end_episode(self, success):
+        self.outcomes.append(bool(success))
+        self.control = False
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+    def close(self):
+        self.viewer.close()
+
+
+class SpaceMouseHuman:
+    """The paper's device: button 0 takes over and gives back, button 1 toggles the gripper, the
+    six axes drive the action (``minihil.spacemouse.device_action``). ``device`` is anything with
+    ``read() -> state`` (pyspacemouse's module by default); ``viewer`` shows the scene (optional)."""
+
+    def __init__(self, env, task: str, speed: float = 1.0, device=None, viewer=None):
+        from minihil import spacemouse
+        self._sm = spacemouse
+        self.axes = keymap.layout(task, env.action_space.shape[0])
+        self.device = device if device is not None else spacemouse.open_device()
+        self.viewer = viewer
+        self.pacer = Pacer(env.dt, speed)
+        self.control, self.gripper, self._buttons = False, -1.0, []
+
+    def reset(self, rng):
+        self.control = False
+
+    def intervene(self, env, obs, policy_action):
+        self.pacer.wait()
+        state = self.device.read()
+        buttons = list(getattr(state, "buttons", state["buttons"] if isinstance(state, dict) else []))
+        for b in self._sm.button_edges(self._buttons, buttons):
+            if b == 0:
+                self.control = not self.control
+            elif b == 1:
+                self.gripper = -self.gripper
+        self._buttons = buttons
+        if self.viewer is not None:
+            self.viewer.sync()
+        if not self.control:
+            return None
+        return self._sm.device_action(state, self.axes, gripper=self.gripper)
+
+    def end_episode(self, success):
+        self.control = False
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+# ----------------------------------------------------------------------------------------------
+# The command: record demonstrations
+
+@dataclass
+class TeleopConfig:
+    """Settings of ``python -m minihil.teleop``."""
+    task: str = "insert"
+    """task to demonstrate: insert or flip"""
+    demos: int = 20
+    """episodes to keep; the command ends when it has them, or when the viewer window is closed"""
+    out: str = "demos.npz"
+    """demo file to write (after every kept episode)"""
+    append: bool = False
+    """add to the demos already in --out (same task) instead of refusing to overwrite it"""
+    seed: int = 0
+    """seed of the start states (each episode's reset seed is drawn from it)"""
+    who: str = ""
+    """who records, saved with the demos; default the login name"""
+    max_steps: typing.Optional[int] = None
+    """episode time limit in env steps; default the task's (100, i.e. 10 s)"""
+    keep_failures: bool = False
+    """also keep episodes that reach the time limit without success (default: dropped)"""
+    speed: float = 1.0
+    """pace as a multiple of real time (1: 10 steps/s); '-' and '=' change it while running"""
+
+
+def _provenance(cfg, env) -> dict:
+    import mujoco
+    return {"task": cfg.task, "seed": cfg.seed, "who": cfg.who or getpass.getuser(),
+            "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "action_dim": int(env.action_space.shape[0]), "device": "keyboard",
+            "max_steps": env.max_steps, "mujoco": mujoco.__version__,
+            "command": " ".join(["python", "-m", "minihil.teleop"] + sys.argv[1:])}
+
+
+def record(cfg: TeleopConfig) -> int:
+    """Run the recording session; returns the number of episodes in ``cfg.out``."""
+    from minihil import env as env_lib
+    if cfg.demos < 1:
+        raise ValueError(f"--demos must be >= 1, got {cfg.demos}")
+    if os.path.exists(cfg.out) and not cfg.append:
+        raise ValueError(f"--out {cfg.out} exists; choose another file, or add to it with --append")
+    env = env_lib.make(cfg.task, obs="state", **({} if cfg.max_steps is None else {"max_steps": cfg.max_steps}))
+    axes = keymap.layout(cfg.task, env.action_space.shape[0])
+    kept = load_demos(cfg.out, task=cfg.task)[0] if cfg.append and os.path.exists(cfg.out) else []
+    target = len(kept) + cfg.demos
+    viewer = Viewer(env)
+    help_cols = keymap.help_text(axes, "teleop")
+    rng = np.random.default_rng(cfg.seed)
+    pacer, top = Pacer(env.dt, cfg.speed), max(1.0, cfg.speed)
+    prov = _provenance(cfg, env)
+    state, recording, steps, note = keymap.KeyState.zeros(len(axes)), False, [], "Enter: start recording"
+
+    def new_start():
+        seed = int(rng.integers(0, EVAL_SEED_BASE))
+        return seed, env.reset(seed=seed)[0]
+
+    def finish(keep: bool, success: bool, why: str) -> str:
+        if keep:
+            o, a, r, o2, m, d = zip(*steps)
+            kept.append({"seed": seed, "success": success, "action": np.stack(a), "reward": np.array(r, np.float32),
+                         "obs": {k: np.stack([x[k] for x in o]) for k in o[0]},
+                         "next_obs": {k: np.stack([x[k] for x in o2]) for k in o2[0]},
+                         "mask": np.array(m, np.float32), "done": np.array(d, np.float32)})
+            save_demos(cfg.out, kept, prov, env.observation_space)
+            print(f"episode kept ({why}, {len(steps)} steps); {len(kept)}/{target} in {cfg.out}", flush=True)
+            return f"{why}: kept ({len(kept)}/{target})"
+        print(f"episode dropped ({why}, {len(steps)} steps)", flush=True)
+        return f"{why}: dropped"
+
+    seed, obs = new_start()
+    print("\n".join(f"{k:>12}  {m}" for k, m in zip(*(c.split("\n") for c in help_cols))), flush=True)
+    while len(kept) < target and viewer.running():
+        pacer.wait()
+        for _, key in viewer.poll():
+            state, command = keymap.press(state, axes, key)
+            restart = False
+            if command == "toggle" and not recording:
+                recording, steps, state, note = True, [], keymap.KeyState.zeros(len(axes)), "recording"
+            elif command == "toggle" or (command == "discard" and recording):
+                keep = command == "toggle" and bool(steps)
+                note = finish(keep, keep and bool(info["success"]), "stopped" if keep else "discarded")
+                recording, restart = False, True
+            elif command in ("discard", "reset"):
+                note, restart = "new start state", True
+            elif command in ("slower", "faster"):
+                pacer.change(command, top)
+            if restart:
+                seed, obs = new_start()
+                state = keymap.KeyState.zeros(len(axes))
+        if recording:
+            action, state = keymap.next_action(state, axes)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            steps.append((obs, action, reward, next_obs, 0.0 if terminated else 1.0, float(terminated or truncated)))
+            obs = next_obs
+            if terminated or truncated:
+                ok = bool(info["success"])
+                note = finish(ok or cfg.keep_failures, ok, "success" if ok else "time limit")
+                recording = False
+                seed, obs = new_start()
+                state = keymap.KeyState.zeros(len(axes))
+        value = " ".join(f"{ax.name} {v:+.2f}" for ax, v in zip(axes, state.value))
+        viewer.show(help_cols, (f"{'RECORDING' if recording else 'not recording'}: {note}\n"
+                                f"step {len(steps) if recording else 0}/{env.max_steps}\n"
+                                f"demos {len(kept)}/{target}\n{value}\nspeed {pacer.speed:g}x", ""))
+        viewer.sync()
+    viewer.close()
+    return len(kept)
+
+
+def main(argv=None) -> int:
+    from minihil import env as env_lib
+    tasks = tuple(t for t in env_lib.TASKS if t in keymap.LAYOUTS)
+    cfg = cli.parse_dataclass(TeleopConfig, argv, prog="python -m minihil.teleop",
+                              description=__doc__.split("\n")[0], choices={"task": tasks})
+    try:
+        n = record(cfg)
+    except ValueError as err:
+        print(f"minihil.teleop: {err}", file=sys.stderr, flush=True)
+        return 1
+    print(f"{n} demos in {cfg.out}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

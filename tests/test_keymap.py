@@ -1,0 +1,323 @@
+"""The person's devices without a display: key map -> action, SpaceMouse mapping, the keyboard
+human's takeovers, the viewer's undo of its own keys, demo files and their replay."""
+import json
+import os
+
+import mujoco
+import numpy as np
+import pytest
+
+import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from minihil import env as E
+from minihil import keymap, spacemouse, teleop, train
+from minihil.buffers import ReplayBuffer
+from minihil.keymap import KEY
+
+
+@pytest.mark.parametrize("task", sorted(keymap.LAYOUTS))
+def test_every_axis_key_steps_its_own_axis(task):
+    axes = keymap.LAYOUTS[task]
+    for i, ax in enumerate(axes):
+        for key, sign in ((ax.plus, 1.0), (ax.minus, -1.0)):
+            state, command = keymap.press(keymap.KeyState.zeros(len(axes)), axes, KEY[key])
+            assert command is None
+            want = np.zeros(len(axes), np.float32)
+            want[i] = sign * (1.0 if ax.kind == "gripper" else keymap.STEP)
+            np.testing.assert_array_equal(state.value, want, err_msg=f"{task}: key {key}")
+            if ax.kind == "flick":  # a flick axis moves nothing until the flick key
+                np.testing.assert_array_equal(keymap.next_action(state, axes)[0], 0.0)
+                state, _ = keymap.press(state, axes, KEY["period"])
+                first, state = keymap.next_action(state, axes)
+                second, state = keymap.next_action(state, axes)
+                third, _ = keymap.next_action(state, axes)
+                np.testing.assert_array_equal(first, want)
+                np.testing.assert_array_equal(second, -want)
+                np.testing.assert_array_equal(third, 0.0)
+            else:
+                np.testing.assert_array_equal(keymap.next_action(state, axes)[0], want)
+
+
+@pytest.mark.parametrize("task", sorted(keymap.LAYOUTS))
+def test_control_keys_and_unknown_keys(task):
+    axes = keymap.LAYOUTS[task]
+    table = keymap.key_table(axes)
+    assert len(table) == 2 * len(axes) + len(keymap.CONTROL_KEYS)  # no key does two things
+    moving = keymap.KeyState(np.full(len(axes), 0.5, np.float32))
+    for name, command in keymap.CONTROL_KEYS.items():
+        state, got = keymap.press(moving, axes, KEY[name])
+        assert got == command
+        if command == "stop":  # motion stops; a gripper keeps its command
+            want = [0.5 if ax.kind == "gripper" else 0.0 for ax in axes]
+            np.testing.assert_array_equal(state.value, want)
+        elif command != "flick":
+            assert state is moving
+    state, got = keymap.press(moving, axes, 65)  # 'A': not in the map
+    assert got is None and state is moving
+
+
+def test_taps_accumulate_clip_and_hold():
+    axes = keymap.LAYOUTS["insert"]
+    up, down = KEY["up"], KEY["down"]
+    # two taps before step 0, one opposite tap before step 3, Space before step 5
+    actions = keymap.run_keys(axes, {0: [up, up], 3: [down], 5: [KEY["space"]]}, steps=7)
+    np.testing.assert_allclose(actions[:, 0], [0.5, 0.5, 0.5, 0.25, 0.25, 0, 0])
+    np.testing.assert_array_equal(actions[:, 1:], 0.0)
+    full = keymap.run_keys(axes, {0: [up] * 9}, steps=1)  # autorepeat of a held key: full scale
+    assert full[0, 0] == 1.0
+
+
+def test_held_rate_integrates_to_the_commanded_motion():
+    """Two taps of Up, held for N steps: the tcp moves +x by about N * dt * 0.5 * 0.1 m/s."""
+    env = E.make("insert")
+    obs, _ = env.reset(seed=3)
+    n = 6
+    actions = keymap.run_keys(keymap.LAYOUTS["insert"], {0: [KEY["up"], KEY["up"]]}, steps=n)
+    for a in actions:
+        obs, *_ = env.step(a)
+    commanded = actions[:, 0].sum() * env.dt * 0.1  # m, the integral of the twist (0.1 m/s full scale)
+    assert commanded == pytest.approx(0.03)
+    moved = obs["tcp_pose"][:3]
+    assert moved[0] == pytest.approx(commanded, rel=0.3)
+    assert abs(moved[1]) < 0.1 * commanded and abs(moved[2]) < 0.1 * commanded
+
+
+def test_layout_checks_the_action_size():
+    with pytest.raises(ValueError, match="3 axes.*6 entries"):
+        keymap.layout("flip", 6)
+    with pytest.raises(ValueError, match="no keyboard layout for task 'stack'"):
+        keymap.layout("stack", 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# SpaceMouse: device states in pyspacemouse's format (t, x, y, z, roll, pitch, yaw, buttons)
+
+RECORDED = [  # hand-written readings: at rest, pushed forward, twisted, pressed down past the dead zone
+    {"t": 0.00, "x": 0.02, "y": -0.05, "z": 0.0, "roll": 0.0, "pitch": 0.01, "yaw": 0.0, "buttons": [0, 0]},
+    {"t": 0.01, "x": 0.55, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0, "buttons": [1, 0]},
+    {"t": 0.02, "x": 0.0, "y": 0.0, "z": 0.0, "roll": 0.0, "pitch": 0.0, "yaw": 1.0, "buttons": [1, 0]},
+    {"t": 0.03, "x": 0.0, "y": 0.0, "z": -1.0, "roll": 0.0, "pitch": 0.0, "yaw": 0.0, "buttons": [0, 1]},
+]
+
+
+def test_spacemouse_maps_recorded_states():
+    axes = keymap.LAYOUTS["insert"]
+    got = np.array([spacemouse.device_action(s, axes) for s in RECORDED])
+    want = np.zeros((4, 6), np.float32)
+    want[1, 0] = 0.5          # x 0.55 -> (0.55 - 0.1) / 0.9
+    want[2, 5] = -1.0         # yaw +1 -> w_z -1
+    want[3, 2] = 1.0          # z -1 (cap pushed down) -> v_z +1 (tcp z points down)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    flip = spacemouse.device_action(RECORDED[3], keymap.LAYOUTS["flip"])
+    np.testing.assert_allclose(flip, [0.0, -1.0, 0.0])
+    grip = spacemouse.device_action(RECORDED[0], keymap.LAYOUTS["pick_insert"], gripper=1.0)
+    assert grip[6] == 1.0 and np.all(grip[:6] == 0.0)
+    edges = [spacemouse.button_edges(a["buttons"], b["buttons"]) for a, b in zip(RECORDED, RECORDED[1:])]
+    assert edges == [[0], [], [1]]
+
+
+class FakeDevice:
+    def __init__(self, states):
+        self.states = list(states)
+
+    def read(self):
+        return self.states.pop(0)
+
+
+def test_spacemouse_human_takes_over_on_button_0():
+    env = E.make("insert")
+    env.reset(seed=0)
+    human = teleop.SpaceMouseHuman(env, "insert", speed=1000.0, device=FakeDevice(RECORDED))
+    human.reset(np.random.default_rng(0))
+    out = [human.intervene(env, None, np.zeros(6)) for _ in RECORDED]
+    assert out[0] is None                                  # button 0 not pressed yet
+    np.testing.assert_allclose(out[1], [0.5, 0, 0, 0, 0, 0], atol=1e-6)   # the press takes over
+    np.testing.assert_allclose(out[2], [0, 0, 0, 0, 0, -1.0], atol=1e-6)  # still held: no toggle
+    np.testing.assert_allclose(out[3], [0, 0, 1.0, 0, 0, 0], atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# The keyboard human with a stand-in viewer
+
+class FakeViewer:
+    """Gives scripted key presses, one list per step."""
+    def __init__(self, presses):
+        self.presses = list(presses)
+        self.shown = []
+
+    def poll(self):
+        keys = self.presses.pop(0) if self.presses else []
+        return [(0.0, k) for k in keys]
+
+    def show(self, keys_text, status):
+        self.shown.append(status[0])
+
+    def sync(self):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_keyboard_human_takes_over_and_gives_back():
+    env = E.make("insert")
+    env.reset(seed=0)
+    enter, up = KEY["enter"], KEY["up"]
+    viewer = FakeViewer([[up], [enter, up, up], [], [KEY["minus"]], [enter], [], [enter]])
+    human = teleop.KeyboardHuman(env, "insert", speed=1000.0, viewer=viewer)
+    human.reset(np.random.default_rng(0))
+    out = [human.intervene(env, None, np.zeros(6)) for _ in range(6)]
+    assert out[0] is None                                   # a tap without control moves nothing
+    for a in out[1:4]:                                      # Enter, then two taps: v_x 0.5
+        np.testing.assert_array_equal(a, [0.5, 0, 0, 0, 0, 0])
+    assert out[4] is None and out[5] is None                # Enter gives back
+    assert human.pacer.speed == 4.0                         # '-': the next pace down in SPEEDS
+    assert "YOU have control" in viewer.shown[1] and "policy acting" in viewer.shown[4]
+    human.end_episode(False)
+    human.reset(np.random.default_rng(0))                   # a new episode starts with the policy
+    assert not human.control
+    a = human.intervene(env, None, np.zeros(6))             # Enter: control, from rest
+    np.testing.assert_array_equal(a, np.zeros(6))
+
+
+def test_viewer_sync_undoes_the_viewers_reset():
+    """Backspace in the viewer resets the simulation it shows (mj_resetData on the env's data);
+    Viewer.sync puts the env's state back."""
+    env = E.make("insert")
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(np.array([0.5, 0, 0, 0, 0, 0], np.float32))
+    qpos = env.data.qpos.copy()
+
+    class Handle:
+        def sync(self):
+            mujoco.mj_resetData(env.model, env.data)   # what the viewer does on Backspace
+
+    viewer = teleop.Viewer(env, launch=lambda *a, **k: Handle())
+    viewer.sync()
+    np.testing.assert_array_equal(env.data.qpos, qpos)
+    obs, *_ = env.step(np.zeros(6, np.float32))        # and the env carries on from there
+    assert obs["tcp_pose"][0] > 0.005
+
+
+def test_pacer_speed_steps():
+    pacer = teleop.Pacer(0.1, 1.0)
+    pacer.change("faster", top=1.0)
+    assert pacer.speed == 1.0                 # never above the start speed (or 1)
+    pacer.change("slower", top=1.0)
+    pacer.change("slower", top=1.0)
+    assert pacer.speed == 0.25
+    pacer.change("faster", top=1.0)
+    assert pacer.speed == 0.5
+    with pytest.raises(ValueError, match="speed must be > 0"):
+        teleop.Pacer(0.1, 0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Demo files
+
+def keyboard_episodes(task, seeds, steps):
+    """Episodes driven by scripted taps (as a person at the keyboard would), for demo files."""
+    env = E.make(task)
+    axes = keymap.LAYOUTS[task]
+    key = KEY[axes[0].plus]
+    episodes = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        rows = []
+        for a in keymap.run_keys(axes, {0: [key, key]}, steps=steps):
+            next_obs, r, term, trunc, info = env.step(a)
+            rows.append((obs, a, r, next_obs, 0.0 if term else 1.0, float(term or trunc)))
+            obs = next_obs
+        o, a, r, o2, m, d = zip(*rows)
+        episodes.append({"seed": seed, "success": bool(info["success"]), "action": np.stack(a),
+                         "reward": np.array(r, np.float32), "mask": np.array(m, np.float32),
+                         "done": np.array(d, np.float32),
+                         "obs": {k: np.stack([x[k] for x in o]) for k in o[0]},
+                         "next_obs": {k: np.stack([x[k] for x in o2]) for k in o2[0]}})
+    return env, episodes
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    env, episodes = keyboard_episodes("insert", [11, 12], steps=8)
+    path = str(tmp_path_factory.mktemp("demos") / "demos.npz")
+    prov = {"task": "insert", "seed": 0, "who": "test", "date_utc": "2026-12-16T00:00:00Z",
+            "action_dim": 6, "device": "keyboard"}
+    teleop.save_demos(path, episodes, prov, env.observation_space)
+    return path, episodes
+
+
+def test_demo_file_round_trip_and_replay(demo_file):
+    path, episodes = demo_file
+    loaded, prov = teleop.load_demos(path, task="insert", action_dim=6)
+    assert prov["who"] == "test" and prov["episodes"] == 2 and prov["transitions"] == 16
+    assert prov["format"] == teleop.DEMO_FORMAT and prov["version"] == teleop.DEMO_VERSION
+    for a, b in zip(loaded, episodes):
+        assert a["seed"] == b["seed"]
+        np.testing.assert_array_equal(a["action"], b["action"])
+        np.testing.assert_array_equal(a["obs"]["tcp_pose"], b["obs"]["tcp_pose"])
+    # it is a ReplayBuffer file too
+    buf = ReplayBuffer(16, E.make("insert").observation_space, 6)
+    buf.load(path)
+    assert len(buf) == 16
+    # replay in the training env: same observations, done on the recording's last step
+    env = E.make("insert")
+    keys = train.policy_keys(env.observation_space, "state")
+    replayed, _ = teleop.replay_demos(env, path, keys, "insert")
+    for a, b in zip(replayed, episodes):
+        np.testing.assert_allclose(a["next_obs"]["tcp_pose"], b["next_obs"]["tcp_pose"], atol=1e-6)
+        np.testing.assert_array_equal(a["done"], [0] * 7 + [1])
+        np.testing.assert_array_equal(a["mask"], 1.0)
+
+
+def test_bad_demo_files_name_the_file(demo_file, tmp_path):
+    path, episodes = demo_file
+    with pytest.raises(ValueError, match=f"demo file {path} holds demos of task 'insert', expected 'flip'"):
+        teleop.load_demos(path, task="flip")
+    with pytest.raises(ValueError, match="actions of size 6, the env's action has 3"):
+        teleop.load_demos(path, action_dim=3)
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(open(path, "rb").read()[:500])
+    with pytest.raises(ValueError, match=f"demo file {cut} cannot be read"):
+        teleop.load_demos(str(cut))
+    plain = tmp_path / "plain.npz"   # a replay buffer file without the demo provenance
+    ReplayBuffer(4, E.make("insert").observation_space, 6).save(str(plain))
+    with pytest.raises(ValueError, match=f"demo file {plain} is not a minihil demo file"):
+        teleop.load_demos(str(plain))
+    with pytest.raises(ValueError, match="does not exist"):
+        teleop.load_demos(str(tmp_path / "none.npz"))
+    # a file whose seeds were changed no longer replays into the recorded episodes
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["episode_seed"] = arrays["episode_seed"] + 1
+    moved = tmp_path / "moved.npz"
+    np.savez(moved, **arrays)
+    env = E.make("insert")
+    with pytest.raises(ValueError, match=f"demo file {moved}: replaying episode 0 .* does not reproduce"):
+        teleop.replay_demos(env, str(moved), ["tcp_pose"], "insert")
+    meta = json.loads(str(arrays["meta"][0]))
+    meta["demos"]["transitions"] = 99
+    arrays["meta"] = np.array([json.dumps(meta)])
+    np.savez(tmp_path / "lying.npz", **arrays)
+    with pytest.raises(ValueError, match="damaged|do not match"):
+        teleop.load_demos(str(tmp_path / "lying.npz"))
+
+
+def test_train_demos_from_smoke(demo_file, tmp_path):
+    path, _ = demo_file
+    out = tmp_path / "run"
+    argv = ["--task", "insert", "--obs", "state", "--demos-from", path, "--steps", "30",
+            "--learning-starts", "10", "--batch-size", "16", "--num-qs", "2", "--hidden", "16",
+            "--human", "none", "--eval-trials", "1", "--no-gif", "--out", str(out)]
+    assert train.main(argv) == 0
+    result = json.load(open(out / "eval.json"))
+    assert result["demo_transitions"] == 16 and result["updates"] > 0
+    keys = train.policy_keys(E.make("insert").observation_space, "state")
+    demo = ReplayBuffer(100, {k: E.make("insert").observation_space[k] for k in keys}, 6)
+    demo.load(os.path.join(out, "checkpoint", "demo_buffer.npz"))
+    np.testing.assert_array_equal(demo.transitions()["action"], np.concatenate([e["action"] for e in demo_file[1]]))
+    # another task's demos: a clear error, nothing trained
+    bad = ["--task", "flip", "--obs", "state", "--demos-from", path, "--steps", "10", "--out", str(tmp_path / "b")]
+    assert train.main(bad) == 1
+    assert train.main(["--task", "insert", "--obs", "state", "--demos-from", str(tmp_path / "no.npz"),
+                       "--out", str(tmp_path / "c")]) == 1
