@@ -90,3 +90,76 @@ class Learner:
         self.updates = int(state["updates"])
         self.version = int(state["version"])
         self.received = int(state["received"])
+
+
+class BackgroundLearner:
+    """A ``Learner`` whose updates run in a thread beside the actor: for a person in the loop.
+
+    With the scripted human the loop alternates (collect, then update), so the robot stands still
+    while the learner computes; a person watching the viewer needs the robot to move in real
+    time. Here ``update(n)`` only adds ``n`` to the updates owed and returns at once (with the
+    statistics of the last updates done); the thread runs them one at a time, and after each one
+    makes a ParamSnapshot, which ``snapshot()`` hands out (the newest; it never waits for an
+    update). ``ingest`` adds to the buffers from the actor's thread (the buffers lock). A
+    non-finite loss in the thread is raised by the next ``update`` call. ``state_dict`` waits for
+    the update in progress (checkpoints). ``stop()`` runs the updates still owed and returns the
+    plain ``Learner``. Threads interleave as the OS schedules them, so such a run is not
+    repeatable from its seed (nor is a person).
+    """
+
+    def __init__(self, learner: Learner):
+        import threading
+        self.learner = learner
+        self._lock = threading.Lock()           # held for each update and for state_dict
+        self._wake = threading.Condition()
+        self._owed, self._stop, self._error, self._stats = 0, False, None, {}
+        self._snapshot = learner.snapshot()
+        self._thread = threading.Thread(target=self._run, name="minihil-learner", daemon=True)
+        self._thread.start()
+
+    def __getattr__(self, name):                # agent, buffers, updates, version, received, ...
+        return getattr(self.learner, name)
+
+    def ingest(self, message: dict) -> dict:
+        return self.learner.ingest(message)
+
+    def update(self, n: int) -> dict:
+        if self._error is not None:
+            raise self._error
+        with self._wake:
+            self._owed += int(n)
+            self._wake.notify()
+        return self._stats
+
+    def snapshot(self) -> dict:
+        return self._snapshot
+
+    def state_dict(self) -> dict:
+        with self._lock:
+            return self.learner.state_dict()
+
+    def _run(self):
+        while True:
+            with self._wake:
+                while self._owed == 0 and not self._stop:
+                    self._wake.wait()
+                if self._owed == 0:
+                    return
+                self._owed -= 1
+            try:
+                with self._lock:
+                    self._stats = self.learner.update(1)
+                    self._snapshot = self.learner.snapshot()
+            except FloatingPointError as err:
+                self._error = err
+                return
+
+    def stop(self) -> Learner:
+        """Run the updates still owed, end the thread, and return the plain learner."""
+        with self._wake:
+            self._stop = True
+            self._wake.notify()
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self.learner

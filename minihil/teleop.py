@@ -23,13 +23,14 @@ when the policy goes wrong. This module is that person's side:
 """
 import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 
-import dataclasses
+import atexit
 import datetime
 import getpass
 import json
 import os
 import queue
 import sys
+import threading
 import time
 import typing
 from collections import deque
@@ -74,6 +75,7 @@ class Viewer:
         if launch is None:  # tests pass a stand-in
             import mujoco.viewer
             launch = mujoco.viewer.launch_passive
+        before = set(threading.enumerate())
         try:
             self.handle = launch(self.base.model, self.base.data, key_callback=self._on_key,
                                  show_left_ui=False, show_right_ui=False)
@@ -81,6 +83,11 @@ class Viewer:
             raise ValueError(f"cannot open the MuJoCo viewer ({type(e).__name__}: {e}); it needs a "
                              f"display (DISPLAY={os.environ.get('DISPLAY')!r}; headless: Xvfb :99 & "
                              f"DISPLAY=:99 MUJOCO_GL=glfw)") from None
+        # The viewer's render thread reads the env's model and data until it ends: close() waits
+        # for it, and runs at exit too, before the interpreter frees them.
+        self._threads = [t for t in threading.enumerate() if t not in before]
+        self._closed = False
+        atexit.register(self.close)
         self._spec = mujoco.mjtState.mjSTATE_INTEGRATION
         size = mujoco.mj_stateSize(self.base.model, self._spec)
         self._before, self._after = np.empty(size), np.empty(size)
@@ -118,7 +125,13 @@ class Viewer:
         return self.handle.is_running()
 
     def close(self) -> None:
+        """Close the window and wait (at most 5 s) for the viewer's thread to end."""
+        if self._closed:
+            return
+        self._closed = True
         self.handle.close()
+        for t in self._threads:
+            t.join(timeout=5.0)
 
 
 class Pacer:
@@ -396,6 +409,10 @@ class SpaceMouseHuman:
 
     def load_state_dict(self, state):
         pass
+
+    def close(self):
+        if self.viewer is not None:
+            self.viewer.close()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -48,6 +48,7 @@ PAPER_STEPS = {"flip": 25_000, "insert": 32_000}
 # Section 3.4 and the task descriptions: the toss cannot be corrected mid-air, so flip learns
 # from the 20 demonstrations alone; insert gets scripted interventions as well.
 PAPER_HUMAN = {"flip": "none", "insert": "scripted"}
+PEOPLE = ("keyboard", "spacemouse")  # --human values that are a person at a device (minihil.teleop)
 # Defaults that depend on the observations: (state, pixels). See the TrainConfig fields.
 OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (None, 2)}
 
@@ -543,6 +544,9 @@ def start(run: Run) -> None:
 
 def learn(run: Run) -> None:
     """The loop of Fig. 2 until ``cfg.steps`` online transitions: actor -> learner -> actor."""
+    if run.cfg.human in PEOPLE:  # a person watches: the robot keeps real time while the learner updates
+        from minihil.learner import BackgroundLearner
+        run.learner = BackgroundLearner(run.learner)
     cfg, actor, learner, counters = run.cfg, run.actor, run.learner, run.counters
     progress = Progress(cfg, actor.steps)
     stats = {}
@@ -577,6 +581,8 @@ def learn(run: Run) -> None:
             counters["next_checkpoint"] = actor.steps + cfg.checkpoint_every
             checkpoint(run)
         progress.maybe_print(actor, learner, run.log, stats)
+    if run.cfg.human in PEOPLE:
+        run.learner = run.learner.stop()  # the updates still owed, then the plain learner again
     # The last checkpoint is at the last episode end: an episode cut off by the budget is not in it.
     if actor.at_episode_boundary:
         checkpoint(run)
@@ -681,9 +687,9 @@ def train(cfg: TrainConfig, argv=None) -> dict:
     print(f"eval: success {summary['success_rate']:.2f} over {summary['eval_trials']} trials, "
           f"mean cycle time {summary['mean_cycle_time_s']} s; {wall:.0f} s of training -> {run.dir}",
           flush=True)
-    run.env.close()
-    if hasattr(run.actor.human, "close"):  # the viewer of a person in the loop
+    if hasattr(run.actor.human, "close"):  # the viewer of a person in the loop, before its env
         run.actor.human.close()
+    run.env.close()
     return summary
 
 

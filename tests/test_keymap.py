@@ -192,6 +192,9 @@ def test_viewer_sync_undoes_the_viewers_reset():
         def sync(self):
             mujoco.mj_resetData(env.model, env.data)   # what the viewer does on Backspace
 
+        def close(self):
+            pass
+
     viewer = teleop.Viewer(env, launch=lambda *a, **k: Handle())
     viewer.sync()
     np.testing.assert_array_equal(env.data.qpos, qpos)
@@ -321,3 +324,52 @@ def test_train_demos_from_smoke(demo_file, tmp_path):
     assert train.main(bad) == 1
     assert train.main(["--task", "insert", "--obs", "state", "--demos-from", str(tmp_path / "no.npz"),
                        "--out", str(tmp_path / "c")]) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# The learner beside a person: updates in a thread
+
+class StubAgent:
+    rows_per_update = 2
+
+    def __init__(self, bad_at=None):
+        self.n, self.bad_at = 0, bad_at
+
+    def update(self, batch):
+        self.n += 1
+        return {"loss/critic": float("nan") if self.n == self.bad_at else 1.0 * self.n}
+
+    def actor_params(self):
+        return {"w": np.full(2, float(self.n))}
+
+    def state_dict(self):
+        return {"n": np.array(self.n)}
+
+
+def stub_learner(bad_at=None):
+    from minihil.buffers import sample_symmetric
+    from minihil.learner import Learner
+    space = {"x": E.Box((2,), np.float32, -1, 1)}
+    demo, rl = ReplayBuffer(10, space, 1), ReplayBuffer(10, space, 1)
+    for b in (demo, rl):
+        b.add({"x": np.zeros(2)}, [0.0], 0.0, {"x": np.zeros(2)}, 1.0, 0.0)
+    return Learner(StubAgent(bad_at), demo, rl, lambda o: o["x"], sample_symmetric, np.random.default_rng(0))
+
+
+def test_background_learner_runs_every_owed_update():
+    from minihil.learner import BackgroundLearner
+    bg = BackgroundLearner(stub_learner())
+    bg.update(3)
+    bg.update(2)
+    learner = bg.stop()
+    assert learner.updates == 5 and learner.agent.n == 5
+    assert bg.snapshot()["actor/w"][0] == 5.0          # the snapshot after the last update
+
+
+def test_background_learner_raises_a_non_finite_loss():
+    from minihil.learner import BackgroundLearner
+    from minihil.rlpd import NonFiniteLossError
+    bg = BackgroundLearner(stub_learner(bad_at=2))
+    bg.update(4)
+    with pytest.raises(NonFiniteLossError, match="update 2"):
+        bg.stop()
