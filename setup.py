@@ -20,7 +20,9 @@ setup(
         "mujoco>=4.0.1,<4.1",
         "pillow>=9.0",
     ],
-    extras_require={"test": ["pytest>=7"]},
+    extras_require={"test": ["pytest>=7"],
+                    # the paper's input device, for --human spacemouse (raw HID through hidapi)
+                    "spacemouse": ["pyspacemouse>=1.0"]},
     setup_requires=["cffi>=1.15"],
     cffi_modules=["minihil/_build_controller.py:ffibuilder"],
 )

@@ -6,8 +6,9 @@ gets stored. Intervention transitions go to BOTH the demo and the RL buffer; the
 transitions (before and after a takeover) go to the RL buffer only.
 
 A human is anything with the three methods of ``Human``: the scripted one below (an expert from
-``minihil.human`` plus a schedule), ``NoHuman``, or a real device such as a keyboard in the MuJoCo
-viewer, which would return its key-driven action while a key is held and ``None`` otherwise.
+``minihil.human`` plus a schedule), ``NoHuman``, or a person at a device: ``minihil.teleop``'s
+``KeyboardHuman`` (the MuJoCo viewer; Enter takes over and gives back, and while the person has
+control their keys' action is returned, ``None`` otherwise) and ``SpaceMouseHuman``.
 """
 import math
 from collections import deque

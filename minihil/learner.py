@@ -6,6 +6,7 @@ RLPD updates on batches drawn half from each buffer, and emits ParamSnapshot mes
 (``minihil.actor.pack_params``) that the actor loads. It never touches the env.
 """
 import math
+import sys
 
 import numpy as np
 
@@ -114,6 +115,10 @@ class BackgroundLearner:
         self._wake = threading.Condition()
         self._owed, self._stop, self._error, self._stats = 0, False, None, {}
         self._snapshot = learner.snapshot()
+        # The updates hold the GIL for long stretches of Python; the actor (and the viewer's key
+        # callback) wait for it at every hand-over, up to the switch interval (5 ms by default),
+        # many times per env step. A shorter interval bounds those waits.
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
         self._thread = threading.Thread(target=self._run, name="minihil-learner", daemon=True)
         self._thread.start()
 

@@ -39,11 +39,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from minihil import cli, keymap
+from minihil.actor import EVAL_SEED_BASE  # start states are drawn below it: training seeds
 
 DEMO_FORMAT = "minihil.demos"
 DEMO_VERSION = 1
 SPEEDS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0)  # the paces '-' and '=' step through (x real time)
-EVAL_SEED_BASE = 2 ** 31  # as minihil.actor's: start states drawn below it are training seeds
 
 
 def base_env(env):
@@ -322,6 +322,7 @@ class KeyboardHuman:
         self.outcomes = deque(maxlen=20)
         self.episode, self.step, self.intervened = 0, 0, 0
         self.key_log = []
+        self.last_step = None  # time.perf_counter() when the last step began
 
     def reset(self, rng):
         self.state = keymap.KeyState.zeros(len(self.axes))
@@ -350,7 +351,7 @@ class KeyboardHuman:
             f"{who}\nepisode {self.episode}, step {self.step}\nyour steps {self.intervened}\n"
             f"success(20) {rate}\nspeed {self.pacer.speed:g}x", ""))
         self.viewer.sync()
-        now = time.perf_counter()
+        now = self.last_step = time.perf_counter()
         self.key_log.extend((t, now, key) for t, key in presses)
         return action
 
