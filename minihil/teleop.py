@@ -73,6 +73,10 @@ class Viewer:
         self.base = base_env(env)
         self.keys = queue.SimpleQueue()   # (time.perf_counter() of the press, GLFW code)
         if launch is None:  # tests pass a stand-in
+            if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+                # (the viewer's thread would fail to open a window and leave us waiting for it)
+                raise ValueError("the MuJoCo viewer needs a display and DISPLAY is not set; without a "
+                                 "screen run under Xvfb: Xvfb :99 & then DISPLAY=:99 MUJOCO_GL=glfw ...")
             import mujoco.viewer
             launch = mujoco.viewer.launch_passive
         before = set(threading.enumerate())

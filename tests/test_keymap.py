@@ -373,3 +373,10 @@ def test_background_learner_raises_a_non_finite_loss():
     bg.update(4)
     with pytest.raises(NonFiniteLossError, match="update 2"):
         bg.stop()
+
+
+def test_viewer_without_a_display_says_what_to_do(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(ValueError, match="needs a display and DISPLAY is not set.*Xvfb"):
+        teleop.Viewer(E.make("insert"))
