@@ -12,11 +12,8 @@ when the policy goes wrong. This module is that person's side:
 - ``record``: the command above. Enter starts recording from a fresh start state, the keys drive
   the robot at 10 steps/s (real time; '-' and '=' give slow motion), an episode ends on success,
   at the time limit, on Enter (kept) or on F9 (discarded). The demos are saved after every kept
-  episode, as a ``minihil.buffers.ReplayBuffer`` file with the provenance (``save_demos``);
-- ``replay_demos``: what ``train --demos-from`` uses. The file keeps each episode's start seed
-  and actions; the simulation is deterministic, so replaying the actions from the seed in the
-  training env gives that env's observations (state or cameras) and rewards (the simulator's or
-  the classifier's), and the recorded observations check that the replay is the same episode;
+  episode (``minihil.demos``: a ``ReplayBuffer`` file with the episodes' seeds and the provenance,
+  which ``train --demos-from`` replays in the training env);
 - ``KeyboardHuman`` (and ``SpaceMouseHuman``): the ``minihil.hil.Human`` protocol. The viewer
   shows the policy acting; Enter takes over and gives back; while a person has control their
   action is executed and routed as an intervention (demo + RL buffer) by the unchanged loop.
@@ -26,7 +23,6 @@ import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import atexit
 import datetime
 import getpass
-import json
 import os
 import queue
 import sys
@@ -40,9 +36,8 @@ import numpy as np
 
 from minihil import cli, keymap
 from minihil.actor import EVAL_SEED_BASE  # start states are drawn below it: training seeds
+from minihil.demos import load_demos, save_demos
 
-DEMO_FORMAT = "minihil.demos"
-DEMO_VERSION = 1
 SPEEDS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0)  # the paces '-' and '=' step through (x real time)
 
 
@@ -162,141 +157,6 @@ class Pacer:
             self.speed = lower[-1]
         elif command == "faster" and higher:
             self.speed = higher[0]
-
-
-# ----------------------------------------------------------------------------------------------
-# Demo files: a ReplayBuffer file (minihil.buffers) plus the episodes' seeds and the provenance.
-
-def save_demos(path: str, episodes: list, provenance: dict, observation_space: dict) -> None:
-    """Write demos to ``path`` (.npz, no pickle), replacing it atomically.
-
-    ``episodes``: dicts with ``seed`` (int), ``success`` (bool) and the ``add_batch`` fields
-    ``obs`` {k: (L, ...)}, ``action`` (L, A), ``reward``, ``next_obs``, ``mask``, ``done`` (L,).
-    The file is a ``ReplayBuffer.save`` file (``ReplayBuffer.load`` reads it) whose metadata also
-    holds ``demos`` (the provenance) and whose arrays also hold ``episode_seed``,
-    ``episode_length`` and ``episode_success`` (E,).
-    """
-    from minihil.buffers import ReplayBuffer
-    keys = sorted(observation_space)
-    act_dim = int(provenance["action_dim"])
-    total = int(sum(len(ep["action"]) for ep in episodes))
-    buf = ReplayBuffer(max(total, 1), {k: observation_space[k] for k in keys}, act_dim)
-    for ep in episodes:
-        buf.add_batch(**{f: ep[f] for f in ("obs", "action", "reward", "next_obs", "mask", "done")})
-    tmp = f"{path}.tmp.npz"
-    buf.save(tmp)
-    with np.load(tmp, allow_pickle=False) as f:
-        arrays = {k: f[k] for k in f.files}
-    meta = json.loads(str(arrays["meta"][0]))
-    meta["demos"] = dict(provenance, format=DEMO_FORMAT, version=DEMO_VERSION, episodes=len(episodes),
-                         transitions=total)
-    arrays["meta"] = np.array([json.dumps(meta)])
-    arrays["episode_seed"] = np.array([int(ep["seed"]) for ep in episodes], np.int64)
-    arrays["episode_length"] = np.array([len(ep["action"]) for ep in episodes], np.int64)
-    arrays["episode_success"] = np.array([bool(ep["success"]) for ep in episodes], bool)
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
-
-
-def load_demos(path: str, task: str | None = None, action_dim: int | None = None) -> tuple:
-    """``(episodes, provenance)`` from a demo file; ValueError naming the file when it is missing,
-    damaged, not a demo file, or of another task or action size than asked.
-
-    Each episode: ``seed``, ``success``, ``obs`` {k: (L, ...)}, ``action`` (L, A), ``reward``,
-    ``next_obs``, ``mask``, ``done`` (L,).
-    """
-    from minihil import env as env_lib
-    from minihil.buffers import ReplayBuffer
-    what = f"demo file {path}"
-    if not os.path.isfile(path):
-        raise ValueError(f"{what} does not exist (record one with python -m minihil.teleop)")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
-        meta = json.loads(str(arrays["meta"][0]))
-    except Exception as e:  # BadZipFile, EOFError, KeyError (no meta), JSONDecodeError, pickled object
-        raise ValueError(f"{what} cannot be read ({type(e).__name__}: {e}); it is damaged or not "
-                         f"written by minihil.teleop") from None
-    prov = meta.get("demos") if isinstance(meta, dict) else None
-    if not isinstance(prov, dict) or prov.get("format") != DEMO_FORMAT:
-        raise ValueError(f"{what} is not a minihil demo file (no '{DEMO_FORMAT}' provenance in its "
-                         f"metadata); record one with python -m minihil.teleop")
-    if prov.get("version") != DEMO_VERSION:
-        raise ValueError(f"{what} has demo format version {prov.get('version')!r}, this minihil "
-                         f"reads version {DEMO_VERSION}")
-    if task is not None and prov.get("task") != task:
-        raise ValueError(f"{what} holds demos of task {prov.get('task')!r}, expected {task!r}")
-    if action_dim is not None and prov.get("action_dim") != int(action_dim):
-        raise ValueError(f"{what} holds actions of size {prov.get('action_dim')!r}, the env's "
-                         f"action has {action_dim} entries")
-    try:
-        space = env_lib.make(prov["task"], obs="state").observation_space
-        buf = ReplayBuffer(max(int(prov["transitions"]), 1), space, int(prov["action_dim"]))
-        buf.load(path)  # checks keys, shapes, dtypes and every array against the metadata
-        lengths = arrays["episode_length"].astype(np.int64)
-        seeds, success = arrays["episode_seed"], arrays["episode_success"]
-    except (KeyError, ValueError) as e:
-        raise ValueError(f"{what} is damaged or of another minihil version ({type(e).__name__}: {e})") from None
-    data = buf.transitions()
-    if lengths.sum() != len(data["action"]) or len(seeds) != len(lengths) or len(success) != len(lengths) \
-            or (lengths < 1).any() or prov.get("transitions") != len(data["action"]):
-        raise ValueError(f"{what}: its {len(lengths)} episode lengths (sum {int(lengths.sum())}) do not "
-                         f"match its {len(data['action'])} transitions")
-    episodes, start = [], 0
-    for seed, length, ok in zip(seeds, lengths, success):
-        sl = slice(start, start + int(length))
-        episodes.append({"seed": int(seed), "success": bool(ok),
-                         "obs": {k: v[sl] for k, v in data["obs"].items()},
-                         "next_obs": {k: v[sl] for k, v in data["next_obs"].items()},
-                         **{f: data[f][sl] for f in ("action", "reward", "mask", "done")}})
-        start += int(length)
-    return episodes, prov
-
-
-def replay_demos(env, path: str, keys: list, task: str) -> tuple:
-    """Replay a demo file's episodes in ``env`` (the training env): ``(episodes, provenance)``.
-
-    Each episode is reset from its recorded seed and driven by its recorded actions, stopping
-    where the training env ends it (e.g. the classifier's success) or where the recording ended
-    (then ``done`` = 1, ``mask`` = 1: a cut, not a termination). The observation entries both the
-    file and ``env`` have are checked against the recording at every step; a difference means
-    another env version or options, and is an error naming the file. Episodes are returned in
-    ``train.collect_demos``' format, with the ``keys`` the buffers store.
-    """
-    recorded, prov = load_demos(path, task=task, action_dim=env.action_space.shape[0])
-    episodes = []
-    for i, rec in enumerate(recorded):
-        obs, _ = env.reset(seed=rec["seed"])
-        rows = []
-        for t, action in enumerate(rec["action"]):
-            for k in set(obs) & set(rec["obs"]):
-                if not np.allclose(obs[k], rec["obs"][k][t], atol=1e-5):
-                    raise ValueError(f"demo file {path}: replaying episode {i} (seed {rec['seed']}) does "
-                                     f"not reproduce its recorded {k!r} at step {t}; it was recorded "
-                                     f"with another version of the env or other env options")
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            last = t == len(rec["action"]) - 1
-            rows.append(({k: obs[k] for k in keys}, action, reward, {k: next_obs[k] for k in keys},
-                         0.0 if terminated else 1.0, float(terminated or truncated or last)))
-            obs = next_obs
-            if terminated or truncated:
-                break
-        o, a, r, o2, m, d = zip(*rows)
-        episodes.append({"obs": {k: np.stack([x[k] for x in o]) for k in keys},
-                         "action": np.stack(a).astype(np.float32), "reward": np.array(r, np.float32),
-                         "next_obs": {k: np.stack([x[k] for x in o2]) for k in keys},
-                         "mask": np.array(m, np.float32), "done": np.array(d, np.float32)})
-    return episodes, prov
-
-
-def demo_transitions(path: str) -> int:
-    """How many transitions a demo file holds (from its metadata; 0 when it cannot be read)."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return int(json.loads(str(f["meta"][0]))["demos"]["transitions"])
-    except Exception:  # load_demos gives the real error later
-        return 0
 
 
 # ----------------------------------------------------------------------------------------------

@@ -470,7 +470,7 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     act_dim = env.action_space.shape[0]
     agent_cfg = agent_config(cfg)
     if cfg.demos_from:
-        from minihil.teleop import demo_transitions
+        from minihil.demos import demo_transitions
         demo_room = demo_transitions(cfg.demos_from)
     else:
         demo_room = env.max_steps * cfg.demos
@@ -506,7 +506,7 @@ def demonstrations(run: Run) -> tuple:
     with ``--demos-from`` a person's recorded ones, replayed in the training env."""
     episodes, attempts = [], 0
     if run.cfg.demos_from:
-        from minihil.teleop import replay_demos
+        from minihil.demos import replay_demos
         episodes, prov = replay_demos(run.env, run.cfg.demos_from, run.keys, run.cfg.task)
         n = int(sum(len(ep["action"]) for ep in episodes))
         print(f"demos: {len(episodes)} episodes from {run.cfg.demos_from} (recorded by {prov.get('who')} "

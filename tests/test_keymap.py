@@ -9,7 +9,7 @@ import pytest
 
 import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from minihil import env as E
-from minihil import keymap, spacemouse, teleop, train
+from minihil import demos, keymap, spacemouse, teleop, train
 from minihil.buffers import ReplayBuffer
 from minihil.keymap import KEY
 
@@ -246,15 +246,15 @@ def demo_file(tmp_path_factory):
     path = str(tmp_path_factory.mktemp("demos") / "demos.npz")
     prov = {"task": "insert", "seed": 0, "who": "test", "date_utc": "2026-12-16T00:00:00Z",
             "action_dim": 6, "device": "keyboard"}
-    teleop.save_demos(path, episodes, prov, env.observation_space)
+    demos.save_demos(path, episodes, prov, env.observation_space)
     return path, episodes
 
 
 def test_demo_file_round_trip_and_replay(demo_file):
     path, episodes = demo_file
-    loaded, prov = teleop.load_demos(path, task="insert", action_dim=6)
+    loaded, prov = demos.load_demos(path, task="insert", action_dim=6)
     assert prov["who"] == "test" and prov["episodes"] == 2 and prov["transitions"] == 16
-    assert prov["format"] == teleop.DEMO_FORMAT and prov["version"] == teleop.DEMO_VERSION
+    assert prov["format"] == demos.DEMO_FORMAT and prov["version"] == demos.DEMO_VERSION
     for a, b in zip(loaded, episodes):
         assert a["seed"] == b["seed"]
         np.testing.assert_array_equal(a["action"], b["action"])
@@ -266,7 +266,7 @@ def test_demo_file_round_trip_and_replay(demo_file):
     # replay in the training env: same observations, done on the recording's last step
     env = E.make("insert")
     keys = train.policy_keys(env.observation_space, "state")
-    replayed, _ = teleop.replay_demos(env, path, keys, "insert")
+    replayed, _ = demos.replay_demos(env, path, keys, "insert")
     for a, b in zip(replayed, episodes):
         np.testing.assert_allclose(a["next_obs"]["tcp_pose"], b["next_obs"]["tcp_pose"], atol=1e-6)
         np.testing.assert_array_equal(a["done"], [0] * 7 + [1])
@@ -276,19 +276,19 @@ def test_demo_file_round_trip_and_replay(demo_file):
 def test_bad_demo_files_name_the_file(demo_file, tmp_path):
     path, episodes = demo_file
     with pytest.raises(ValueError, match=f"demo file {path} holds demos of task 'insert', expected 'flip'"):
-        teleop.load_demos(path, task="flip")
+        demos.load_demos(path, task="flip")
     with pytest.raises(ValueError, match="actions of size 6, the env's action has 3"):
-        teleop.load_demos(path, action_dim=3)
+        demos.load_demos(path, action_dim=3)
     cut = tmp_path / "cut.npz"
     cut.write_bytes(open(path, "rb").read()[:500])
     with pytest.raises(ValueError, match=f"demo file {cut} cannot be read"):
-        teleop.load_demos(str(cut))
+        demos.load_demos(str(cut))
     plain = tmp_path / "plain.npz"   # a replay buffer file without the demo provenance
     ReplayBuffer(4, E.make("insert").observation_space, 6).save(str(plain))
     with pytest.raises(ValueError, match=f"demo file {plain} is not a minihil demo file"):
-        teleop.load_demos(str(plain))
+        demos.load_demos(str(plain))
     with pytest.raises(ValueError, match="does not exist"):
-        teleop.load_demos(str(tmp_path / "none.npz"))
+        demos.load_demos(str(tmp_path / "none.npz"))
     # a file whose seeds were changed no longer replays into the recorded episodes
     with np.load(path, allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}
@@ -297,13 +297,13 @@ def test_bad_demo_files_name_the_file(demo_file, tmp_path):
     np.savez(moved, **arrays)
     env = E.make("insert")
     with pytest.raises(ValueError, match=f"demo file {moved}: replaying episode 0 .* does not reproduce"):
-        teleop.replay_demos(env, str(moved), ["tcp_pose"], "insert")
+        demos.replay_demos(env, str(moved), ["tcp_pose"], "insert")
     meta = json.loads(str(arrays["meta"][0]))
     meta["demos"]["transitions"] = 99
     arrays["meta"] = np.array([json.dumps(meta)])
     np.savez(tmp_path / "lying.npz", **arrays)
     with pytest.raises(ValueError, match="damaged|do not match"):
-        teleop.load_demos(str(tmp_path / "lying.npz"))
+        demos.load_demos(str(tmp_path / "lying.npz"))
 
 
 def test_train_demos_from_smoke(demo_file, tmp_path):

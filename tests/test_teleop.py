@@ -161,10 +161,10 @@ def recorded(display, tmp_path_factory):
 
 
 def test_teleop_records_a_demo_by_keyboard(recorded):
-    from minihil import teleop
+    from minihil import demos
     out, shot, log = recorded
     assert "1 demos in" in log
-    episodes, prov = teleop.load_demos(str(out), task="insert", action_dim=6)
+    episodes, prov = demos.load_demos(str(out), task="insert", action_dim=6)
     assert prov["who"] == "xdotool" and prov["device"] == "keyboard" and prov["max_steps"] == 12
     (ep,) = episodes
     assert len(ep["action"]) == 12
@@ -186,9 +186,9 @@ def test_keyboard_interventions_in_a_training_run(display, recorded, tmp_path):
     Up, and gives back by Enter: those steps are intervened and in the demo buffer."""
     from minihil import env as E, train
     from minihil.buffers import ReplayBuffer
-    demos, _, _ = recorded
+    demo_file, _, _ = recorded
     run = tmp_path / "run"
-    proc = start(display, ["-m", "minihil.train", "--task", "insert", "--obs", "state", "--demos-from", str(demos),
+    proc = start(display, ["-m", "minihil.train", "--task", "insert", "--obs", "state", "--demos-from", str(demo_file),
                            "--human", "keyboard", "--human-speed", "4", "--steps", "100", "--learning-starts", "1000",
                            "--checkpoint-every", "1", "--num-qs", "2", "--hidden", "16", "--batch-size", "16",
                            "--eval-trials", "1", "--no-gif", "--out", str(run)], tmp_path)
