@@ -57,6 +57,10 @@ class Settings:
     """axis key taps whose latency is measured"""
     gap: float = 0.33
     """seconds between taps (not a multiple of the 0.1 s control step, so taps land all over a step)"""
+    learning_starts: int = 100
+    """online steps before the first update (more than --steps: no updates, the floor of the machine)"""
+    num_qs: int = 10
+    """critics (10: RLPD's default with state; 2: the official HIL-SERL code's)"""
     seed: int = 0
     """training seed"""
     out: str = "bench_teleop.json"
@@ -131,7 +135,7 @@ def main(argv=None):
                             description=__doc__.split("\n")[0])
     run_dir = tempfile.mkdtemp(prefix="bench_teleop-")
     cfg = train.TrainConfig(task="insert", obs="state", human="keyboard", steps=s.steps, seed=s.seed,
-                            learning_starts=100, eval_trials=1, gif=False, out=os.path.join(run_dir, "run"))
+                            learning_starts=s.learning_starts, num_qs=s.num_qs, eval_trials=1, gif=False, out=os.path.join(run_dir, "run"))
     log = {"sent": []}
     humans = []
     make_human = train.make_human
