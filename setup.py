@@ -20,8 +20,9 @@ setup(
         "mujoco>=4.0.1,<4.1",
         "pillow>=9.0",
     ],
-    extras_require={"test": ["pytest>=7"],
-                    # the paper's input device, for --human spacemouse (raw HID through hidapi)
+    # gym: the optional Gymnasium adapter (minihil/gym_adapter.py); minihil never imports it.
+    # spacemouse: the paper's input device, for --human spacemouse (raw HID through hidapi).
+    extras_require={"test": ["pytest>=7"], "gym": ["gymnasium>=1.0"],
                     "spacemouse": ["pyspacemouse>=1.0"]},
     setup_requires=["cffi>=1.15"],
     cffi_modules=["minihil/_build_controller.py:ffibuilder"],
