@@ -189,14 +189,20 @@ def test_keyboard_interventions_in_a_training_run(display, recorded, tmp_path):
     demo_file, _, _ = recorded
     run = tmp_path / "run"
     proc = start(display, ["-m", "minihil.train", "--task", "insert", "--obs", "state", "--demos-from", str(demo_file),
-                           "--human", "keyboard", "--human-speed", "4", "--steps", "100", "--learning-starts", "1000",
+                           "--human", "keyboard", "--human-speed", "8", "--steps", "100", "--learning-starts", "1000",
                            "--checkpoint-every", "1", "--num-qs", "2", "--hidden", "16", "--batch-size", "16",
                            "--eval-trials", "1", "--no-gif", "--out", str(run)], tmp_path)
     win = window(display, proc)
+    seen, end = [], time.time() + 60
+    while not (seen and seen[-1].startswith("demos:")):  # the demos are in: the actor starts next
+        if time.time() > end or proc.poll() is not None:
+            pytest.fail("the run did not load its demos:\n" + "".join(seen) + finish(proc))
+        if select.select([proc.stdout], [], [], 1.0)[0]:
+            seen.append(proc.stdout.readline())
     keys(display, win, "Return", "Up", "Up")
-    time.sleep(1.0)
+    time.sleep(0.5)
     keys(display, win, "Return")
-    log = finish(proc)
+    log = "".join(seen) + finish(proc)
     assert proc.returncode == 0, log
     result = json.load(open(run / "eval.json"))
     assert result["demo_transitions"] == 12
