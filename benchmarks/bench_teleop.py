@@ -32,6 +32,8 @@ if not os.environ.get("DISPLAY"):  # before minihil picks MUJOCO_GL: start our o
     _XVFB = subprocess.Popen(["Xvfb", "-displayfd", str(_write), "-screen", "0", "640x480x24", "-nolisten", "tcp"],
                              pass_fds=(_write,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     os.close(_write)
+    import atexit
+    atexit.register(_XVFB.kill)  # also when the benchmark fails
     _text = b""
     while not _text.endswith(b"\n"):
         _text += os.read(_read, 32)
