@@ -21,7 +21,9 @@ setup(
         "pillow>=9.0",
     ],
     # gym: the optional Gymnasium adapter (minihil/gym_adapter.py); minihil never imports it.
-    extras_require={"test": ["pytest>=7"], "gym": ["gymnasium>=1.0"]},
+    # spacemouse: the paper's input device, for --human spacemouse (raw HID through hidapi).
+    extras_require={"test": ["pytest>=7"], "gym": ["gymnasium>=1.0"],
+                    "spacemouse": ["pyspacemouse>=1.0"]},
     setup_requires=["cffi>=1.15"],
     cffi_modules=["minihil/_build_controller.py:ffibuilder"],
 )
