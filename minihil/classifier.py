@@ -405,9 +405,18 @@ def parse_args(argv=None):
                                choices={"task": list(DEFAULT_VIEWS), "augment": ["codes", "pixels", "none"]})
 
 
-def main(argv=None):
-    run(parse_args(argv), argv)
+def main(argv=None) -> int:
+    cfg = parse_args(argv)
+    try:
+        run(cfg, argv)
+    except ValueError as err:
+        print(f"minihil.classifier: {err}", file=sys.stderr, flush=True)
+        return 1
+    except OSError as err:  # an --out folder that does not exist or cannot be written, a full disk
+        print(f"minihil.classifier: {err.strerror or err}: {err.filename or ''}", file=sys.stderr, flush=True)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

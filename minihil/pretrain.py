@@ -157,10 +157,19 @@ def pretrain_loss(net, heads, images, targets, groups_of_batch):
 
 # ----------------------------------------------------------------------------------------------
 
+def parse_channels(text: str) -> tuple:
+    """``--channels "16,32"`` -> (16, 32): two positive whole numbers, or a ValueError naming the flag."""
+    parts = text.split(",")
+    if len(parts) != 2 or not all(p.strip().isdigit() and 1 <= int(p) <= 4096 for p in parts):
+        raise ValueError(f"--channels must be two whole numbers in 1..4096 separated by a comma "
+                         f"(the backbone's two stages, e.g. 16,32), got {text!r}")
+    return tuple(int(p) for p in parts)
+
+
 def run(cfg, argv=None, log=print):
     t0 = time.time()
     rng = np.random.default_rng(cfg.seed)
-    channels = tuple(int(c) for c in cfg.channels.split(","))
+    channels = parse_channels(cfg.channels)
     log(f"pretrain: rendering frames from {', '.join(TASKS)} ({', '.join(CAMERAS)} cameras)")
     data = {task: collect_frames(task, cfg, rng, log) for task in TASKS}
     # Standardise positions per task so both tasks' targets are of order one.
@@ -231,10 +240,18 @@ def parse_args(argv=None):
                                description=__doc__.split("\n\n")[0])
 
 
-def main(argv=None):
+def main(argv=None) -> int:
     cfg = parse_args(argv)
-    run(cfg, argv)
+    try:
+        run(cfg, argv)
+    except ValueError as err:
+        print(f"minihil.pretrain: {err}", file=sys.stderr, flush=True)
+        return 1
+    except OSError as err:  # an --out folder that does not exist or cannot be written, a full disk
+        print(f"minihil.pretrain: {err.strerror or err}: {err.filename or ''}", file=sys.stderr, flush=True)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -138,3 +138,19 @@ def test_field_ranges_are_refused_with_the_flag_named(capsys):
         cli.check(Toy(rate=-0.1))
     with pytest.raises(ValueError, match="--free must be a number"):
         cli.check(Toy(free="x"))
+
+
+def test_classifier_and_pretrain_commands_report_bad_input_without_a_traceback(tmp_path, capsys):
+    # --channels is a string field: checked before any frame is rendered, the flag named
+    assert pretrain.main(["--channels", "abc", "--out", str(tmp_path / "b.npz")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("minihil.pretrain: --channels must be two whole numbers") and "'abc'" in err
+    assert pretrain.main(["--channels", "16,-2", "--out", str(tmp_path / "b.npz")]) == 1
+    assert "--channels" in capsys.readouterr().err
+    assert pretrain.parse_channels("8,16") == (8, 16)
+    # a --hard-policy that is not a run folder: a message, exit code 1, nothing written
+    out = tmp_path / "c.npz"
+    assert classifier.main(["--task", "insert", "--hard-policy", str(tmp_path / "nope"), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("minihil.classifier: ") and "nope" in err and "Traceback" not in err
+    assert not out.exists()
