@@ -15,6 +15,8 @@ import os
 
 import numpy as np
 
+from minihil import npzfile
+
 DEMO_FORMAT = "minihil.demos"
 DEMO_VERSION = 1
 
@@ -63,13 +65,13 @@ def load_demos(path: str, task: str | None = None, action_dim: int | None = None
     what = f"demo file {path}"
     if not os.path.isfile(path):
         raise ValueError(f"{what} does not exist (record one with python -m minihil.teleop)")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
-        meta = json.loads(str(arrays["meta"][0]))
-    except Exception as e:  # BadZipFile, EOFError, KeyError (no meta), JSONDecodeError, pickled object
-        raise ValueError(f"{what} cannot be read ({type(e).__name__}: {e}); it is damaged or not "
-                         f"written by minihil.teleop") from None
+    fix = "it is damaged or not written by minihil.teleop"
+    try:  # headers checked (dtypes, absurd shapes, no pickle) before any array is read
+        arrays = npzfile.read_npz(path, kind="demo file", fix=fix, finite=False,
+                                  expect={"meta": (None, "U"), "action": (None, "f")})
+        meta = json.loads(str(arrays["meta"].reshape(-1)[0]))
+    except ValueError as e:  # damaged zip, no meta, JSONDecodeError, ...
+        raise ValueError(f"{what} cannot be read ({e}); {fix}") from None
     prov = meta.get("demos") if isinstance(meta, dict) else None
     if not isinstance(prov, dict) or prov.get("format") != DEMO_FORMAT:
         raise ValueError(f"{what} is not a minihil demo file (no '{DEMO_FORMAT}' provenance in its "
@@ -82,6 +84,23 @@ def load_demos(path: str, task: str | None = None, action_dim: int | None = None
     if action_dim is not None and prov.get("action_dim") != int(action_dim):
         raise ValueError(f"{what} holds actions of size {prov.get('action_dim')!r}, the env's "
                          f"action has {action_dim} entries")
+    n_actions = len(arrays["action"])
+    if type(prov.get("transitions")) is not int or prov["transitions"] != n_actions or n_actions < 1:
+        raise ValueError(f"{what}: its provenance says {prov.get('transitions')!r} transitions, its "
+                         f"arrays hold {n_actions} actions; {fix}")
+    episode_kinds = {"episode_seed": "iu", "episode_length": "iu", "episode_success": "b"}
+    for name, kinds in episode_kinds.items():
+        a = arrays.get(name)
+        if a is None or a.ndim != 1 or a.dtype.kind not in kinds:
+            raise ValueError(f"{what}: array {name!r} is "
+                             f"{'missing' if a is None else f'{a.dtype} of shape {a.shape}'}, expected "
+                             f"one {'bool' if kinds == 'b' else 'whole number'} per episode; {fix}")
+    seeds = arrays["episode_seed"]
+    if len(seeds) and (seeds.min() < 0 or seeds.max() > np.iinfo(np.int64).max):
+        raise ValueError(f"{what}: episode seeds must be in 0..2^63-1, got {seeds.min()}..{seeds.max()}; {fix}")
+    if prov.get("episodes") != len(arrays["episode_length"]):
+        raise ValueError(f"{what}: its provenance says {prov.get('episodes')!r} episodes, its arrays "
+                         f"hold {len(arrays['episode_length'])}; {fix}")
     try:
         space = env_lib.make(prov["task"], obs="state").observation_space
         buf = ReplayBuffer(max(int(prov["transitions"]), 1), space, int(prov["action_dim"]))

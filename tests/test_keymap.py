@@ -2,6 +2,7 @@
 human's takeovers, the viewer's undo of its own keys, demo files and their replay."""
 import json
 import os
+import re
 
 import mujoco
 import numpy as np
@@ -380,3 +381,31 @@ def test_viewer_without_a_display_says_what_to_do(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(ValueError, match="needs a display and DISPLAY is not set.*Xvfb"):
         teleop.Viewer(E.make("insert"))
+
+
+def test_damaged_demo_provenance_and_episode_arrays_are_refused_by_name(demo_file, tmp_path):
+    path, _ = demo_file
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"][0]))
+
+    def damaged(name, **change):
+        out = tmp_path / f"{name}.npz"
+        np.savez(out, **dict(arrays, **change))
+        return str(out)
+
+    def with_prov(name, **prov):
+        m = dict(meta, demos=dict(meta["demos"], **prov))
+        return damaged(name, meta=np.array([json.dumps(m)]))
+
+    cases = [  # (file, what the message says); before the check: MemoryError, TypeError, bare ValueError
+        (with_prov("huge", transitions=10 ** 12), "provenance says 1000000000000 transitions"),
+        (with_prov("none", transitions=None), "provenance says None transitions"),
+        (with_prov("episodes", episodes=7), "provenance says 7 episodes"),
+        (damaged("text_seeds", episode_seed=np.array(["a", "b"])), "array 'episode_seed' is <U1"),
+        (damaged("negative_seed", episode_seed=np.array([-5, 3])), "episode seeds must be in 0..2^63-1"),
+        (damaged("int_success", episode_success=np.array([2, 0])), "array 'episode_success' is int64"),
+    ]
+    for bad, message in cases:
+        with pytest.raises(ValueError, match=f"demo file {re.escape(bad)}: .*{re.escape(message)}"):
+            demos.load_demos(bad, task="insert", action_dim=6)
