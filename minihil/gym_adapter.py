@@ -121,11 +121,33 @@ class MinihilEnv(gym.Env):
         self.env.close()
 
 
+class _RegisteredEnv(MinihilEnv):
+    """The env of one registered id: its task is the id's, a ``task=`` keyword cannot change it
+    (``gymnasium.make("minihil/Insert-v0", task="flip")`` would otherwise give a flip env)."""
+    TASK = ""
+
+    def __init__(self, render_mode=None, **options):
+        if "task" in options:
+            env_id = next(i for i, t in ENV_IDS.items() if t == self.TASK)
+            raise ValueError(f"{env_id} is the {self.TASK} task; task={options['task']!r} cannot change it "
+                             f"(use the id of the task you want: {', '.join(ENV_IDS)})")
+        super().__init__(self.TASK, render_mode, **options)
+
+
+class FlipEnv(_RegisteredEnv):
+    TASK = "flip"
+
+
+class InsertEnv(_RegisteredEnv):
+    TASK = "insert"
+
+
 def register():
     """Register every id of ENV_IDS with gymnasium (done once, when this module is imported)."""
-    for env_id, task in ENV_IDS.items():
+    for env_id, cls in (("minihil/Flip-v0", FlipEnv), ("minihil/Insert-v0", InsertEnv)):
+        assert ENV_IDS[env_id] == cls.TASK
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="minihil.gym_adapter:MinihilEnv", kwargs={"task": task})
+            gym.register(id=env_id, entry_point=f"minihil.gym_adapter:{cls.__name__}")
 
 
 register()

@@ -73,7 +73,11 @@ def test_bad_arguments_are_minihil_errors():
         gym.make("minihil/Flip-v0", render_mode="human_only")   # gymnasium warns, minihil refuses
     with pytest.raises(TypeError, match="image_size"):
         gym.make("minihil/Flip-v0", obs="pixels", image_size=6.5)
+    with pytest.raises(ValueError, match="minihil/Insert-v0 is the insert task; task='flip' cannot change it"):
+        gym.make("minihil/Insert-v0", task="flip")   # (it used to give a flip env under the insert id)
+    assert gym.make("minihil/Insert-v0").unwrapped.env.task == "insert"
     env = gym.make("minihil/Flip-v0")
+    assert env.unwrapped.env.task == "flip"
     env.reset(seed=0)
     with pytest.raises(ValueError, match="shape"):
         env.unwrapped.step(np.zeros(4))
