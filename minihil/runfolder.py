@@ -126,6 +126,12 @@ def check_new_folder(out, overwrite: bool) -> None:
     """A new run's folder: refused when it is a file, or already holds a run (unless ``overwrite``)."""
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out {out} is a file, not a folder")
+    parent = os.path.dirname(os.path.abspath(out))
+    while parent != os.path.dirname(parent):  # a run inside another's folder (its checkpoint/, say)
+        if os.path.isfile(os.path.join(parent, CONFIG)) and os.path.isdir(os.path.join(parent, CHECKPOINT)):
+            raise ValueError(f"--out {out} is inside the run folder {parent} (it would be lost when that run "
+                             f"checkpoints or is overwritten); choose an --out outside every run folder")
+        parent = os.path.dirname(parent)
     found = holds_run(out) if os.path.isdir(out) else []
     if found and not overwrite:
         raise ValueError(f"--out {out} already holds a run ({', '.join(found)}); continue it with "

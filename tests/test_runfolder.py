@@ -251,6 +251,11 @@ def test_out_into_another_run_is_refused_unless_overwrite(reference, tmp_path, c
     assert json.loads((out / "checkpoint" / "state.json").read_text())["counters"]["env_transitions"] == 100
     assert run(tmp_path / "other" / "notes.txt") == 1
     assert "is a file" in capsys.readouterr().err
+    before = hashes(out)  # a new run inside a run's folder (its checkpoint/ is replaced at each checkpoint)
+    for inside in (out / "checkpoint", out / "checkpoint" / "new", out / "sub"):
+        assert run(inside) == 1
+        assert f"is inside the run folder {out}" in capsys.readouterr().err
+    assert hashes(out) == before and not (out / "sub").exists()
 
 
 def test_resume_refuses_fewer_steps_than_done(reference, tmp_path, capsys):
