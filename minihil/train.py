@@ -158,6 +158,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise ValueError(f"--augment must be one of {', '.join(CHOICES['augment'])}, got {cfg.augment!r}")
     if cfg.augment != "codes" and cfg.obs != "pixels":
         raise ValueError(f"--augment {cfg.augment} crops camera views; it needs --obs pixels")
+    if cfg.algo == "bc" and cfg.demos == 0 and cfg.demos_from is None:
+        raise ValueError("--algo bc learns from the demos alone; it needs --demos >= 1 or --demos-from FILE")
     if cfg.demos_from is not None and not os.path.isfile(cfg.demos_from):
         raise ValueError(f"--demos-from {cfg.demos_from}: no such file (record one with python -m minihil.teleop)")
     pixels = cfg.obs == "pixels"

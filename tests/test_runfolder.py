@@ -337,3 +337,11 @@ def test_absurd_budgets_are_refused_before_allocating(tmp_path, capsys):
     with pytest.raises(ValueError, match="would need 28.7 GiB"):
         train.check_memory(10 ** 6, image, 7, limit=2 ** 30)
     train.check_memory(10 ** 3, image, 7, limit=2 ** 30)  # 30 MiB: fits
+
+
+def test_bc_without_demos_is_refused_before_anything_runs(tmp_path, capsys):
+    # (it used to fail after the run folder was made, with numpy's "need at least one array to concatenate")
+    assert train.main(["--task", "insert", "--obs", "state", "--algo", "bc", "--demos", "0",
+                       "--out", str(tmp_path / "bc")]) == 1
+    assert "--algo bc learns from the demos alone; it needs --demos >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "bc").exists()
