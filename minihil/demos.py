@@ -70,8 +70,8 @@ def load_demos(path: str, task: str | None = None, action_dim: int | None = None
         arrays = npzfile.read_npz(path, kind="demo file", fix=fix, finite=False,
                                   expect={"meta": (None, "U"), "action": (None, "f")})
         meta = json.loads(str(arrays["meta"].reshape(-1)[0]))
-    except ValueError as e:  # damaged zip, no meta, JSONDecodeError, ...
-        raise ValueError(f"{what} cannot be read ({e}); {fix}") from None
+    except (json.JSONDecodeError, IndexError) as e:
+        raise ValueError(f"{what} cannot be read (its 'meta' entry is not one JSON text: {e}); {fix}") from None
     prov = meta.get("demos") if isinstance(meta, dict) else None
     if not isinstance(prov, dict) or prov.get("format") != DEMO_FORMAT:
         raise ValueError(f"{what} is not a minihil demo file (no '{DEMO_FORMAT}' provenance in its "

@@ -282,7 +282,7 @@ def test_bad_demo_files_name_the_file(demo_file, tmp_path):
         demos.load_demos(path, action_dim=3)
     cut = tmp_path / "cut.npz"
     cut.write_bytes(open(path, "rb").read()[:500])
-    with pytest.raises(ValueError, match=f"demo file {cut} cannot be read"):
+    with pytest.raises(ValueError, match=f"demo file {cut}: not a readable .npz file"):
         demos.load_demos(str(cut))
     plain = tmp_path / "plain.npz"   # a replay buffer file without the demo provenance
     ReplayBuffer(4, E.make("insert").observation_space, 6).save(str(plain))
@@ -399,13 +399,15 @@ def test_damaged_demo_provenance_and_episode_arrays_are_refused_by_name(demo_fil
         return damaged(name, meta=np.array([json.dumps(m)]))
 
     cases = [  # (file, what the message says); before the check: MemoryError, TypeError, bare ValueError
+        (damaged("no_json", meta=np.array(["{"])), "cannot be read .its 'meta' entry is not one JSON text"),
+        (damaged("empty_meta", meta=np.array([], "U1")), "cannot be read"),
         (with_prov("huge", transitions=10 ** 12), "provenance says 1000000000000 transitions"),
         (with_prov("none", transitions=None), "provenance says None transitions"),
         (with_prov("episodes", episodes=7), "provenance says 7 episodes"),
         (damaged("text_seeds", episode_seed=np.array(["a", "b"])), "array 'episode_seed' is <U1"),
-        (damaged("negative_seed", episode_seed=np.array([-5, 3])), "episode seeds must be in 0..2^63-1"),
+        (damaged("negative_seed", episode_seed=np.array([-5, 3])), "episode seeds must be in 0..2\\^63-1"),
         (damaged("int_success", episode_success=np.array([2, 0])), "array 'episode_success' is int64"),
     ]
     for bad, message in cases:
-        with pytest.raises(ValueError, match=f"demo file {re.escape(bad)}: .*{re.escape(message)}"):
+        with pytest.raises(ValueError, match=f"demo file {re.escape(bad)}:? .*{message}"):
             demos.load_demos(bad, task="insert", action_dim=6)
