@@ -159,12 +159,3 @@ def replay_demos(env, path: str, keys: list, task: str) -> tuple:
                          "next_obs": {k: np.stack([x[k] for x in o2]) for k in keys},
                          "mask": np.array(m, np.float32), "done": np.array(d, np.float32)})
     return episodes, prov
-
-
-def demo_transitions(path: str) -> int:
-    """How many transitions a demo file holds (from its metadata; 0 when it cannot be read)."""
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return int(json.loads(str(f["meta"][0]))["demos"]["transitions"])
-    except Exception:  # load_demos gives the real error later
-        return 0

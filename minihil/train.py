@@ -430,9 +430,9 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
         return run
     act_dim = env.action_space.shape[0]
     agent_cfg = agent_config(cfg)
-    if cfg.demos_from:
-        from minihil.demos import demo_transitions
-        demo_room = demo_transitions(cfg.demos_from)
+    if cfg.demos_from:  # the whole file checked now, before the run folder is written
+        from minihil.demos import load_demos
+        demo_room = load_demos(cfg.demos_from, task=cfg.task, action_dim=act_dim)[1]["transitions"]
     else:
         demo_room = env.max_steps * cfg.demos
     capacity = cfg.buffer_capacity or (cfg.steps + demo_room + 1000)

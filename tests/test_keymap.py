@@ -325,6 +325,15 @@ def test_train_demos_from_smoke(demo_file, tmp_path):
     assert train.main(bad) == 1
     assert train.main(["--task", "insert", "--obs", "state", "--demos-from", str(tmp_path / "no.npz"),
                        "--out", str(tmp_path / "c")]) == 1
+    # a damaged demo file is refused before the run folder is written (it used to leave a
+    # config.json there, so that the same command, with a good file, needed --overwrite)
+    damaged = tmp_path / "damaged.npz"
+    raw = bytearray(open(path, "rb").read())
+    raw[len(raw) // 2] ^= 0xFF
+    damaged.write_bytes(bytes(raw))
+    assert train.main(["--task", "insert", "--obs", "state", "--demos-from", str(damaged), "--steps", "10",
+                       "--out", str(tmp_path / "d")]) == 1
+    assert not (tmp_path / "d").exists() and not (tmp_path / "b").exists()
 
 
 # ---------------------------------------------------------------------------------------------
