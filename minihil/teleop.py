@@ -25,6 +25,7 @@ import datetime
 import getpass
 import os
 import queue
+import re
 import sys
 import threading
 import time
@@ -72,6 +73,12 @@ class Viewer:
                 # (the viewer's thread would fail to open a window and leave us waiting for it)
                 raise ValueError("the MuJoCo viewer needs a display and DISPLAY is not set; without a "
                                  "screen run under Xvfb: Xvfb :99 & then DISPLAY=:99 MUJOCO_GL=glfw ...")
+            local = re.fullmatch(r":(\d+)(\.\d+)?", os.environ.get("DISPLAY", ""))
+            if local and not os.path.exists(f"/tmp/.X11-unix/X{local.group(1)}"):
+                # (GLFW would fail in MuJoCo's C code, which ends the process with no message)
+                raise ValueError(f"the MuJoCo viewer needs a display, and no X server runs on "
+                                 f"DISPLAY={os.environ['DISPLAY']} (no /tmp/.X11-unix/X{local.group(1)}); "
+                                 f"start one (headless: Xvfb {local.group(0)} &) or set DISPLAY to yours")
             import mujoco.viewer
             launch = mujoco.viewer.launch_passive
         before = set(threading.enumerate())
@@ -322,6 +329,9 @@ def record(cfg: TeleopConfig) -> int:
         raise ValueError(f"--demos must be >= 1, got {cfg.demos}")
     if os.path.exists(cfg.out) and not cfg.append:
         raise ValueError(f"--out {cfg.out} exists; choose another file, or add to it with --append")
+    folder = os.path.dirname(os.path.abspath(cfg.out))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):  # now, not after the person's first demo
+        raise ValueError(f"--out {cfg.out}: its folder {folder} {'cannot be written' if os.path.isdir(folder) else 'does not exist'}")
     env = env_lib.make(cfg.task, obs="state", **({} if cfg.max_steps is None else {"max_steps": cfg.max_steps}))
     axes = keymap.layout(cfg.task, env.action_space.shape[0])
     kept = load_demos(cfg.out, task=cfg.task)[0] if cfg.append and os.path.exists(cfg.out) else []
@@ -399,6 +409,9 @@ def main(argv=None) -> int:
         n = record(cfg)
     except ValueError as err:
         print(f"minihil.teleop: {err}", file=sys.stderr, flush=True)
+        return 1
+    except OSError as err:  # a full disk while saving (the demos kept so far are in --out)
+        print(f"minihil.teleop: {err.strerror or err}: {err.filename or ''}", file=sys.stderr, flush=True)
         return 1
     print(f"{n} demos in {cfg.out}", flush=True)
     return 0

@@ -390,6 +390,10 @@ def test_viewer_without_a_display_says_what_to_do(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(ValueError, match="needs a display and DISPLAY is not set.*Xvfb"):
         teleop.Viewer(E.make("insert"))
+    # a DISPLAY where no X server runs: MuJoCo's GLFW would end the process with no message
+    monkeypatch.setenv("DISPLAY", ":12345")
+    with pytest.raises(ValueError, match="no X server runs on DISPLAY=:12345 .*Xvfb :12345"):
+        teleop.Viewer(E.make("insert"))
 
 
 def test_damaged_demo_provenance_and_episode_arrays_are_refused_by_name(demo_file, tmp_path):
@@ -420,3 +424,12 @@ def test_damaged_demo_provenance_and_episode_arrays_are_refused_by_name(demo_fil
     for bad, message in cases:
         with pytest.raises(ValueError, match=f"demo file {re.escape(bad)}:? .*{message}"):
             demos.load_demos(bad, task="insert", action_dim=6)
+
+
+def test_teleop_refuses_an_out_folder_it_cannot_write_before_the_viewer_opens(monkeypatch, tmp_path, capsys):
+    # (it used to open the viewer and fail with a traceback on saving the person's first demo)
+    monkeypatch.setenv("DISPLAY", ":12345")   # no such display: the viewer must not be reached
+    out = tmp_path / "no_such_folder" / "demos.npz"
+    assert teleop.main(["--task", "insert", "--demos", "1", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert f"--out {out}: its folder {out.parent} does not exist" in err
