@@ -327,6 +327,10 @@ class Policy:
             if set(weights) != set(mine) or any(np.shape(weights[k]) != p.shape for k, p in mine.items()):
                 raise ValueError(f"load_actor_params: the snapshot's {name} weights do not fit this policy "
                                  f"(other sizes or settings?)")
+            ints = sorted(k for k in mine if np.asarray(weights[k]).dtype.kind != "f")
+            if ints:  # a snapshot is always floats: whole numbers mean a damaged file (silently truncated weights)
+                raise ValueError(f"load_actor_params: the snapshot's {name} weights {ints} are not floating-point "
+                                 f"numbers")
         for _, module, weights in pairs:
             module.load_state_dict(weights)
 

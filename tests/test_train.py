@@ -284,6 +284,16 @@ def test_load_policy_acts_like_the_checkpointed_policy(smoke, tmp_path):
         (broken / name).write_bytes(data[: len(data) // 2])
         with pytest.raises(ValueError, match=os.path.basename(name) + ": not a readable"):
             train.load_policy(str(broken))
+    # weights saved as whole numbers (a damaged or hand-made file) would be truncated silently
+    whole = tmp_path / "whole"
+    shutil.copytree(smoke, whole)
+    with np.load(whole / "policy.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    name = next(k for k in arrays if k.endswith(".W"))
+    arrays[name] = arrays[name].astype(np.int32)
+    np.savez(whole / "policy.npz", **arrays)
+    with pytest.raises(ValueError, match=r"are not floating-point numbers"):
+        train.load_policy(str(whole))
 
 
 def test_pixel_crop_option_keeps_images_in_the_buffers_and_crops_them(tmp_path, monkeypatch):
