@@ -412,7 +412,8 @@ class Controller:
         quat = np.asarray(quat, np.float64)
         if pos.shape != (3,) or quat.shape != (4,) or not (np.all(np.isfinite(pos)) and np.all(np.isfinite(quat))):
             raise ValueError(f"set_impedance_target expects finite pos (3,) and quat (4,) w-x-y-z, "
-                             f"got shapes {pos.shape} and {quat.shape}")
+                             f"got pos {pos.tolist() if pos.size <= 8 else pos.shape} and quat "
+                             f"{quat.tolist() if quat.size <= 8 else quat.shape}")
         if np.any(np.abs(pos) > MAX_POSITION):
             raise ValueError(f"set_impedance_target: |pos| must be <= {MAX_POSITION} m, got {pos}")
         quat = se3.quat_normalize(quat)  # may raise: write nothing before this

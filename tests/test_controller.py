@@ -470,3 +470,12 @@ def test_c_refuses_to_write_a_non_finite_torque():
                                  ptr(ffi, zeros), ptr(ffi, posture), 1e-2, ptr(ffi, np.zeros(n)))
     assert rc == 0   # the check is not always on
     assert "NaN or inf" in C.MH_RUN_ERRORS[-5]
+
+
+def test_a_non_finite_target_is_refused_with_its_values_shown():
+    # (the message used to show only the shapes, which were right: (3,) and (4,))
+    from minihil import env as E
+    env = E.make("insert")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"got pos \[nan, 0.0, 0.0\] and quat \[1.0, 0.0, 0.0, inf\]"):
+        env.controller.set_impedance_target([np.nan, 0, 0], [1, 0, 0, np.inf])
