@@ -26,8 +26,9 @@ DEADZONE = 0.1
 
 def deadzone(u, dz: float = DEADZONE):
     """Dead zone with rescaling: 0 inside ``|u| <= dz``, then linear up to 1 at ``|u| = 1``.
-    ``u``: array of any shape in [-1, 1] -> same shape."""
-    u = np.clip(np.asarray(u, np.float64), -1.0, 1.0)
+    ``u``: array of any shape in [-1, 1] -> same shape (NaN, a reading the driver could not
+    make, -> 0: the axis rests, rather than a NaN action that the env would refuse mid-run)."""
+    u = np.clip(np.nan_to_num(np.asarray(u, np.float64), nan=0.0), -1.0, 1.0)
     return np.sign(u) * np.maximum(np.abs(u) - dz, 0.0) / (1.0 - dz)
 
 

@@ -114,6 +114,9 @@ def test_spacemouse_maps_recorded_states():
     assert grip[6] == 1.0 and np.all(grip[:6] == 0.0)
     edges = [spacemouse.button_edges(a["buttons"], b["buttons"]) for a, b in zip(RECORDED, RECORDED[1:])]
     assert edges == [[0], [], [1]]
+    # a reading with NaN axes (a driver glitch): those axes rest, the action stays finite
+    glitch = dict(RECORDED[1], x=float("nan"), yaw=float("nan"))
+    np.testing.assert_array_equal(spacemouse.device_action(glitch, axes), np.zeros(6, np.float32))
 
 
 class FakeDevice:
