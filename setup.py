@@ -11,7 +11,7 @@ setup(
     description="A small, readable reference implementation of HIL-SERL (Luo et al. 2024)",
     python_requires=">=3.10",
     packages=find_packages(include=["minihil", "minihil.*"]),
-    package_data={"minihil": ["controller.c", "controller.h", "weights/*.npz"]},
+    package_data={"minihil": ["controller.c", "controller.h", "kernels.c", "kernels.h", "weights/*.npz"]},
     install_requires=[
         "numpy>=1.24",
         "cffi>=1.15",
@@ -22,5 +22,5 @@ setup(
     ],
     extras_require={"test": ["pytest>=7"]},
     setup_requires=["cffi>=1.15"],
-    cffi_modules=["minihil/_build_controller.py:ffibuilder"],
+    cffi_modules=["minihil/_build_controller.py:ffibuilder", "minihil/_build_controller.py:kernels_builder"],
 )

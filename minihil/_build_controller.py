@@ -1,4 +1,5 @@
-"""cffi (API mode) builder of ``minihil._controller`` from minihil/controller.c.
+"""cffi (API mode) builders of ``minihil._controller`` (minihil/controller.c) and of
+``minihil._kernels`` (minihil/kernels.c, the learner's LayerNorm and Adam loops).
 
 Run by setuptools at install time (``cffi_modules`` in setup.py): ``pip install -e .`` from the
 repository builds ``minihil/_controller*.so`` in place. That is the one way to build it (a second
@@ -14,6 +15,13 @@ How it is put together, and why:
   ``RTLD_GLOBAL`` before importing the extension, and checks ``mh_header_version()`` (the
   ``mjVERSION_HEADER`` compiled in) against ``mujoco.mj_version()``, and ``mh_source_hash()``
   against the C files on disk (an editable install whose controller.c was edited must be rebuilt).
+- The learner's kernels are a second, separate module (``kernels_builder``), built by the same
+  install step: they need neither MuJoCo nor its library, so that the autodiff engine (layer 0)
+  can load them without loading MuJoCo. ``-fopenmp-simd`` lets the compiler vectorise the row
+  sums (``#pragma omp simd reduction``) without ``-ffast-math``'s license to reorder everything
+  else; no OpenMP runtime is linked. ``-fno-math-errno`` lets ``sqrtf`` be one vector
+  instruction (it never sees a negative number here). ``minihil.autodiff`` falls back to its NumPy reference when
+  the module is missing or was built from other sources.
 """
 import hashlib
 import os
@@ -40,11 +48,11 @@ int mh_run(const mjModel* m, mjData* d, int site, int n_arm, int mode, int n_sub
 """
 
 
-def source_hash(folder: str = HERE) -> str:
-    """sha256 of controller.c and controller.h: compiled into the extension, and compared at
-    import with the files on disk, so an edited C file is never silently ignored."""
+def source_hash(folder: str = HERE, names=("controller.h", "controller.c")) -> str:
+    """sha256 of controller.c and controller.h (or of ``names``): compiled into the extension, and
+    compared at import with the files on disk, so an edited C file is never silently ignored."""
     h = hashlib.sha256()
-    for name in ("controller.h", "controller.c"):
+    for name in names:
         with open(os.path.join(folder, name), "rb") as f:
             h.update(f.read())
     return h.hexdigest()
@@ -74,4 +82,31 @@ ffibuilder.set_source(
     extra_compile_args=["-O2", "-std=c99"],
     extra_link_args=_link_args,
     libraries=[] if sys.platform == "win32" else ["m"],  # sqrt, atan2
+)
+
+KERNELS_CDEF = """
+void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
+                           const float* gamma, const float* beta, float eps, float* xhat,
+                           float* rstd, float* z);
+void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const float* g,
+                            const float* y, const float* xhat, const float* rstd,
+                            const float* gamma, float* dx, float* dgamma, float* dbeta,
+                            float* dbias);
+void mh_adam_step(long lo, long hi, float* w, const float* g, float* m, float* v, float k1,
+                  float k2, double c2, float eps, float neg_lr1);
+void mh_polyak(long lo, long hi, float* target, const float* source, float keep, float tau);
+const char* mh_kernels_source_hash(void);
+"""
+KERNEL_SOURCES = ("kernels.h", "kernels.c")
+
+kernels_builder = FFI()
+kernels_builder.cdef(KERNELS_CDEF)
+kernels_builder.set_source(
+    "minihil._kernels",
+    '#include "kernels.h"\n'
+    f'const char* mh_kernels_source_hash(void) {{ return "{source_hash(names=KERNEL_SOURCES)}"; }}\n',
+    sources=[os.path.relpath(os.path.join(HERE, "kernels.c"))],
+    include_dirs=[HERE],
+    extra_compile_args=["-O3", "-std=c99", "-fopenmp-simd", "-fno-math-errno"] if sys.platform != "win32" else ["/O2"],
+    libraries=[] if sys.platform == "win32" else ["m"],  # sqrtf
 )

@@ -29,6 +29,7 @@ import threading
 
 import numpy as np
 
+from minihil import kernels  # the C loops of layer_norm (minihil/kernels.c)
 from minihil.optim import split_work  # cuts big elementwise work over two threads
 
 # Whether ops record a graph. Per thread, so that an actor thread acting under no_grad() cannot
@@ -677,6 +678,132 @@ def einsum(subscripts, *operands):
 
 # ================================ normalisation and losses ======================================
 
+def _layer_norm_rows_numpy(rows, g3, b3, eps, xhat, rstd, z, lo, hi):
+    """NumPy reference of the LayerNorm forward (kernels.c's mh_layer_norm_forward) on rows
+    lo:hi of every member. rows, xhat, z: (E, R, D); g3, b3: (E, 1, D); rstd: (E, R, 1).
+    Writes xhat = (x - mean) / sqrt(var + eps), rstd = 1 / sqrt(var + eps), z = g3 * xhat + b3."""
+    D = rows.shape[-1]
+    r, xh, sd, zr = rows[:, lo:hi], xhat[:, lo:hi], rstd[:, lo:hi], z[:, lo:hi]
+    np.einsum("erd->er", r, out=sd[..., 0])
+    sd *= 1.0 / D  # the row means, for now
+    np.subtract(r, sd, out=xh)
+    np.einsum("erd,erd->er", xh, xh, out=sd[..., 0])
+    sd *= 1.0 / D
+    sd += eps
+    np.sqrt(sd, out=sd)
+    np.divide(1.0, sd, out=sd)  # 1 / sqrt(var + eps)
+    xh *= sd
+    np.multiply(xh, g3, out=zr)
+    zr += b3
+
+
+def _layer_norm_grad_rows_numpy(g, y, xhat, rstd, g3, activation, dx, lo, hi):
+    """NumPy reference of the LayerNorm backward's dx (kernels.c's mh_layer_norm_backward) on
+    rows lo:hi. g, y, xhat, dx: (E, R, D); rstd: (E, R, 1); g3: (E, 1, D). With gz = g * act'(z)
+    and gh = gz * gamma:  dx = (gh - mean(gh) - xhat * mean(gh * xhat)) * rstd."""
+    D = xhat.shape[-1]
+    xh, d = xhat[:, lo:hi], dx[:, lo:hi]
+    gh = _activation_grad(g[:, lo:hi], y[:, lo:hi], activation)  # a fresh array (E, r, D)
+    gh *= g3
+    a = np.einsum("erd->er", gh)[..., None] * (1.0 / D)  # mean(gh)
+    b = np.einsum("erd,erd->er", gh, xh)[..., None] * (1.0 / D)  # mean(gh * xhat)
+    np.multiply(xh, b, out=d)
+    np.subtract(gh, d, out=d)
+    d -= a
+    d *= rstd[:, lo:hi]
+
+
+def _activation_grad(g, y, activation):
+    """gz = g * act'(z) from the activation's output y, as a fresh array (g is not modified)."""
+    if activation == "tanh":
+        d = np.multiply(y, y)
+        np.subtract(1.0, d, out=d)  # tanh' = 1 - y^2
+        d *= g
+        return d
+    if activation == "relu":
+        return np.multiply(g, y > 0)
+    return g.copy()
+
+
+_ACT_CODES = {None: 0, "tanh": 1, "relu": 2}  # kernels.c's act argument
+
+
+def _norm_rows(name, h, gamma, beta, activation):
+    """h (..., D) as rows (E, R, D) for gamma, beta of shape (D,) (E = 1) or (E, 1, D) (h (E, B, D))."""
+    D = h.shape[-1]
+    if activation not in _ACT_CODES:
+        raise ValueError(f"{name}: activation must be None, 'tanh' or 'relu', got {activation!r}")
+    if gamma.ndim == 1 and gamma.shape == (D,):
+        rows = h.reshape(1, -1, D)  # (1, R, D): every row shares one gamma
+    elif gamma.ndim == 3 and h.ndim == 3 and gamma.shape == (h.shape[0], 1, D):
+        rows = h
+    else:
+        raise ValueError(f"{name}: input shape {h.shape} and scale shape {gamma.shape} do not fit; "
+                         f"expected (..., D) with (D,), or (E, B, D) with (E, 1, D)")
+    if beta.shape != gamma.shape:
+        raise ValueError(f"{name}: shift shape {beta.shape} differs from scale shape {gamma.shape}")
+    return rows
+
+
+def _layer_norm_forward(rows, bias, g3, b3, eps, activation, keep_xhat):
+    """The forward shared by layer_norm and linear_layer_norm. rows: (E, R, D); bias: (E, 1, D)
+    or None, added to rows IN PLACE first (only a node's own fresh array may be passed with a
+    bias); g3, b3: (E, 1, D). Returns y = act(g3 * xhat + b3) (E, R, D), xhat (E, R, D) (None
+    when not keep_xhat on the C path), rstd (E, R, 1), and whether the C loops ran."""
+    E, R, D = rows.shape
+    use_c = kernels.available() and kernels.fits(rows, bias, g3, b3)
+    y = np.empty_like(rows)
+    xhat = np.empty_like(rows) if keep_xhat or not use_c else None
+    rstd = np.empty((E, R, 1), rows.dtype)  # 1 / sqrt(var + eps)
+
+    def forward_rows(lo, hi):  # flat rows lo:hi of the (E * R) rows
+        if use_c:
+            kernels.lib().mh_layer_norm_forward(R, D, lo, hi, *map(kernels.ptr, (rows, bias, g3, b3)), eps,
+                                                kernels.ptr(xhat), kernels.ptr(rstd), kernels.ptr(y))
+        else:  # the reference: whole members when E > 1, rows when E == 1
+            m = slice(lo // R, hi // R) if E > 1 else slice(None)
+            r = slice(0, R) if E > 1 else slice(lo, hi)
+            if bias is not None:
+                rows[m, r] += bias[m]
+            _layer_norm_rows_numpy(rows[m], g3[m], b3[m], eps, xhat[m], rstd[m], y[m], r.start, r.stop)
+        z = y.reshape(-1, D)[lo:hi]
+        if activation == "tanh":
+            np.tanh(z, out=z)
+        elif activation == "relu":
+            np.maximum(z, 0, out=z)
+    step = 1 if E == 1 or use_c else R  # the reference splits members, not rows, when E > 1
+    split_work(lambda lo, hi: forward_rows(lo * step, hi * step), E * R // step, rows.size)
+    return y, xhat, rstd, use_c
+
+
+def _layer_norm_backward(g, y, xhat, rstd, g3, activation, use_c, need_x, need_gamma, need_bias):
+    """Gradients of _layer_norm_forward's inputs from g = dL/dy (E, R, D): returns dx (E, R, D)
+    (the gradient of rows, and of the linear layer's output), dgamma, dbeta, dbias (E, D); each
+    None when not needed (dbias needs need_x)."""
+    E, R, D = y.shape
+    if use_c and g.dtype == np.float32:
+        g = np.ascontiguousarray(g)  # e.g. a broadcast gradient from a sum
+    dx = np.empty(y.shape, np.result_type(g, y)) if need_x else None
+    if use_c and kernels.fits(g):
+        dg = np.zeros((E, D), np.float32) if need_gamma else None
+        db = np.zeros((E, D), np.float32) if need_gamma else None
+        dbias = np.zeros((E, D), np.float32) if need_bias and need_x else None
+
+        def members(lo, hi):  # each thread owns whole members (it adds into their rows of dg, db)
+            kernels.lib().mh_layer_norm_backward(
+                R, D, lo, hi, _ACT_CODES[activation], *map(kernels.ptr, (g, y, xhat, rstd, g3, dx, dg, db, dbias)))
+        split_work(members, E, y.size)
+        return dx, dg, db, dbias
+    gz = _activation_grad(g, y, activation) if activation is not None else g
+    dg = np.einsum("erd,erd->ed", gz, xhat) if need_gamma else None
+    db = np.einsum("erd->ed", gz) if need_gamma else None
+    if need_x:
+        split_work(lambda lo, hi: _layer_norm_grad_rows_numpy(g, y, xhat, rstd, g3, activation, dx, lo, hi),
+                   R, y.size)
+    dbias = np.einsum("erd->ed", dx) if need_bias and need_x else None
+    return dx, dg, db, dbias
+
+
 def layer_norm(x, gamma, beta, eps=1e-5, activation=None):
     """Normalise over the last axis, scale and shift, then (optionally) tanh or relu: one node
     with its analytic backward. x: (..., D) with gamma, beta: (D,) shared; or x: (E, B, D) with
@@ -686,88 +813,74 @@ def layer_norm(x, gamma, beta, eps=1e-5, activation=None):
     Backward (per row, with gz = g * act'(z) and gh = gz * gamma):
         dgamma = sum_rows gz * xhat,  dbeta = sum_rows gz,
         dx = (gh - mean(gh) - xhat * mean(gh * xhat)) / sqrt(var + eps)
-    Why fused: every (E, B, D) array this node allocates is fresh memory, and on this machine the
-    page faults of fresh memory cost as much as the arithmetic (a separate tanh node measured
-    about 1.6x slower for the pair). Row sums go through einsum (one read, no temporary), and
-    the rows are split over two threads."""
+    Why fused: every (E, B, D) array this node allocates is fresh memory, and each NumPy pass
+    over it is a trip through memory (a separate tanh node measured about 1.6x slower for the
+    pair). For float32 the row loops run in C (minihil/kernels.c: each row is read into cache
+    once, about 3x faster than the NumPy passes), otherwise (float64 as in gradcheck, or
+    MINIHIL_KERNELS=numpy) in the NumPy reference above; tanh is NumPy's either way. Work is
+    split over two threads (rows forward, ensemble members backward)."""
     x = _tensor(x)
-    D = x.shape[-1]
-    if activation not in (None, "tanh", "relu"):
-        raise ValueError(f"layer_norm: activation must be None, 'tanh' or 'relu', got {activation!r}")
-    if gamma.ndim == 1 and gamma.shape == (D,):
-        rows = x.data.reshape(1, -1, D)  # (1, R, D): every row shares one gamma
-    elif gamma.ndim == 3 and x.ndim == 3 and gamma.shape == (x.shape[0], 1, D):
-        rows = x.data
-    else:
-        raise ValueError(f"layer_norm: input shape {x.shape} and scale shape {gamma.shape} do not fit; "
-                         f"expected (..., D) with (D,), or (E, B, D) with (E, 1, D)")
-    if beta.shape != gamma.shape:
-        raise ValueError(f"layer_norm: shift shape {beta.shape} differs from scale shape {gamma.shape}")
+    rows = _norm_rows("layer_norm", x.data, gamma, beta, activation)
+    D = rows.shape[-1]
     g3, b3 = gamma.data.reshape(-1, 1, D), beta.data.reshape(-1, 1, D)
-    xhat, y = np.empty_like(rows), np.empty_like(rows)  # (E, R, D)
-    rstd = np.empty(rows.shape[:2] + (1,), rows.dtype)  # (E, R, 1)
-
-    def forward_rows(lo, hi):  # rows lo:hi of every member (the work is split over two threads)
-        r, xh, sd, z = rows[:, lo:hi], xhat[:, lo:hi], rstd[:, lo:hi], y[:, lo:hi]
-        np.einsum("erd->er", r, out=sd[..., 0])
-        sd *= 1.0 / D  # the row means, for now
-        np.subtract(r, sd, out=xh)
-        np.einsum("erd,erd->er", xh, xh, out=sd[..., 0])
-        sd *= 1.0 / D
-        sd += eps
-        np.sqrt(sd, out=sd)
-        np.divide(1.0, sd, out=sd)  # 1 / sqrt(var + eps)
-        xh *= sd
-        np.multiply(xh, g3, out=z)
-        z += b3
-        if activation == "tanh":
-            np.tanh(z, out=z)
-        elif activation == "relu":
-            np.maximum(z, 0, out=z)
-    split_work(forward_rows, rows.shape[1], rows.size)
+    graph = _grad_enabled() and (x.requires_grad or gamma.requires_grad or beta.requires_grad)
+    y, xhat, rstd, use_c = _layer_norm_forward(rows, None, g3, b3, eps, activation, keep_xhat=graph)
     need_x, need_gamma, need_beta = x.requires_grad, gamma.requires_grad, beta.requires_grad
 
     def backward(g):
-        g = g.reshape(xhat.shape)
-        if activation is not None:  # gz = g * act'(z), a fresh array this node may reuse
-            gz = np.empty(xhat.shape, np.result_type(g, y))
-
-            def activation_rows(lo, hi):
-                d, yr = gz[:, lo:hi], y[:, lo:hi]
-                if activation == "tanh":
-                    np.multiply(yr, yr, out=d)
-                    np.subtract(1.0, d, out=d)  # tanh' = 1 - y^2
-                    d *= g[:, lo:hi]
-                else:
-                    np.multiply(g[:, lo:hi], yr > 0, out=d)
-            split_work(activation_rows, xhat.shape[1], xhat.size)
-        else:
-            gz = g
+        dx, dg, db, _ = _layer_norm_backward(g.reshape(rows.shape), y, xhat, rstd, g3, activation, use_c,
+                                             need_x, need_gamma or need_beta, False)
         if need_gamma:
-            _set_or_add(gamma, lambda out: np.einsum("erd,erd->ed", gz, xhat, casting="same_kind",
-                                                     out=None if out is None else out.reshape(-1, D)))
+            gamma._accum(dg.reshape(gamma.shape))
         if need_beta:
-            _set_or_add(beta, lambda out: np.einsum("erd->ed", gz, casting="same_kind",
-                                                    out=None if out is None else out.reshape(-1, D)))
+            beta._accum(db.reshape(beta.shape))
         if need_x:
-            dx = np.empty(xhat.shape, np.result_type(gz, xhat))
-
-            def backward_rows(lo, hi):
-                xh, d = xhat[:, lo:hi], dx[:, lo:hi]
-                if gz is g:  # the upstream gradient: never modified in place
-                    gh = g[:, lo:hi] * g3  # (E, r, D)
-                else:
-                    gh = gz[:, lo:hi]
-                    gh *= g3
-                a = np.einsum("erd->er", gh)[..., None] * (1.0 / D)  # mean(gh)
-                b = np.einsum("erd,erd->er", gh, xh)[..., None] * (1.0 / D)  # mean(gh * xhat)
-                np.multiply(xh, b, out=d)
-                np.subtract(gh, d, out=d)
-                d -= a
-                d *= rstd[:, lo:hi]
-            split_work(backward_rows, xhat.shape[1], xhat.size)
             x._accum(dx.reshape(x.shape))
     return Tensor._make(y.reshape(x.shape), (x, gamma, beta), backward)
+
+
+def linear_layer_norm(x, W, b, gamma, beta, eps=1e-5, activation=None):
+    """layer_norm(linear(x, W, b), gamma, beta, eps, activation) as one node: a hidden layer of
+    the critics and the actor (HIL-SERL's Linear -> LayerNorm -> tanh). Shapes as for linear and
+    layer_norm: x (B, in) or (E, B, in), W (in, D) or (E, in, D), b and gamma, beta (D,) or
+    (E, 1, D); returns (B, D) or (E, B, D).
+
+    Why fused: the bias is added inside the LayerNorm's first pass over each row and its
+    gradient summed in the backward's last, instead of two more passes over (E, B, D) and two
+    more nodes; h = x @ W is a fresh array that nothing else sees, so it is normalised in place.
+    Backward: dh from the LayerNorm backward (see layer_norm), db = sum_rows dh, then
+    dW = x^T dh and dx = dh W^T as in linear. tests/test_autodiff.py holds it against the
+    composition of the three unfused nodes and against finite differences."""
+    x = _tensor(x)
+    _check_matmul("linear_layer_norm", x, W)
+    if x.ndim == 3 and W.ndim == 3 and x.shape[0] != W.shape[0]:
+        raise ValueError(f"linear_layer_norm: input shape {x.shape} has {x.shape[0]} members, "
+                         f"weights {W.shape} have {W.shape[0]}")
+    h = _bmm(x.data, W.data)  # (B, D) or (E, B, D), fresh
+    rows = _norm_rows("linear_layer_norm", h, gamma, beta, activation)
+    D = rows.shape[-1]
+    if b is not None and b.shape != gamma.shape:
+        raise ValueError(f"linear_layer_norm: bias shape {b.shape} differs from scale shape {gamma.shape}")
+    g3, b3 = gamma.data.reshape(-1, 1, D), beta.data.reshape(-1, 1, D)
+    bias = None if b is None else b.data.reshape(-1, 1, D)
+    params = (W, gamma, beta) + (() if b is None else (b,))
+    graph = _grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params))
+    y, xhat, rstd, use_c = _layer_norm_forward(rows, bias, g3, b3, eps, activation, keep_xhat=graph)
+    need_x, need_W, need_b = x.requires_grad, W.requires_grad, b is not None and b.requires_grad
+    need_gamma, need_beta = gamma.requires_grad, beta.requires_grad
+
+    def backward(g):
+        dh, dg, db, dbias = _layer_norm_backward(g.reshape(rows.shape), y, xhat, rstd, g3, activation, use_c,
+                                                 need_x or need_W or need_b, need_gamma or need_beta, need_b)
+        if need_gamma:
+            gamma._accum(dg.reshape(gamma.shape))
+        if need_beta:
+            beta._accum(db.reshape(beta.shape))
+        if need_b:
+            b._accum(dbias.reshape(b.shape))
+        if need_x or need_W:
+            _matmul_backward(dh.reshape(h.shape), x, W, need_x, need_W)
+    return Tensor._make(y.reshape(h.shape), (x, W, gamma, beta) + (() if b is None else (b,)), backward)
 
 
 def log_softmax(x, axis=-1):

@@ -20,7 +20,8 @@ import numpy as np
 # The engine and the optimizer, re-exported so that nn.X keeps working for every name (see above).
 from minihil.autodiff import (  # noqa: F401
     GradcheckError, Parameter, Tensor, abs_, add, avg_pool2d, bce_with_logits, clip, concat, conv2d,
-    div, einsum, exp, gather, getitem, gradcheck, group_norm, layer_norm, linear, log, log_softmax,
+    div, einsum, exp, gather, getitem, gradcheck, group_norm, layer_norm, linear, linear_layer_norm, log,
+    log_softmax,
     matmul, max_pool2d, maximum, mean, minimum, mul, no_grad, power, relu, reshape, sigmoid,
     softplus, sqrt, square, stack, sub, sum_, tanh, transpose)
 from minihil.optim import Adam, pack_parameters, polyak_update, split_work  # noqa: F401
@@ -112,10 +113,13 @@ class EnsembleLinear(Module):
         self.W = Parameter(_uniform(rng, in_f, (E, in_f, out_f)))
         self.b = Parameter(_uniform(rng, in_f, (E, 1, out_f))) if bias else None
 
-    def forward(self, x):
+    def check_input(self, x):
         if x.ndim == 3 and x.shape[0] != self.E:
             raise ValueError(f"EnsembleLinear: input shape {x.shape} has {x.shape[0]} members, "
                              f"expected {self.E}")
+
+    def forward(self, x):
+        self.check_input(x)
         return linear(x, self.W, self.b)
 
 
@@ -184,13 +188,20 @@ class MLP(Module):
     def _norm(self, h):
         return LayerNorm(h)
 
+    fused = True
+    """Hidden layers as one linear_layer_norm node each (same math); False: the plain composition
+    Linear -> LayerNorm -> activation of three nodes (the reference the tests compare with)."""
+
     def forward(self, x):
         for k, layer in enumerate(self.layers[:-1]):
+            if self.norms and self.activation in ("tanh", "relu") and self.fused:
+                if isinstance(layer, EnsembleLinear):
+                    layer.check_input(x)
+                norm = self.norms[k]  # Linear, LayerNorm and activation as one fused node
+                x = linear_layer_norm(x, layer.W, layer.b, norm.gamma, norm.beta, norm.eps, self.activation)
+                continue
             x = layer(x)
-            if self.norms and self.activation in ("tanh", "relu"):
-                norm = self.norms[k]  # LayerNorm and activation as one fused node (same math)
-                x = layer_norm(x, norm.gamma, norm.beta, norm.eps, activation=self.activation)
-            elif self.norms:
+            if self.norms:
                 x = self.act(self.norms[k](x))
             else:
                 x = self.act(x)

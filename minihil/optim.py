@@ -11,10 +11,14 @@ the optimizer.
 This file knows nothing about the autodiff: parameters are objects with ``.data`` (ndarray),
 ``._gbuf`` (ndarray of the same shape), ``._has_grad`` (bool) and ``.name``.
 """
+import ctypes
 import os
+import sys
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+
+from minihil import kernels  # the C loop of the Adam step (minihil/kernels.c)
 
 # ------------------------------------------------------------------ two cores for vector work
 # NumPy runs elementwise operations on one core (BLAS uses all of them for matmuls). NumPy
@@ -31,6 +35,33 @@ def _forget_pool_after_fork():
 
 
 os.register_at_fork(after_in_child=_forget_pool_after_fork)
+
+
+# ------------------------------------------------------------------ keep freed memory for reuse
+# Every op returns a fresh array, and a 10-critic update makes and frees hundreds of (10, 256, 256)
+# float32 arrays (2.6 MB each). glibc's malloc hands memory above its trim threshold back to the
+# kernel, and the next array of that size is page-faulted in again, zeroed page by page: measured
+# here, 20,800 page faults and 37 ms of system time per 10-critic update (a third of it). Raising
+# the trim threshold to 256 MB (and fixing the mmap threshold at its 32 MB maximum, so that such
+# arrays come from the reusable heap) keeps the freed memory for the next array: no faults, at the
+# price of up to 256 MB held by the process. glibc only; MINIHIL_MALLOC=default leaves malloc alone.
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt parameters (glibc's malloc.h)
+
+
+def retain_freed_memory(trim_bytes=256 << 20, mmap_bytes=32 << 20):
+    """Ask glibc's malloc to keep up to trim_bytes of freed memory (see above). Returns True when
+    it took the settings, False elsewhere (musl, macOS, Windows: nothing is changed)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, mmap_bytes)) and bool(mallopt(M_TRIM_THRESHOLD, trim_bytes))
+
+
+if os.environ.get("MINIHIL_MALLOC", "retain") != "default":
+    retain_freed_memory()
 
 
 def split_work(fn, n, size=None):
@@ -77,6 +108,25 @@ def pack_parameters(params):
     return unique, data, grad
 
 
+def adam_step_numpy(w, g, m, v, tmp, k1, k2, c2, eps, neg_lr1):
+    """The NumPy reference of one Adam step (kernels.c's mh_adam_step), in place on flat arrays:
+    m += k1 (g - m);  v += k2 (g^2 - v);  w += m / (sqrt(v) c2 + eps) * neg_lr1, with
+    k1 = 1 - b1, k2 = 1 - b2, c2 = 1 / sqrt(1 - b2^t), neg_lr1 = -lr / (1 - b1^t). tmp: scratch."""
+    np.subtract(g, m, out=tmp)          # m += (1 - b1) (g - m)
+    tmp *= k1
+    m += tmp
+    np.multiply(g, g, out=tmp)          # v += (1 - b2) (g^2 - v)
+    tmp -= v
+    tmp *= k2
+    v += tmp
+    np.sqrt(v, out=tmp)                 # tmp = sqrt(v_hat) + eps
+    tmp *= c2
+    tmp += eps
+    np.divide(m, tmp, out=tmp)          # tmp = m / (sqrt(v_hat) + eps)
+    tmp *= neg_lr1
+    w += tmp
+
+
 class Adam:
     """Adam with bias correction:  m = b1 m + (1-b1) g;  v = b2 v + (1-b2) g^2;
     w -= lr * (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps).
@@ -116,21 +166,15 @@ class Adam:
         split_work(self._step_slice, self._data.size)
 
     def _step_slice(self, lo, hi):
-        """The Adam update of elements lo:hi of the flat buffers, in place."""
-        g, m, v, w, tmp = (a[lo:hi] for a in (self._grad, self.m, self.v, self._data, self._tmp))
-        np.subtract(g, m, out=tmp)          # m += (1 - b1) (g - m)
-        tmp *= 1 - self.b1
-        m += tmp
-        np.multiply(g, g, out=tmp)          # v += (1 - b2) (g^2 - v)
-        tmp -= v
-        tmp *= 1 - self.b2
-        v += tmp
-        np.sqrt(v, out=tmp)                 # tmp = sqrt(v_hat) + eps
-        tmp *= 1 / np.sqrt(1 - self.b2 ** self.t)
-        tmp += self.eps
-        np.divide(m, tmp, out=tmp)          # tmp = m / (sqrt(v_hat) + eps)
-        tmp *= -self.lr / (1 - self.b1 ** self.t)
-        w += tmp
+        """The Adam update of elements lo:hi of the flat buffers, in place (C for float32)."""
+        k1, k2 = 1 - self.b1, 1 - self.b2
+        c2, neg_lr1 = 1 / np.sqrt(1 - self.b2 ** self.t), -self.lr / (1 - self.b1 ** self.t)
+        if kernels.available() and self._data.dtype == np.float32:
+            kernels.lib().mh_adam_step(lo, hi, *map(kernels.ptr, (self._data, self._grad, self.m, self.v)),
+                                       k1, k2, c2, self.eps, neg_lr1)
+        else:
+            adam_step_numpy(*(a[lo:hi] for a in (self._data, self._grad, self.m, self.v, self._tmp)),
+                            k1, k2, c2, self.eps, neg_lr1)
 
     def state_dict(self):
         """Adam's moments and step count, e.g. for checkpoints: dict of arrays."""
@@ -143,9 +187,31 @@ class Adam:
         self.m[...], self.v[...], self.t = state["m"], state["v"], int(state["t"])
 
 
+def flat_span(params):
+    """The 1-D array that params' data fill exactly, one after the other in one buffer (as
+    pack_parameters lays them out), or None when they do not. params: list of parameters."""
+    if not params:
+        return None
+    base = params[0].data.base
+    if base is None or base.ndim != 1:
+        return None
+    start = (params[0].data.__array_interface__["data"][0] - base.__array_interface__["data"][0]) // base.itemsize
+    offset = start
+    for p in params:
+        d = p.data
+        if d.base is not base or not d.flags.c_contiguous or \
+                d.__array_interface__["data"][0] != base.__array_interface__["data"][0] + offset * base.itemsize:
+            return None
+        offset += d.size
+    return base[start:offset]
+
+
 def polyak_update(target, source, tau):
     """Soft target update  target <- (1 - tau) target + tau source,  in place, per parameter.
-    target, source: Modules with the same parameter names and shapes (or lists of parameters)."""
+    target, source: Modules with the same parameter names and shapes (or lists of parameters).
+    When both sides lie in order in one flat buffer each (e.g. the target was given to
+    pack_parameters, the source to an Adam), it is two vector operations over the whole span,
+    with the same arithmetic per element."""
     if not 0.0 <= tau <= 1.0:
         raise ValueError(f"polyak_update: tau must be in [0, 1], got {tau}")
     t_params = target.named_parameters() if hasattr(target, "named_parameters") else dict(enumerate(target))
@@ -158,5 +224,13 @@ def polyak_update(target, source, tau):
         if t.data.shape != s.data.shape:
             raise ValueError(f"polyak_update: {k} has shape {t.data.shape} in target, "
                              f"{s.data.shape} in source")
-        t.data *= 1.0 - tau
-        t.data += tau * s.data
+    t_flat, s_flat = flat_span(list(t_params.values())), flat_span(list(s_params.values()))
+    pairs = [(t_flat, s_flat)] if t_flat is not None and s_flat is not None and t_flat.dtype == s_flat.dtype \
+        else [(t.data, s_params[k].data) for k, t in t_params.items()]
+    for t, s in pairs:
+        if kernels.available() and kernels.fits(t, s) and t.size >= MIN_PARALLEL_SIZE:
+            split_work(lambda lo, hi: kernels.lib().mh_polyak(lo, hi, kernels.ptr(t), kernels.ptr(s),
+                                                              1.0 - tau, tau), t.size)
+        else:  # the NumPy reference (the C loop does these two lines in one pass)
+            t *= 1.0 - tau
+            t += tau * s

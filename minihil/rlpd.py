@@ -199,13 +199,17 @@ def _ensemble_subset_forward(ensemble, x, members):
         for k, layer in enumerate(ensemble.layers):
             W = nn.Tensor(layer.W.data[members])
             b = None if layer.b is None else nn.Tensor(layer.b.data[members])
-            h = nn.linear(h, W, b)                                          # (M, B, out)
-            if k < len(ensemble.layers) - 1:
-                if ensemble.norms:
-                    norm = ensemble.norms[k]
-                    h = nn.layer_norm(h, nn.Tensor(norm.gamma.data[members]),
-                                      nn.Tensor(norm.beta.data[members]), norm.eps)
-                h = ensemble.act(h)
+            if k < len(ensemble.layers) - 1 and ensemble.norms:
+                norm = ensemble.norms[k]
+                gamma, beta = nn.Tensor(norm.gamma.data[members]), nn.Tensor(norm.beta.data[members])
+                if ensemble.activation in ("tanh", "relu") and ensemble.fused:
+                    h = nn.linear_layer_norm(h, W, b, gamma, beta, norm.eps, ensemble.activation)  # (M, B, out)
+                else:
+                    h = ensemble.act(nn.layer_norm(nn.linear(h, W, b), gamma, beta, norm.eps))
+            else:
+                h = nn.linear(h, W, b)                                      # (M, B, out)
+                if k < len(ensemble.layers) - 1:
+                    h = ensemble.act(h)
         return ensemble.final_act(h)
 
 
@@ -354,6 +358,7 @@ class RLPDAgent(Policy):
         self.target_critic = nn.EnsembleMLP(cfg.num_qs, [self.obs_dim + self.act_dim, *hidden, 1], rng,
                                             layer_norm=cfg.layer_norm, activation=cfg.activation)
         self.target_critic.load_state_dict(self.critic.state_dict())  # targets start equal
+        nn.pack_parameters(self.target_critic.parameters())  # one flat buffer: Polyak is two vector ops
         self.log_alpha = nn.Parameter(np.array([math.log(cfg.init_temperature)], np.float32), name="log_alpha")
         self.target_entropy = -0.5 * self.act_dim if cfg.target_entropy is None else float(cfg.target_entropy)
 

@@ -352,3 +352,33 @@ def test_conv_and_layer_norm_shape_errors_name_the_op_and_shapes():
         ad.conv2d(x, ad.Tensor(np.ones((7, 7, 3, 4))))
     with pytest.raises(ValueError, match=r"layer_norm.*\(2, 6\).*\(5,\)"):
         ad.layer_norm(ad.Tensor(np.ones((2, 6))), ad.Tensor(np.ones(5)), ad.Tensor(np.zeros(5)))
+
+
+@pytest.mark.parametrize("activation", [None, "tanh", "relu"])
+@pytest.mark.parametrize("sx,sw,sg", [((4, 5), (5, 6), (6,)), ((3, 4, 5), (3, 5, 6), (3, 1, 6)),
+                                      ((4, 5), (3, 5, 6), (3, 1, 6))])
+def test_linear_layer_norm_gradcheck_and_matches_the_unfused_composition(sx, sw, sg, activation):
+    x, W, bias, g, b = T(sx, 1), T(sw, 2), T(sg, 3), T(sg, 4, 0.5, 1.5), T(sg, 5)
+    fused_fn = lambda x, W, bias, g, b: ad.linear_layer_norm(x, W, bias, g, b, activation=activation)  # noqa: E731
+    assert ad.gradcheck(fused_fn, [x, W, bias, g, b])
+    act = {"tanh": ad.tanh, "relu": ad.relu, None: lambda v: v}[activation]
+    plain = lambda x, W, bias, g, b: act(ad.layer_norm(ad.linear(x, W, bias), g, b))  # noqa: E731
+    w = np.random.default_rng(0).standard_normal(np.shape(plain(x, W, bias, g, b).data))
+    results = []
+    for fn in (fused_fn, plain):
+        for t in (x, W, bias, g, b):
+            t.grad = None
+        y = fn(x, W, bias, g, b)
+        y.backward(w)
+        results.append([y.data.copy()] + [t.grad.copy() for t in (x, W, bias, g, b)])
+    for a, c in zip(*results):
+        np.testing.assert_allclose(a, c, rtol=1e-10, atol=1e-12)
+
+
+def test_linear_layer_norm_without_bias_and_shape_errors():
+    x, W, g, b = T((4, 5), 1), T((5, 6), 2), T((6,), 4, 0.5, 1.5), T((6,), 5)
+    assert ad.gradcheck(lambda x, W, g, b: ad.linear_layer_norm(x, W, None, g, b, activation="tanh"), [x, W, g, b])
+    with pytest.raises(ValueError, match="members"):
+        ad.linear_layer_norm(T((2, 4, 5), 1), T((3, 5, 6), 2), None, T((3, 1, 6), 3), T((3, 1, 6), 4))
+    with pytest.raises(ValueError, match="bias shape"):
+        ad.linear_layer_norm(x, W, T((7,), 3), g, b)

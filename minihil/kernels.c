@@ -1,0 +1,168 @@
+/* The learner's elementwise hot spots in C: LayerNorm forward/backward and the Adam step.
+
+   Why C: in NumPy a LayerNorm over (E, B, D) = (10, 256, 256) is some seven full passes over
+   2.6 MB arrays forward and a dozen backward, each a separate loop through memory; here each
+   row of D values is read into L1 once and worked on there (two short passes per row). Adam is
+   eleven NumPy vector operations over every weight; here one pass. The NumPy references are
+   autodiff._layer_norm_rows_numpy / _layer_norm_grad_rows_numpy and optim.adam_step_numpy, and
+   tests/test_kernels.py holds each of these functions against them.
+
+   Buffers: every pointer is a flat, C-contiguous float32 array owned by the caller (NumPy);
+   nothing here allocates or keeps a pointer after returning. Shapes are written (E, R, D):
+   E members (1 when every row shares gamma/beta), R rows per member, D features per row; element
+   (e, r, i) sits at offset (e * R + r) * D + i, and gamma/beta (E, D) at e * D + i.
+   Units: none (network activations and weights). cffi releases the GIL around every call, so
+   Python threads may run calls on disjoint members at the same time.
+*/
+#include <math.h>
+#include <stddef.h>
+
+#include "kernels.h"
+
+/* Each loop is compiled twice, for AVX2 (8 floats per instruction) and for the baseline x86-64
+   (4), and the loader picks the version the processor runs (GCC's function multiversioning).
+   Both do the same operations in the same order: no fused multiply-add in ISO C mode. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define MH_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define MH_CLONES
+#endif
+
+/* z = gamma * (x - mean) / sqrt(var + eps) + beta for the flat rows lo..hi-1 of (E * R) rows;
+   flat row k belongs to member e = k / R.
+   x, z: (E, R, D); gamma, beta: (E, D); xhat: (E, R, D) or NULL (not stored: no backward);
+   rstd: (E, R) or NULL, 1 / sqrt(var + eps). z may not alias x.
+   bias: (E, D) or NULL: when given, x += bias first, in place (a linear layer's bias, so that
+   x @ W + b and the LayerNorm after it are one pass over the rows). */
+MH_CLONES
+void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
+                           const float* gamma, const float* beta, float eps, float* xhat,
+                           float* rstd, float* z) {
+    for (long k = lo; k < hi; k++) {
+        const float* ge = gamma + (size_t)(k / R) * D;
+        const float* be = beta + (size_t)(k / R) * D;
+        size_t row = (size_t)k * D;
+        float* xr = x + row;
+        float* zr = z + row;
+        float sum = 0.0f;
+        if (bias) {
+            const float* br = bias + (size_t)(k / R) * D;
+#pragma omp simd reduction(+:sum)
+            for (int i = 0; i < D; i++) {
+                xr[i] += br[i];
+                sum += xr[i];
+            }
+        } else {
+#pragma omp simd reduction(+:sum)
+            for (int i = 0; i < D; i++) sum += xr[i];
+        }
+        float mu = sum / (float)D;
+        float ss = 0.0f;
+#pragma omp simd reduction(+:ss)
+        for (int i = 0; i < D; i++) {
+            float c = xr[i] - mu;
+            ss += c * c;
+        }
+        float rs = 1.0f / sqrtf(ss / (float)D + eps);
+        if (rstd) rstd[k] = rs;
+        if (xhat) {
+            float* hr = xhat + row;
+#pragma omp simd
+            for (int i = 0; i < D; i++) {
+                float h = (xr[i] - mu) * rs;
+                hr[i] = h;
+                zr[i] = ge[i] * h + be[i];
+            }
+        } else {
+#pragma omp simd
+            for (int i = 0; i < D; i++) zr[i] = ge[i] * ((xr[i] - mu) * rs) + be[i];
+        }
+    }
+}
+
+/* The backward of LayerNorm followed by an activation y = act(z), for members e_lo..e_hi-1.
+   act: 0 none, 1 tanh (y' = 1 - y^2), 2 relu (y' = [y > 0]).
+   g, y, xhat: (E, R, D); rstd: (E, R); gamma: (E, D).
+   dx: (E, R, D) or NULL; written (not accumulated), may alias nothing else.
+   dgamma, dbeta: (E, D) or NULL; accumulated (+=), so start them at 0.
+   dbias: (E, D) or NULL (only with dx); accumulated: the sum over rows of dx, the gradient of the
+   bias that mh_layer_norm_forward added.
+   Per row, with gz = g * act'(z) and gh = gz * gamma:
+     dgamma += gz * xhat,  dbeta += gz,  dx = (gh - mean(gh) - xhat * mean(gh * xhat)) * rstd. */
+MH_CLONES
+void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const float* g,
+                            const float* y, const float* xhat, const float* rstd,
+                            const float* gamma, float* dx, float* dgamma, float* dbeta,
+                            float* dbias) {
+    for (int e = e_lo; e < e_hi; e++) {
+        const float* ge = gamma + (size_t)e * D;
+        float* dge = dgamma ? dgamma + (size_t)e * D : NULL;
+        float* dbe = dbeta ? dbeta + (size_t)e * D : NULL;
+        for (int r = 0; r < R; r++) {
+            size_t row = ((size_t)e * R + r) * D;
+            const float* gr = g + row;
+            const float* yr = y + row;
+            const float* hr = xhat + row;
+            float a = 0.0f, b = 0.0f;  /* sums of gh and of gh * xhat */
+            if (dge) {
+#pragma omp simd
+                for (int i = 0; i < D; i++) {
+                    float gz = act == 1 ? gr[i] * (1.0f - yr[i] * yr[i])
+                             : act == 2 ? (yr[i] > 0.0f ? gr[i] : 0.0f) : gr[i];
+                    dge[i] += gz * hr[i];
+                    dbe[i] += gz;
+                }
+            }
+            if (!dx) continue;
+            float* dr = dx + row;
+#pragma omp simd reduction(+:a, b)
+            for (int i = 0; i < D; i++) {
+                float gz = act == 1 ? gr[i] * (1.0f - yr[i] * yr[i])
+                         : act == 2 ? (yr[i] > 0.0f ? gr[i] : 0.0f) : gr[i];
+                float gh = gz * ge[i];
+                dr[i] = gh;  /* kept for the second pass */
+                a += gh;
+                b += gh * hr[i];
+            }
+            a /= (float)D;
+            b /= (float)D;
+            float rs = rstd[(size_t)e * R + r];
+#pragma omp simd
+            for (int i = 0; i < D; i++) dr[i] = (dr[i] - a - hr[i] * b) * rs;
+            if (dbias) {
+                float* dbe_bias = dbias + (size_t)e * D;
+#pragma omp simd
+                for (int i = 0; i < D; i++) dbe_bias[i] += dr[i];
+            }
+        }
+    }
+}
+
+/* One Adam step over elements lo..hi-1 of flat buffers w, g, m, v (in place):
+     m += k1 (g - m);  v += k2 (g^2 - v);  w += (m / (sqrt(v) * c2 + eps)) * neg_lr1,
+   with k1 = 1 - b1, k2 = 1 - b2 and the bias corrections folded in by the caller:
+   c2 = 1 / sqrt(1 - b2^t) (a double, as NumPy multiplies by it), neg_lr1 = -lr / (1 - b1^t).
+   The operations, their order and precision are those of optim.adam_step_numpy (no fused
+   multiply-add under -std=c99), so both give the same bits. */
+MH_CLONES
+void mh_adam_step(long lo, long hi, float* w, const float* g, float* m, float* v, float k1,
+                  float k2, double c2, float eps, float neg_lr1) {
+#pragma omp simd
+    for (long i = lo; i < hi; i++) {
+        float gi = g[i];
+        float mi = m[i] + (gi - m[i]) * k1;
+        float vi = v[i] + (gi * gi - v[i]) * k2;
+        m[i] = mi;
+        v[i] = vi;
+        w[i] += (mi / ((float)((double)sqrtf(vi) * c2) + eps)) * neg_lr1;
+    }
+}
+
+/* The Polyak (soft) target update over elements lo..hi-1, in place:
+     target = target * keep + source * tau,  keep = 1 - tau,
+   the operations of optim.polyak_update's NumPy lines, in float32, in that order. */
+MH_CLONES
+void mh_polyak(long lo, long hi, float* target, const float* source, float keep, float tau) {
+#pragma omp simd
+    for (long i = lo; i < hi; i++) target[i] = target[i] * keep + source[i] * tau;
+}

@@ -1,0 +1,17 @@
+/* Declarations of minihil/kernels.c (the learner's LayerNorm and Adam loops; see that file). */
+#ifndef MINIHIL_KERNELS_H
+#define MINIHIL_KERNELS_H
+
+void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
+                           const float* gamma, const float* beta, float eps, float* xhat,
+                           float* rstd, float* z);
+void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const float* g,
+                            const float* y, const float* xhat, const float* rstd,
+                            const float* gamma, float* dx, float* dgamma, float* dbeta,
+                            float* dbias);
+void mh_adam_step(long lo, long hi, float* w, const float* g, float* m, float* v, float k1,
+                  float k2, double c2, float eps, float neg_lr1);
+void mh_polyak(long lo, long hi, float* target, const float* source, float keep, float tau);
+const char* mh_kernels_source_hash(void);
+
+#endif

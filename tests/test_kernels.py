@@ -1,0 +1,166 @@
+"""minihil/kernels.c (the learner's C loops) against their NumPy references, and the fast update
+against the plain one. The C loops add in another order than NumPy's pairwise sums, so float32
+results agree to a few ulps of the row sums (tolerances below); the Adam and Polyak loops do the
+NumPy operations in the same order and must agree bit for bit."""
+import numpy as np
+import pytest
+
+from minihil import autodiff as ad
+from minihil import kernels, nn, optim, rlpd
+
+needs_c = pytest.mark.skipif(not kernels.available(), reason="minihil._kernels is not built (pip install -e .)")
+
+
+@pytest.fixture
+def numpy_only():
+    """Run the body with the C loops switched off (the NumPy references), then switch back."""
+    previous = kernels.use_c(False)
+    yield
+    kernels.use_c(previous)
+
+
+def _both(fn):
+    """fn() with the C loops, then with the NumPy references."""
+    previous = kernels.use_c(True)
+    try:
+        fast = fn()
+        kernels.use_c(False)
+        return fast, fn()
+    finally:
+        kernels.use_c(previous)
+
+
+def _f32(rng, shape, low=None, high=None):
+    data = rng.standard_normal(shape) if low is None else rng.uniform(low, high, shape)
+    return data.astype(np.float32)
+
+
+@needs_c
+@pytest.mark.parametrize("activation", [None, "tanh", "relu"])
+@pytest.mark.parametrize("E,B,D,with_bias", [(1, 7, 33, False), (3, 5, 40, True), (3, 64, 256, False),
+                                             (10, 256, 256, True)])
+def test_c_layer_norm_matches_the_numpy_reference(E, B, D, with_bias, activation):
+    rng = np.random.default_rng(E * 1000 + D)
+    shape_x, shape_g = ((B, 9), (9, D), (D,)) if E == 1 else ((E, B, 9), (E, 9, D), (E, 1, D)), None
+    sx, sw, sg = shape_x
+    x, W = nn.Tensor(_f32(rng, sx), requires_grad=True), nn.Parameter(_f32(rng, sw))
+    gamma, beta = nn.Parameter(_f32(rng, sg, 0.5, 1.5)), nn.Parameter(_f32(rng, sg))
+    bias = nn.Parameter(_f32(rng, sg)) if with_bias else None
+    w = _f32(rng, sx[:-1] + (D,))
+    params = [x, W, gamma, beta] + ([bias] if with_bias else [])
+
+    def run():
+        for p in params:
+            p.grad = None
+        y = ad.linear_layer_norm(x, W, bias, gamma, beta, activation=activation)
+        y.backward(w)
+        with nn.no_grad():  # the forward without a graph (no xhat kept) gives the same values
+            y2 = ad.linear_layer_norm(x, W, bias, gamma, beta, activation=activation)
+        h = ad.linear(x, W, bias)
+        y3 = ad.layer_norm(h, gamma, beta, activation=activation)  # the plain node, too
+        return [y.data, y2.data, y3.data] + [p.grad.copy() for p in params]
+    fast, ref = _both(run)
+    for k, (a, b) in enumerate(zip(fast, ref)):
+        assert a.dtype == np.float32
+        scale = max(1.0, float(np.abs(b).max()))
+        np.testing.assert_allclose(a, b, rtol=0, atol=2e-5 * scale, err_msg=f"output {k}")
+
+
+@needs_c
+def test_c_adam_and_polyak_equal_the_numpy_reference_bit_for_bit():
+    rng = np.random.default_rng(0)
+    shapes = [(3, 70, 300), (300,), (1,)]
+    grads = [[_f32(rng, s) * 10.0 ** rng.integers(-6, 2) for s in shapes] for _ in range(5)]
+    start = [_f32(rng, s) for s in shapes]
+    source = [_f32(rng, s) for s in shapes]
+    results = []
+    for use in (True, False):
+        previous = kernels.use_c(use)
+        try:
+            params = [nn.Parameter(w.copy()) for w in start]
+            opt = nn.Adam(params, lr=1e-2)
+            target = [nn.Parameter(w.copy()) for w in start]
+            nn.pack_parameters(target)
+            for g in grads:
+                opt.zero_grad()
+                for p, gp in zip(params, g):
+                    p.grad = gp
+                opt.step()
+                nn.polyak_update(target, params, 0.05)
+            results.append([opt.m.copy(), opt.v.copy(), opt._data.copy()] + [t.data.copy() for t in target])
+        finally:
+            kernels.use_c(previous)
+    for a, b in zip(*results):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(results[0][2], np.concatenate([w.ravel() for w in start]))  # it moved
+
+
+def test_polyak_over_one_flat_buffer_equals_the_per_parameter_update():
+    rng = np.random.default_rng(0)
+    a, b, a2, b2 = (nn.MLP([4, 8, 2], rng, layer_norm=False) for _ in range(4))
+    a2.load_state_dict(a.state_dict())
+    b2.load_state_dict(b.state_dict())
+    nn.pack_parameters(a.parameters())
+    nn.pack_parameters(b.parameters())
+    assert optim.flat_span(a.parameters()) is not None and optim.flat_span(a2.parameters()) is None
+    nn.polyak_update(a, b, 0.3)
+    nn.polyak_update(a2, b2, 0.3)  # the per-parameter path
+    for k, v in a.state_dict().items():
+        np.testing.assert_array_equal(v, a2.state_dict()[k])
+        assert not np.array_equal(v, b.state_dict()[k])
+
+
+def _agent_and_batch(num_qs, fused):
+    rng = np.random.default_rng(0)
+    agent = rlpd.RLPDAgent(12, 3, rlpd.RLPDConfig(num_qs=num_qs, batch_size=32, hidden_dims=(64, 64)), rng)
+    agent.critic.fused = agent.target_critic.fused = agent.actor.fused = fused
+    n = agent.rows_per_update
+    b = np.random.default_rng(1)
+    batch = dict(obs=_f32(b, (n, 12)), action=_f32(b, (n, 3), -1, 1), reward=(b.random(n) < 0.3).astype(np.float32),
+                 next_obs=_f32(b, (n, 12)), mask=np.ones(n, np.float32))
+    return agent, batch
+
+
+@pytest.mark.parametrize("num_qs", [2, 10])
+def test_fast_update_equals_the_plain_update(num_qs):
+    """The fast path (C loops, fused Linear+LayerNorm+tanh nodes, flat Polyak) against the plain
+    one (NumPy references, three unfused nodes per hidden layer) over three updates on fixed
+    batches: metrics to 1e-4 relative, every weight to 1e-5 absolute (Adam's first steps move
+    each weight by about lr = 3e-4, whatever the size of its gradient, so the tolerance is set
+    well under one step; float32 sums in another order differ by ~1e-7 relative)."""
+    out = []
+    for fast in (True, False):
+        previous = kernels.use_c(fast and kernels.available())
+        try:
+            agent, batch = _agent_and_batch(num_qs, fused=fast)
+            metrics = [agent.update(batch) for _ in range(3)]
+            out.append((metrics, agent.state_dict()))
+        finally:
+            kernels.use_c(previous)
+    (m_fast, s_fast), (m_plain, s_plain) = out
+    for a, b in zip(m_fast, m_plain):
+        for k in a:
+            assert a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-6), k
+    for k, v in s_fast.items():
+        if v.dtype.kind == "f":
+            np.testing.assert_allclose(v, s_plain[k], rtol=0, atol=1e-5, err_msg=k)
+        else:
+            np.testing.assert_array_equal(v, s_plain[k], err_msg=k)
+
+
+def test_same_seed_gives_bitwise_the_same_fast_update():
+    runs = []
+    for _ in range(2):
+        agent, batch = _agent_and_batch(2, fused=True)
+        runs.append([agent.update(batch) for _ in range(2)] and agent.state_dict())
+    for k, v in runs[0].items():
+        np.testing.assert_array_equal(v, runs[1][k], err_msg=k)
+
+
+def test_use_c_switches_and_reports():
+    previous = kernels.use_c(False)
+    try:
+        assert kernels.available() is False
+    finally:
+        kernels.use_c(previous)
+    assert kernels.fits(np.zeros(3, np.float32), None) and not kernels.fits(np.zeros(3))
