@@ -166,3 +166,37 @@ void mh_polyak(long lo, long hi, float* target, const float* source, float keep,
 #pragma omp simd
     for (long i = lo; i < hi; i++) target[i] = target[i] * keep + source[i] * tau;
 }
+
+/* The code-map crop and decode of the pixel encoder (vision.random_crop_codes with a scale), for
+   samples lo..hi-1: out[c, b, y, x] = scale[c] * codes[b, c, clamp(y + dy[b]), clamp(x + dx[b])],
+   clamp to [0, h) or [0, w) (the same as reading an edge-padded map).
+   codes: uint8 (B, C, h, w), sample b starting sb bytes after sample b - 1 (a strided batch
+   view), each sample contiguous. dy, dx: (B,) int64 offsets. scale: (C,) float32.
+   out: float32 (C, B, h, w), contiguous. The NumPy reference gathers with np.take and then
+   multiplies uint8 by float32 in float32: the same single rounding per element, the same bits. */
+MH_CLONES
+void mh_crop_decode(int B, int C, int h, int w, long lo, long hi, const unsigned char* codes,
+                    long sb, const long long* dy, const long long* dx, const float* scale,
+                    float* out) {
+    for (long b = lo; b < hi; b++) {
+        const unsigned char* sample = codes + b * sb;
+        const long ox = (long)dx[b], oy = (long)dy[b];
+        /* columns x in [x0, x1) read x + ox inside the map; the others read the clamped edge */
+        const long x0 = ox < 0 ? (-ox < w ? -ox : w) : 0;
+        const long x1 = ox > 0 ? (w - ox > x0 ? w - ox : x0) : w;
+        for (int c = 0; c < C; c++) {
+            const unsigned char* map = sample + (size_t)c * h * w;
+            const float s = scale[c];
+            float* o = out + ((size_t)c * B + b) * h * w;
+            for (long y = 0; y < h; y++, o += w) {
+                long yy = y + oy;
+                yy = yy < 0 ? 0 : (yy >= h ? h - 1 : yy);
+                const unsigned char* row = map + yy * w;
+                for (long x = 0; x < x0; x++) o[x] = s * (float)row[0];
+#pragma omp simd
+                for (long x = x0; x < x1; x++) o[x] = s * (float)row[x + ox];
+                for (long x = x1; x < w; x++) o[x] = s * (float)row[w - 1];
+            }
+        }
+    }
+}

@@ -12,6 +12,9 @@ void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const flo
 void mh_adam_step(long lo, long hi, float* w, const float* g, float* m, float* v, float k1,
                   float k2, double c2, float eps, float neg_lr1);
 void mh_polyak(long lo, long hi, float* target, const float* source, float keep, float tau);
+void mh_crop_decode(int B, int C, int h, int w, long lo, long hi, const unsigned char* codes,
+                    long sb, const long long* dy, const long long* dx, const float* scale,
+                    float* out);
 const char* mh_kernels_source_hash(void);
 
 #endif

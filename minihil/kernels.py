@@ -68,6 +68,11 @@ def lib():
     return _state["lib"]
 
 
+def ffi():
+    """The cffi FFI of minihil._kernels (call only when ``available()``)."""
+    return _state["ffi"]
+
+
 def ptr(a):
     """A float* to a C-contiguous float32 array (or NULL for None), for passing to lib()."""
     if a is None:

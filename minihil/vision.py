@@ -45,7 +45,7 @@ import zipfile
 
 import numpy as np
 
-from minihil import nn
+from minihil import kernels, nn
 from minihil.spaces import Box
 
 WEIGHTS_FORMAT = "minihil-backbone"
@@ -89,27 +89,48 @@ def random_crop(images, pad=4, rng=None):
     return images[np.arange(B)[:, None, None], rows[:, :, None], cols[:, None, :]]  # (B, H, W, C)
 
 
-def random_crop_codes(codes, pad=1, rng=None):
+def random_crop_codes(codes, pad=1, rng=None, scale=None):
     """The same crop on channel-first feature codes, returned channel-major for the embedding.
 
     Args:
         codes: (B, C, h, w) array (uint8 feature codes from ``FrozenBackbone.codes``).
         pad: padding in feature cells (the backbone's stride is 4 pixels, so 1 cell = 4 pixels).
-        rng: np.random.Generator.
+        rng: np.random.Generator; None: no crop (every offset 0).
+        scale: optional (C,) float32: return the crop decoded, float32 ``scale[c] * code`` (what
+            ``FrozenBackbone.decode`` computes), in one pass (minihil/kernels.c for uint8 codes).
     Returns:
-        (C, B, h, w), same dtype: out[:, b] is an edge-padded crop of codes[b].
+        (C, B, h, w), same dtype (float32 with scale): out[:, b] is an edge-padded crop of codes[b].
     """
     codes = np.asarray(codes)
     if codes.ndim != 4:
         raise ValueError(f"random_crop_codes: expected codes of shape (B, C, h, w), got {codes.shape}")
     B, C, h, w = codes.shape
-    dy, dx = _crop_offsets(B, int(pad), rng)
+    dy, dx = _crop_offsets(B, int(pad), rng) if rng is not None else (np.zeros(B, np.int64),) * 2
+    if scale is not None and kernels.available() and codes.dtype == np.uint8 and B > 0 and \
+            codes[0].flags.c_contiguous and codes.strides[0] > 0:
+        return _crop_decode_c(codes, dy.astype(np.int64), dx.astype(np.int64), np.asarray(scale, np.float32))
     rows, cols = _clamped_indices(dy, h), _clamped_indices(dx, w)  # (B, h), (B, w)
     src = rows[:, :, None] * w + cols[:, None, :] + (np.arange(B) * (h * w))[:, None, None]  # (B, h, w)
     # Channel-major first (a fast copy: rows of h*w bytes), then every channel gathers the same
     # B*h*w cells: the result is contiguous (C, B, h, w), what the embedding's matmul wants.
     cb = np.ascontiguousarray(codes.reshape(B, C, h * w).transpose(1, 0, 2)).reshape(C, B * h * w)
-    return np.take(cb, src.reshape(-1), axis=1).reshape(C, B, h, w)
+    out = np.take(cb, src.reshape(-1), axis=1).reshape(C, B, h, w)
+    if scale is not None:  # the NumPy reference of the decode (FrozenBackbone.decode)
+        out = np.multiply(out, np.asarray(scale, np.float32).reshape(C, 1, 1, 1), dtype=np.float32)
+    return out
+
+
+def _crop_decode_c(codes, dy, dx, scale):
+    """random_crop_codes with a scale through kernels.c's mh_crop_decode (codes may be a strided
+    batch view, e.g. every second row; each sample contiguous). Returns float32 (C, B, h, w)."""
+    B, C, h, w = codes.shape
+    out = np.empty((C, B, h, w), np.float32)
+    ffi, lib = kernels.ffi(), kernels.lib()
+    src = ffi.cast("const unsigned char *", codes.__array_interface__["data"][0])
+    dyp, dxp = (ffi.cast("const long long *", a.ctypes.data) for a in (dy, dx))
+    nn.split_work(lambda lo, hi: lib.mh_crop_decode(B, C, h, w, lo, hi, src, codes.strides[0], dyp, dxp,
+                                                    kernels.ptr(scale), kernels.ptr(out)), B, out.size)
+    return out
 
 
 # ======================================= backbone ===============================================
@@ -186,9 +207,13 @@ class FrozenBackbone:
         q = np.rint(features * (255.0 / self.code_scale))  # (B, h, w, C)
         return np.clip(q, 0, 255).astype(np.uint8).transpose(0, 3, 1, 2).copy()
 
+    def decode_scale(self):
+        """(C,) float32: feature value of code 1 per channel (decode multiplies by it)."""
+        return (self.code_scale / np.float32(255)).astype(np.float32)
+
     def decode(self, codes_cb):
         """uint8 codes with the channel axis first, (C, ...) -> float32 features (C, ...)."""
-        scale = (self.code_scale / np.float32(255)).reshape((-1,) + (1,) * (codes_cb.ndim - 1))
+        scale = self.decode_scale().reshape((-1,) + (1,) * (codes_cb.ndim - 1))
         return np.multiply(codes_cb, scale, dtype=np.float32)  # one pass: cast and scale
 
     def codes(self, images):
@@ -370,10 +395,8 @@ class PixelEncoder(nn.Module):
         if x.dtype != np.uint8:
             raise ValueError(f"PixelEncoder: camera input must be uint8 (images or codes), got {x.dtype}")
         C, h, w = bb.code_shape
-        if x.shape[1:] == bb.code_shape:
-            cb = (random_crop_codes(x, self.pad // STRIDE, rng) if rng is not None
-                  else np.ascontiguousarray(x.transpose(1, 0, 2, 3)))  # (C, B, h, w)
-            return bb.decode(cb).reshape(C, len(x), h * w)  # (C, B, P)
+        if x.shape[1:] == bb.code_shape:  # crop (or not) and decode in one pass
+            return random_crop_codes(x, self.pad // STRIDE, rng, bb.decode_scale()).reshape(C, len(x), h * w)  # (C, B, P)
         if x.shape[1:] == (bb.image_size, bb.image_size, 3):
             if rng is not None:
                 x = random_crop(x, self.pad, rng)

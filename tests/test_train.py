@@ -290,7 +290,7 @@ def test_pixel_crop_option_keeps_images_in_the_buffers_and_crops_them(tmp_path, 
     real_crop, real_code_crop = vision.random_crop, vision.random_crop_codes
     monkeypatch.setattr(vision, "random_crop", lambda x, pad, rng: crops.append(x.shape) or real_crop(x, pad, rng))
     monkeypatch.setattr(vision, "random_crop_codes",
-                        lambda x, cells, rng: code_crops.append(x.shape) or real_code_crop(x, cells, rng))
+                        lambda x, cells, rng, *scale: code_crops.append(x.shape) or real_code_crop(x, cells, rng, *scale))
     tiny = ["--task", "flip", "--demos", "1", "--steps", "30", "--eval-trials", "1", "--batch-size", "8",
             "--hidden", "16", "--learning-starts", "20", "--checkpoint-every", "30", "--log-every", "30", "--no-gif"]
     assert train.main(tiny + ["--augment", "pixels", "--out", str(tmp_path / "px")]) == 0
