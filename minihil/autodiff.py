@@ -759,7 +759,8 @@ def _layer_norm_forward(rows, bias, g3, b3, eps, activation, keep_xhat):
     def forward_rows(lo, hi):  # flat rows lo:hi of the (E * R) rows
         if use_c:
             kernels.lib().mh_layer_norm_forward(R, D, lo, hi, *map(kernels.ptr, (rows, bias, g3, b3)), eps,
-                                                kernels.ptr(xhat), kernels.ptr(rstd), kernels.ptr(y))
+                                                _ACT_CODES[activation], *map(kernels.ptr, (xhat, rstd, y)))
+            return  # the activation too
         else:  # the reference: whole members when E > 1, rows when E == 1
             m = slice(lo // R, hi // R) if E > 1 else slice(None)
             r = slice(0, R) if E > 1 else slice(lo, hi)

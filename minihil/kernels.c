@@ -28,15 +28,50 @@
 #define MH_CLONES
 #endif
 
+/* exp(x) for x <= 0 (x below -87 gives exp(-87)), within ~2 float ulps, without branches or
+   library calls so that loops calling it are vectorised: n = round(x / ln 2) by the 1.5 * 2^23
+   trick, r = x - n ln 2 in two parts (Cody-Waite), exp(r) by a degree-6 polynomial (Cephes'
+   expf coefficients), times 2^n built from its exponent bits. */
+static inline float mh_exp_nonpositive(float x) {
+    x = x < -87.0f ? -87.0f : x;
+    float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+    float r = x - n * 0.693359375f;
+    r = r - n * -2.12194440e-4f;
+    float p = 1.9875691500e-4f;
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    float e = p * r * r + r + 1.0f;
+    union { int i; float f; } two_n;
+    two_n.i = ((int)n + 127) << 23;
+    return e * two_n.f;
+}
+
+/* tanh(x) within ~2 float ulps of NumPy's: the odd Taylor series to x^9 for |x| < 0.25 (the
+   next term is below 1e-8 relative), else sign(x) (1 - t) / (1 + t) with t = exp(-2 |x|). */
+static inline float mh_tanh(float x) {
+    float a = x < 0.0f ? -x : x;
+    float t = mh_exp_nonpositive(-2.0f * a);
+    float big = (1.0f - t) / (1.0f + t);
+    float a2 = a * a;
+    float small = a * (1.0f + a2 * (-1.0f / 3.0f + a2 * (2.0f / 15.0f + a2 * (-17.0f / 315.0f +
+                                                                               a2 * (62.0f / 2835.0f)))));
+    float y = a < 0.25f ? small : big;
+    return x < 0.0f ? -y : y;
+}
+
 /* z = gamma * (x - mean) / sqrt(var + eps) + beta for the flat rows lo..hi-1 of (E * R) rows;
    flat row k belongs to member e = k / R.
    x, z: (E, R, D); gamma, beta: (E, D); xhat: (E, R, D) or NULL (not stored: no backward);
    rstd: (E, R) or NULL, 1 / sqrt(var + eps). z may not alias x.
    bias: (E, D) or NULL: when given, x += bias first, in place (a linear layer's bias, so that
-   x @ W + b and the LayerNorm after it are one pass over the rows). */
+   x @ W + b and the LayerNorm after it are one pass over the rows).
+   act: then z = act(z): 0 none, 1 tanh (mh_tanh), 2 relu. */
 MH_CLONES
 void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
-                           const float* gamma, const float* beta, float eps, float* xhat,
+                           const float* gamma, const float* beta, float eps, int act, float* xhat,
                            float* rstd, float* z) {
     for (long k = lo; k < hi; k++) {
         const float* ge = gamma + (size_t)(k / R) * D;
@@ -76,6 +111,13 @@ void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float
         } else {
 #pragma omp simd
             for (int i = 0; i < D; i++) zr[i] = ge[i] * ((xr[i] - mu) * rs) + be[i];
+        }
+        if (act == 1) {
+#pragma omp simd
+            for (int i = 0; i < D; i++) zr[i] = mh_tanh(zr[i]);
+        } else if (act == 2) {
+#pragma omp simd
+            for (int i = 0; i < D; i++) zr[i] = zr[i] > 0.0f ? zr[i] : 0.0f;
         }
     }
 }

@@ -3,7 +3,7 @@
 #define MINIHIL_KERNELS_H
 
 void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
-                           const float* gamma, const float* beta, float eps, float* xhat,
+                           const float* gamma, const float* beta, float eps, int act, float* xhat,
                            float* rstd, float* z);
 void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const float* g,
                             const float* y, const float* xhat, const float* rstd,

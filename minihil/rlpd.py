@@ -194,14 +194,19 @@ def _ensemble_subset_forward(ensemble, x, members):
     a full forward. x: (B, in) -> (len(members), B, out). Uses the MLP's layer lists directly
     (nn.EnsembleMLP has no member selection of its own).
     """
+    every = np.array_equal(members, np.arange(ensemble.E))  # all of them, in order: no copies of the weights
+
+    def take(p):
+        return nn.Tensor(p.data if every else p.data[members])
+
     with nn.no_grad():
         h = x
         for k, layer in enumerate(ensemble.layers):
-            W = nn.Tensor(layer.W.data[members])
-            b = None if layer.b is None else nn.Tensor(layer.b.data[members])
+            W = take(layer.W)
+            b = None if layer.b is None else take(layer.b)
             if k < len(ensemble.layers) - 1 and ensemble.norms:
                 norm = ensemble.norms[k]
-                gamma, beta = nn.Tensor(norm.gamma.data[members]), nn.Tensor(norm.beta.data[members])
+                gamma, beta = take(norm.gamma), take(norm.beta)
                 if ensemble.activation in ("tanh", "relu") and ensemble.fused:
                     h = nn.linear_layer_norm(h, W, b, gamma, beta, norm.eps, ensemble.activation)  # (M, B, out)
                 else:

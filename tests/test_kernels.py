@@ -164,3 +164,15 @@ def test_use_c_switches_and_reports():
     finally:
         kernels.use_c(previous)
     assert kernels.fits(np.zeros(3, np.float32), None) and not kernels.fits(np.zeros(3))
+
+
+@needs_c
+def test_c_tanh_inside_layer_norm_is_within_3_ulps_of_numpy():
+    """With gamma = 0 the LayerNorm's output is beta, so its tanh is the C tanh of beta itself."""
+    D = 200_001
+    beta = np.concatenate([np.linspace(-20, 20, D - 50_001), np.linspace(-0.3, 0.3, 50_001)]).astype(np.float32)
+    x = nn.Tensor(_f32(np.random.default_rng(0), (2, D)))
+    y = ad.layer_norm(x, nn.Tensor(np.zeros(D, np.float32)), nn.Tensor(beta), activation="tanh").data
+    ref = np.tanh(beta)
+    assert np.all(np.abs(y - ref) <= 3 * np.spacing(np.abs(ref))), np.abs(y - ref).max()
+    assert np.all(np.abs(y) <= 1) and np.all(y[:, beta == 0] == 0)
