@@ -18,7 +18,9 @@ check that they compute the same thing. Timings: warm-up, then `rounds` rounds t
 NumPy and PyTorch (`iters` updates each, so both see the same load on a shared machine), and the
 median over all updates; also the median over rounds of each round's own ratio. Both run on the same
 number of threads (NumPy's BLAS pool, read with threadpoolctl; torch.set_num_threads to match).
-The last line is `numpy/torch time ratio: X.XX` for critic + actor update time.
+The last line is `numpy/torch time ratio: X.XX` for critic + actor update time; the line
+before gives the same ratio of process CPU times, which a loaded machine disturbs far less (with
+--threads 1 it is each framework's own work).
 """
 import argparse
 import os
@@ -145,12 +147,18 @@ def nn_threads():
     return optim.THREADS
 
 
-def time_updates(fn, n):
+CPU_TIMES = {}  # job -> process CPU times of its updates (filled by time_updates)
+
+
+def time_updates(fn, n, key=None):
+    """Wall times of n calls of fn; with a key, their process CPU times go to CPU_TIMES[key]."""
     times = []
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - t0)
+        if key is not None:
+            CPU_TIMES.setdefault(key, []).append(time.process_time() - c0)
     return times
 
 
@@ -214,7 +222,7 @@ def main():
         time_updates(fn, 5)  # warm-up
     for _ in range(args.rounds):
         for k, fn in jobs.items():
-            times[k] += time_updates(fn, args.iters)
+            times[k] += time_updates(fn, args.iters, key=k)
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())} "
           f"(other work on the machine slows both frameworks; compare the ratio)")
     med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
@@ -231,6 +239,10 @@ def main():
     print(f"median of per-update paired ratios (critic+actor): {np.median(per_round):.2f}")
     print(f"critic ratio {med[('numpy', 'critic')] / med[('torch', 'critic')]:.2f}, "
           f"actor ratio {med[('numpy', 'actor')] / med[('torch', 'actor')]:.2f}")
+    cpu = {k: 1e3 * float(np.median(v)) for k, v in CPU_TIMES.items()}
+    np_cpu, t_cpu = (cpu[(fw, "critic")] + cpu[(fw, "actor")] for fw in ("numpy", "torch"))
+    print(f"process CPU time per critic+actor update: numpy {np_cpu:.2f} ms, torch {t_cpu:.2f} ms, "
+          f"ratio {np_cpu / t_cpu:.2f} (steadier than wall time on a loaded machine with --threads 1)")
     print(f"numpy/torch time ratio: {np_total / t_total:.2f}")
 
 

@@ -20,7 +20,9 @@ How it is put together, and why:
   can load them without loading MuJoCo. ``-fopenmp-simd`` lets the compiler vectorise the row
   sums (``#pragma omp simd reduction``) without ``-ffast-math``'s license to reorder everything
   else; no OpenMP runtime is linked. ``-fno-math-errno`` lets ``sqrtf`` be one vector
-  instruction (it never sees a negative number here). ``minihil.autodiff`` falls back to its NumPy reference when
+  instruction (it never sees a negative number here), and ``-fno-trapping-math`` lets the tanh
+  loop compute both of its branches and select (no floating-point trap is ever enabled); neither
+  changes how any operation rounds. ``minihil.autodiff`` falls back to its NumPy reference when
   the module is missing or was built from other sources.
 """
 import hashlib
@@ -110,6 +112,6 @@ kernels_builder.set_source(
     f'const char* mh_kernels_source_hash(void) {{ return "{source_hash(names=KERNEL_SOURCES)}"; }}\n',
     sources=[os.path.relpath(os.path.join(HERE, "kernels.c"))],
     include_dirs=[HERE],
-    extra_compile_args=["-O3", "-std=c99", "-fopenmp-simd", "-fno-math-errno"] if sys.platform != "win32" else ["/O2"],
+    extra_compile_args=["-O3", "-std=c99", "-fopenmp-simd", "-fno-math-errno", "-fno-trapping-math"] if sys.platform != "win32" else ["/O2"],
     libraries=[] if sys.platform == "win32" else ["m"],  # sqrtf
 )

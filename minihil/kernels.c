@@ -27,12 +27,17 @@
 #else
 #define MH_CLONES
 #endif
+#if defined(__GNUC__)
+#define MH_INLINE static inline __attribute__((always_inline))  /* so that the simd loops vectorise */
+#else
+#define MH_INLINE static inline
+#endif
 
 /* exp(x) for x <= 0 (x below -87 gives exp(-87)), within ~2 float ulps, without branches or
    library calls so that loops calling it are vectorised: n = round(x / ln 2) by the 1.5 * 2^23
    trick, r = x - n ln 2 in two parts (Cody-Waite), exp(r) by a degree-6 polynomial (Cephes'
    expf coefficients), times 2^n built from its exponent bits. */
-static inline float mh_exp_nonpositive(float x) {
+MH_INLINE float mh_exp_nonpositive(float x) {
     x = x < -87.0f ? -87.0f : x;
     float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
     float r = x - n * 0.693359375f;
@@ -51,7 +56,7 @@ static inline float mh_exp_nonpositive(float x) {
 
 /* tanh(x) within ~2 float ulps of NumPy's: the odd Taylor series to x^9 for |x| < 0.25 (the
    next term is below 1e-8 relative), else sign(x) (1 - t) / (1 + t) with t = exp(-2 |x|). */
-static inline float mh_tanh(float x) {
+MH_INLINE float mh_tanh(float x) {
     float a = x < 0.0f ? -x : x;
     float t = mh_exp_nonpositive(-2.0f * a);
     float big = (1.0f - t) / (1.0f + t);
