@@ -120,6 +120,19 @@ def random_crop_codes(codes, pad=1, rng=None, scale=None):
     return out
 
 
+def decode_codes(codes, scale):
+    """Codes (B, C, h, w) uint8 -> float32 features channel-major (C, B, h, w), ``scale[c] * code``,
+    without a crop (one pass in C; NumPy: a transposed copy, then FrozenBackbone.decode's multiply)."""
+    codes = np.asarray(codes)
+    scale = np.asarray(scale, np.float32)
+    B = len(codes)
+    if kernels.available() and codes.dtype == np.uint8 and codes.ndim == 4 and B > 0 and \
+            codes[0].flags.c_contiguous and codes.strides[0] > 0:
+        return _crop_decode_c(codes, np.zeros(B, np.int64), np.zeros(B, np.int64), scale)
+    cb = np.ascontiguousarray(codes.transpose(1, 0, 2, 3))
+    return np.multiply(cb, scale.reshape(-1, 1, 1, 1), dtype=np.float32)
+
+
 def _crop_decode_c(codes, dy, dx, scale):
     """random_crop_codes with a scale through kernels.c's mh_crop_decode (codes may be a strided
     batch view, e.g. every second row; each sample contiguous). Returns float32 (C, B, h, w)."""
@@ -396,7 +409,9 @@ class PixelEncoder(nn.Module):
             raise ValueError(f"PixelEncoder: camera input must be uint8 (images or codes), got {x.dtype}")
         C, h, w = bb.code_shape
         if x.shape[1:] == bb.code_shape:  # crop (or not) and decode in one pass
-            return random_crop_codes(x, self.pad // STRIDE, rng, bb.decode_scale()).reshape(C, len(x), h * w)  # (C, B, P)
+            cb = (random_crop_codes(x, self.pad // STRIDE, rng, bb.decode_scale()) if rng is not None
+                  else decode_codes(x, bb.decode_scale()))  # (C, B, h, w) float32
+            return cb.reshape(C, len(x), h * w)  # (C, B, P)
         if x.shape[1:] == (bb.image_size, bb.image_size, 3):
             if rng is not None:
                 x = random_crop(x, self.pad, rng)

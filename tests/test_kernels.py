@@ -176,3 +176,22 @@ def test_c_tanh_inside_layer_norm_is_within_3_ulps_of_numpy():
     ref = np.tanh(beta)
     assert np.all(np.abs(y - ref) <= 3 * np.spacing(np.abs(ref))), np.abs(y - ref).max()
     assert np.all(np.abs(y) <= 1) and np.all(y[:, beta == 0] == 0)
+
+
+@needs_c
+def test_c_crop_and_decode_of_codes_equals_the_numpy_take_and_decode_bit_for_bit():
+    from minihil import vision
+    rng = np.random.default_rng(0)
+    codes = rng.integers(0, 256, (12, 5, 6, 7), dtype=np.uint8)
+    scale = rng.uniform(0.1, 2.0, 5).astype(np.float32)
+    for batch in (codes, codes[1::3]):  # contiguous, and a strided view of every third row
+        fast, ref_numpy = _both(lambda: (vision.random_crop_codes(batch, 2, np.random.default_rng(7), scale),
+                                       vision.decode_codes(batch, scale)))
+        for a, b in zip(fast, ref_numpy):  # (crop, no-crop decode) from C and from NumPy
+            assert a.dtype == np.float32 and a.shape == (5, len(batch), 6, 7)
+            np.testing.assert_array_equal(a, b)
+        ref = np.multiply(vision.random_crop_codes(batch, 2, np.random.default_rng(7)),  # uint8 crop
+                          scale.reshape(-1, 1, 1, 1), dtype=np.float32)
+        np.testing.assert_array_equal(fast[0], ref)
+        np.testing.assert_array_equal(fast[1], np.multiply(batch.transpose(1, 0, 2, 3), scale.reshape(-1, 1, 1, 1),
+                                                            dtype=np.float32))
