@@ -288,21 +288,21 @@ class TeleopConfig:
     """Settings of ``python -m minihil.teleop``."""
     task: str = "insert"
     """task to demonstrate: insert or flip"""
-    demos: int = 20
+    demos: int = cli.field(20, low=1, high=10_000)
     """episodes to keep; the command ends when it has them, or when the viewer window is closed"""
     out: str = "demos.npz"
     """demo file to write (after every kept episode)"""
     append: bool = False
     """add to the demos already in --out (same task) instead of refusing to overwrite it"""
-    seed: int = 0
+    seed: int = cli.field(0, low=0)
     """seed of the start states (each episode's reset seed is drawn from it)"""
     who: str = ""
     """who records, saved with the demos; default the login name"""
-    max_steps: typing.Optional[int] = None
+    max_steps: typing.Optional[int] = cli.field(None, low=1)
     """episode time limit in env steps; default the task's (100, i.e. 10 s)"""
     keep_failures: bool = False
     """also keep episodes that reach the time limit without success (default: dropped)"""
-    speed: float = 1.0
+    speed: float = cli.field(1.0, low=0, low_open=True, high=100)
     """pace as a multiple of real time (1: 10 steps/s); '-' and '=' change it while running"""
 
 
