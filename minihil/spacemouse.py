@@ -1,7 +1,7 @@
 """The SpaceMouse, the paper's device (HIL-SERL Section 3.4): device state -> action, a pure function.
 
 Optional: ``pip install -e '.[spacemouse]'`` installs ``pyspacemouse`` (raw HID through hidapi;
-on Linux the hidraw device must be readable by the user). ``pyspacemouse.read()`` returns a state
+on Linux the hidraw device must be readable by the user). the device's ``read()`` returns a state
 with ``x, y, z, roll, pitch, yaw`` in [-1, 1] and ``buttons`` (0/1 per button). Here:
 
 - the 6 axes map to the action entries of the task's layout (``minihil.keymap.LAYOUTS``) by
@@ -56,13 +56,24 @@ def button_edges(before, now) -> list:
 
 
 def open_device():
-    """The first SpaceMouse found, through pyspacemouse; a clear error when it cannot be used."""
+    """The first SpaceMouse found, as an object with ``.read()``; ValueError when it cannot be used.
+
+    pyspacemouse 2.x returns a device object from ``open()``; 1.x returned a flag and read through
+    the module (``pyspacemouse.read()``). Both work here. Without a device (or without the system's
+    hidapi library, which pyspacemouse loads at open) pyspacemouse raises RuntimeError; that
+    becomes a ValueError saying what is missing.
+    """
     try:
         import pyspacemouse
     except ImportError:
         raise ValueError("--human spacemouse needs pyspacemouse: pip install -e '.[spacemouse]'") from None
-    device = pyspacemouse.open()
+    try:
+        device = pyspacemouse.open()
+    except (RuntimeError, OSError) as e:
+        raise ValueError(f"no SpaceMouse could be opened ({e}); is it plugged in, is the hidapi "
+                         f"library installed (Debian: libhidapi-hidraw0) and is the hidraw device "
+                         f"readable by this user?") from None
     if not device:
         raise ValueError("no SpaceMouse found by pyspacemouse (is it plugged in, and is the hidraw "
                          "device readable by this user?)")
-    return pyspacemouse
+    return device if hasattr(device, "read") else pyspacemouse

@@ -135,6 +135,28 @@ def test_spacemouse_human_takes_over_on_button_0():
     np.testing.assert_allclose(out[3], [0, 0, 1.0, 0, 0, 0], atol=1e-6)
 
 
+def test_open_device_without_a_device_is_a_clear_error():
+    # With the [spacemouse] extra installed (CI installs it) this exercises the real
+    # pyspacemouse.open(): no device on this machine, so a ValueError saying what is missing;
+    # without the extra, the ValueError says how to install it. Never a bare RuntimeError.
+    with pytest.raises(ValueError, match="SpaceMouse|pyspacemouse"):
+        spacemouse.open_device()
+
+
+def test_open_device_reads_through_a_2x_device_object(monkeypatch):
+    # pyspacemouse 2.x: open() returns the device, read() is its method (1.x read through the module)
+    import sys
+    import types
+    fake = types.ModuleType("pyspacemouse")
+    fake.open = lambda: FakeDevice(RECORDED)
+    monkeypatch.setitem(sys.modules, "pyspacemouse", fake)
+    device = spacemouse.open_device()
+    assert device.read() is RECORDED[0]
+    fake.open = lambda: True          # 1.x
+    fake.read = lambda: RECORDED[1]
+    assert spacemouse.open_device().read() is RECORDED[1]
+
+
 # ---------------------------------------------------------------------------------------------
 # The keyboard human with a stand-in viewer
 
