@@ -194,18 +194,27 @@ def _ensemble_subset_forward(ensemble, x, members):
     a full forward. x: (B, in) -> (len(members), B, out). Uses the MLP's layer lists directly
     (nn.EnsembleMLP has no member selection of its own).
     """
+    every = np.array_equal(members, np.arange(ensemble.E))  # all of them, in order: no copies of the weights
+
+    def take(p):
+        return nn.Tensor(p.data if every else p.data[members])
+
     with nn.no_grad():
         h = x
         for k, layer in enumerate(ensemble.layers):
-            W = nn.Tensor(layer.W.data[members])
-            b = None if layer.b is None else nn.Tensor(layer.b.data[members])
-            h = nn.linear(h, W, b)                                          # (M, B, out)
-            if k < len(ensemble.layers) - 1:
-                if ensemble.norms:
-                    norm = ensemble.norms[k]
-                    h = nn.layer_norm(h, nn.Tensor(norm.gamma.data[members]),
-                                      nn.Tensor(norm.beta.data[members]), norm.eps)
-                h = ensemble.act(h)
+            W = take(layer.W)
+            b = None if layer.b is None else take(layer.b)
+            if k < len(ensemble.layers) - 1 and ensemble.norms:
+                norm = ensemble.norms[k]
+                gamma, beta = take(norm.gamma), take(norm.beta)
+                if ensemble.activation in ("tanh", "relu") and ensemble.fused:
+                    h = nn.linear_layer_norm(h, W, b, gamma, beta, norm.eps, ensemble.activation)  # (M, B, out)
+                else:
+                    h = ensemble.act(nn.layer_norm(nn.linear(h, W, b), gamma, beta, norm.eps))
+            else:
+                h = nn.linear(h, W, b)                                      # (M, B, out)
+                if k < len(ensemble.layers) - 1:
+                    h = ensemble.act(h)
         return ensemble.final_act(h)
 
 
@@ -358,6 +367,7 @@ class RLPDAgent(Policy):
         self.target_critic = nn.EnsembleMLP(cfg.num_qs, [self.obs_dim + self.act_dim, *hidden, 1], rng,
                                             layer_norm=cfg.layer_norm, activation=cfg.activation)
         self.target_critic.load_state_dict(self.critic.state_dict())  # targets start equal
+        nn.pack_parameters(self.target_critic.parameters())  # one flat buffer: Polyak is two vector ops
         self.log_alpha = nn.Parameter(np.array([math.log(cfg.init_temperature)], np.float32), name="log_alpha")
         self.target_entropy = -0.5 * self.act_dim if cfg.target_entropy is None else float(cfg.target_entropy)
 
