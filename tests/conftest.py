@@ -1,4 +1,5 @@
 """pytest hooks shared by the tests: the fuzz suite's count of malformed inputs, reported at the end."""
+import minihil  # noqa: F401  (MUJOCO_GL=egl when headless, before any test module imports mujoco itself)
 
 
 def pytest_terminal_summary(terminalreporter):
