@@ -58,7 +58,7 @@ from minihil import se3
 from minihil.controller import Controller, ControllerParams
 from minihil.spaces import Box
 
-TASKS = ("flip", "insert")
+TASKS = ("flip", "insert", "pick_insert")   # pick_insert: minihil/pick_insert.py (the gripper)
 
 # Home postures (rad). Both keep the elbow well bent and the wrist away from its limits, so the
 # arm is far from singular there. insert: the flange points straight down over the slot.
@@ -67,6 +67,7 @@ HOME_Q = {
     "insert": np.array([0.0, 0.797, 0.0, 1.787, 0.0, np.pi - 0.797 - 1.787, 0.0]),
     "flip": np.array([0.0, 0.307, 0.0, 2.420, 0.0, np.pi / 2 - 0.307 - 2.420, 0.0]),
 }
+HOME_Q["pick_insert"] = HOME_Q["insert"]   # the flange points down, as for insert
 N_ARM = 7
 
 # Insert geometry (m). The peg is a thin plate ("RAM stick"); the slot leaves 1 mm per side.
@@ -157,7 +158,7 @@ def _scene_xml(task):
     raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
 
 
-def arm_xml(task: str = "insert") -> str:
+def arm_xml(task: str = "insert", parts: dict = None) -> str:
     """The full MJCF of the arm and one task's scene.
 
     Seven revolute joints j1..j7 (yaw, pitch, roll, pitch, roll, pitch, roll), each driven by a
@@ -166,17 +167,25 @@ def arm_xml(task: str = "insert") -> str:
     Cameras: "wrist" (on the hand), "side" (fixed) and, for insert, "wrist2" (the hand's other
     side). Shadows, reflections and skybox are off so
     that software rendering stays cheap.
+    parts: MJCF pieces of a task defined in its own module (``minihil/pick_insert.py``):
+    {"tool", "scene", "actuators", "qpos", "extra"} (tool and scene bodies, extra actuators, the
+    extra qpos of the home keyframe, other top-level elements); None for flip and insert.
     """
-    if task not in TASKS:
+    if parts is None and task == "pick_insert":   # its pieces live in its own module
+        from minihil.pick_insert import parts as pick_parts
+        parts = pick_parts()
+    if parts is None and task not in ("flip", "insert"):
         raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
     arm = 'rgba="0.85 0.85 0.88 1" contype="0" conaffinity="0"'
     sensors = """
       <sensor>
         <force name="ft_force" site="ft_site"/>
         <torque name="ft_torque" site="ft_site"/>
-      </sensor>""" if task == "insert" else ""
+      </sensor>""" if task != "flip" else ""
     home = " ".join(f"{v:.6f}" for v in HOME_Q[task])
     qpos0 = home + (f" 0.55 0 {0.345 + PANCAKE_HALF_THICKNESS + 0.001} 1 0 0 0" if task == "flip" else "")
+    if parts is not None:
+        qpos0 = home + " " + parts["qpos"]
     return f"""
 <mujoco model="minihil_{task}">
   <compiler angle="radian" autolimits="true"/>
@@ -219,7 +228,7 @@ def arm_xml(task: str = "insert") -> str:
                   <joint name="j7" axis="0 0 1" range="-2.8 2.8"/>
                   <geom type="cylinder" size="0.04 0.01" pos="0 0 0.01" mass="0.4" {arm}/>
                   <body name="hand" pos="0 0 0.02">
-                    {_tool_xml(task)}
+                    {parts["tool"] if parts else _tool_xml(task)}
                   </body>
                 </body>
               </body>
@@ -228,11 +237,11 @@ def arm_xml(task: str = "insert") -> str:
         </body>
       </body>
     </body>
-    {_scene_xml(task)}
+    {parts["scene"] if parts else _scene_xml(task)}
   </worldbody>
   <actuator>
-    {"".join(f'<motor name="m{i}" joint="j{i}"/>' for i in range(1, 8))}
-  </actuator>{sensors}
+    {"".join(f'<motor name="m{i}" joint="j{i}"/>' for i in range(1, 8))}{parts["actuators"] if parts else ""}
+  </actuator>{parts.get("extra", "") if parts else ""}{sensors}
   <keyframe>
     <key name="home" qpos="{qpos0}"/>
   </keyframe>
@@ -307,7 +316,7 @@ def _insert_params(q_home):
 # The environment
 # ---------------------------------------------------------------------------------------------
 def make(task: str, obs: str = "state", image_size: int = 64, cameras=None, backend: str = "c",
-         max_steps: int = MAX_STEPS, seed=None) -> "Env":
+         max_steps: int = None, seed=None) -> "Env":
     """Build an environment.
 
     task: "flip" or "insert".
@@ -316,9 +325,14 @@ def make(task: str, obs: str = "state", image_size: int = 64, cameras=None, back
     image_size: side of the square camera images, pixels (the paper crops to 128).
     cameras: camera names for pixel observations; default ("wrist", "side").
     backend: controller backend, "c" (fast) or "numpy" (reference).
-    max_steps: episode length before truncation (paper: 100).
+    max_steps: episode length before truncation; None: the task's (paper: 100; pick_insert 120).
     seed: seeds the env's own np.random.Generator (reset(seed) reseeds it).
     """
+    if task == "pick_insert":   # the gripper task lives in its own module (it imports this one)
+        from minihil.pick_insert import PICK_MAX_STEPS, PickInsertEnv
+        return PickInsertEnv(task, obs=obs, image_size=image_size, cameras=cameras, backend=backend,
+                             max_steps=PICK_MAX_STEPS if max_steps is None else max_steps, seed=seed)
+    max_steps = MAX_STEPS if max_steps is None else max_steps
     return Env(task, obs=obs, image_size=image_size, cameras=cameras, backend=backend,
                max_steps=max_steps, seed=seed)
 
@@ -340,7 +354,7 @@ class Env:
             raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
         self.task, self.obs_mode, self.max_steps = task, obs, int(max_steps)
         self.image_size = int(image_size)
-        self.model = build_model(task)
+        self.model = self._build_model(task)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.q_home = HOME_Q[task].copy()
@@ -390,6 +404,10 @@ class Env:
             self._cam_ids = tuple(ids)
             self._renderer = mujoco.Renderer(m, self.image_size, self.image_size)
         self.observation_space = self._make_observation_space()
+
+    def _build_model(self, task):
+        """The compiled MJCF (a subclass with its own scene overrides this)."""
+        return build_model(task)
 
     # -- spaces --------------------------------------------------------------------------------
     def _make_observation_space(self):

@@ -30,7 +30,7 @@ DEFAULT_SKILL = 0.5
 def make_expert(task: str, skill: float = DEFAULT_SKILL, rng=None):
     """A scripted expert for one task, with ``.reset()`` and ``.act(env, obs) -> action``.
 
-    task: "flip" or "insert"; skill: in (0, 1], 1 = steady and fast, lower = noisier and slower;
+    task: "flip", "insert" or "pick_insert"; skill: in (0, 1], 1 = steady and fast, lower = noisier and slower;
     rng: np.random.Generator for the expert's own mistakes (None: np.random.default_rng(0)).
     """
     if not 0.0 < float(skill) <= 1.0:
@@ -39,7 +39,7 @@ def make_expert(task: str, skill: float = DEFAULT_SKILL, rng=None):
         rng = np.random.default_rng(0)
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be an np.random.Generator, got {type(rng).__name__}")
-    experts = {"flip": FlipExpert, "insert": InsertExpert}
+    experts = {"flip": FlipExpert, "insert": InsertExpert, "pick_insert": PickInsertExpert}
     if task not in experts:
         raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(experts)}")
     return experts[task](float(skill), rng)
@@ -168,6 +168,110 @@ class InsertExpert:
         a = np.clip(a, -1, 1)
         a *= self.speed
         a += self.noise * self.rng.standard_normal(6) * (np.abs(a) > 0)
+        return np.clip(a, -1, 1).astype(np.float32)
+
+
+class PickInsertExpert:
+    """Grasp the part, carry it over the slot, insert it, release: decided afresh every step
+    from privileged state, so it takes over from any state a policy leaves it in.
+
+    What it does depends only on where things are: part seated -> open and lift; part pinched by
+    both pads -> carry it over the slot, align, press in; gripper closed on nothing -> open;
+    gripper open -> hover over the part, align the fingers with it, descend, close. Stuck while
+    pressing in (the fingertips on the slot block after a low grasp, or a misalignment) -> open
+    and regrasp higher. Imperfect like a person: moves at a fraction of top speed with noise,
+    misjudges the part's position by a millimetre or so, and with probability ``p_bad`` grips
+    the part too low (its first grasp of an episode), which stops it short in the slot until it
+    releases and regrasps.
+    """
+
+    GOOD_DEPTH = 0.016   # grip point this far below the part's top, m (fingers reach 15 mm down)
+    BAD_DEPTH = 0.034    # too low: the fingertips reach the slot block before the part is seated
+
+    def __init__(self, skill, rng):
+        self.skill, self.rng = skill, rng
+        self.speed = 0.35 + 0.5 * skill                    # fraction of the top speed it uses
+        self.noise = 0.15 * (1.0 - skill)                  # action noise, normalised units
+        self.bias_std = 0.002 * (1.0 - skill) + 0.0003     # m, misjudgement of the part's position
+        self.p_bad = 0.5 * (1.0 - skill)                   # chance that the first grasp is too low
+        self.reset()
+
+    def reset(self):
+        self._bias = self.rng.normal(0.0, self.bias_std, size=2)
+        self._depth = self.BAD_DEPTH if self.rng.random() < self.p_bad else self.GOOD_DEPTH
+        self._wait = 0          # steps to hold still while the fingers move
+        self._stuck = 0
+        self._last = None       # part bottom height above the slot bottom at the last step
+
+    @staticmethod
+    def _fold(yaw):
+        return (yaw + np.pi / 2) % np.pi - np.pi / 2       # the part is symmetric under 180 deg
+
+    def act(self, env, obs):
+        from minihil import pick_insert as P
+        s = env.expert_state()
+        p, R = s["tcp_pos"], s["tcp_R"]
+        part, part_R = s["part_pos"], s["part_R"]
+        e_slot = s["part_in_slot"]                           # part bottom - slot bottom, world, m
+        bottom = part - part_R[:, 2] * P.PART_HALF[2]        # part bottom centre, world
+        yaw = lambda M: np.arctan2(M[1, 0], M[0, 0])         # noqa: E731  x axis about the tcp z
+        in_slot_xy = abs(e_slot[0]) < 0.002 and abs(e_slot[1]) < 0.002
+        seated = e_slot[2] < P.SEAT_TOL - 0.0007 and in_slot_xy
+        pinched = s["closed"] and s["pads_touching"] == 2
+        grip = 0.0                                           # stay
+        rot = 0.0
+        if self._wait > 0:                                   # the fingers are still moving
+            self._wait -= 1
+            return self._finish(np.zeros(3), 0.0, 0.0, R)
+        if seated:
+            if s["closed"]:
+                grip, self._wait = -1.0, 2                   # release
+            target = p + np.array([0.0, 0.0, 0.01])          # and back off upwards
+        elif pinched:
+            depth = e_slot[2]
+            above = P.SLOT_TOP - P.SLOT_DEPTH + 0.008        # carry height of the part's bottom
+            slot_bottom = s["slot_bottom"]
+            lateral = np.linalg.norm(e_slot[:2])
+            rot = self._fold(yaw(s["slot_R_in_tcp"]) - yaw(s["part_R_in_tcp"]))   # part -> slot yaw
+            if lateral < 0.0012 and abs(rot) < np.deg2rad(1.5) or (in_slot_xy and depth < P.SLOT_DEPTH):
+                goal_bottom = slot_bottom + np.array([0.0, 0.0, -0.003])           # press in
+                stalled = self._last is not None and depth > self._last - 2e-4
+                self._stuck = self._stuck + 1 if stalled and depth < P.SLOT_DEPTH + 0.004 else 0
+            else:
+                goal_bottom = np.array([slot_bottom[0], slot_bottom[1], above + P.SLOT_DEPTH])
+                self._stuck = 0
+            self._last = depth
+            if self._stuck >= 4:                             # stopped short: release, regrasp higher
+                self._stuck, self._last, self._depth = 0, None, self.GOOD_DEPTH
+                self._wait = 2
+                return self._finish(np.zeros(3), 0.0, -1.0, R)
+            target = p + (goal_bottom - bottom)
+            target[2] = max(target[2], p[2] - 0.01) if depth > P.SLOT_DEPTH + 0.004 else target[2]
+        elif s["closed"]:                                    # closed on nothing, or lost the part
+            grip, self._wait = -1.0, 2
+            target = p + np.array([0.0, 0.0, 0.01])
+        else:                                                # open: go and grasp the part
+            self._last, self._stuck = None, 0
+            top = part[2] + P.PART_HALF[2]
+            grasp = np.array([part[0] + self._bias[0], part[1] + self._bias[1], top - self._depth])
+            rot = self._fold(yaw(s["part_R_in_tcp"]))        # fingers across the part's width
+            lateral = np.linalg.norm(grasp[:2] - p[:2])
+            if lateral > 0.003 or abs(rot) > np.deg2rad(3.0):
+                grasp[2] = max(grasp[2] + 0.03, p[2] if lateral > 0.01 else 0.0)  # hover above first
+            elif abs(grasp[2] - p[2]) < 0.002:
+                grip, self._wait = 1.0, 3                    # at the grip point: close
+            target = grasp
+        return self._finish(R.T @ (target - p), rot, grip, R)
+
+    def _finish(self, e_tcp, rot, grip, R):
+        """Servo a tcp-frame displacement (m) and a yaw error (rad) into a normalised action."""
+        v_max, w_max = E.INSERT_V_MAX * 0.1, E.INSERT_W_MAX * 0.1   # per step, m and rad
+        a = np.zeros(7)
+        a[:3] = 0.8 * np.asarray(e_tcp) / v_max
+        a[5] = 0.8 * rot / w_max
+        a[:6] = np.clip(a[:6], -1, 1) * self.speed
+        a[:6] += self.noise * self.rng.standard_normal(6) * (np.abs(a[:6]) > 0)
+        a[6] = grip
         return np.clip(a, -1, 1).astype(np.float32)
 
 

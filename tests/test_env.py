@@ -48,7 +48,7 @@ def test_spaces_shapes_and_dtypes(env):
         assert obs[k].dtype == np.float32 and obs[k].shape == space.shape, k
         assert space.contains(obs[k]), k
     assert info == {"success": False} or (set(info) >= {"success"} and not info["success"])
-    assert env.action_space.shape == ((3,) if env.task == "flip" else (6,))
+    assert env.action_space.shape == {"flip": (3,), "insert": (6,), "pick_insert": (7,)}[env.task]
     assert env.action_space.dtype == np.float32
     assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
     assert env.dt == pytest.approx(0.1)
@@ -103,7 +103,7 @@ def test_same_seed_same_observations(env):
 
 
 def test_seed_changes_the_start_and_reset_continues_the_generator(env):
-    key = "object_pose" if env.task == "flip" else "target_pose"
+    key = {"flip": "object_pose", "insert": "target_pose", "pick_insert": "part_pose"}[env.task]
     a = env.reset(seed=1)[0][key]
     b = env.reset(seed=2)[0][key]
     assert not np.allclose(a, b)
@@ -321,7 +321,8 @@ def test_insert_reference_update_is_the_adjoint_motion():
 @pytest.mark.parametrize("task", E.TASKS)
 def test_arm_model_is_as_documented(task):
     m = E.build_model(task)
-    assert m.opt.timestep == 0.001 and m.nu == 7 and m.vis.quality.shadowsize == 0
+    assert m.opt.timestep == 0.001 and m.vis.quality.shadowsize == 0
+    assert m.nu == (9 if task == "pick_insert" else 7)   # pick_insert: + two finger servos
     for i in range(7):
         assert m.jnt_type[i] == mujoco.mjtJoint.mjJNT_HINGE and m.actuator_gear[i, 0] == 1.0
         assert m.actuator_trnid[i, 0] == i and m.dof_damping[i] > 0 and m.dof_armature[i] > 0
@@ -329,7 +330,7 @@ def test_arm_model_is_as_documented(task):
     for cam in ("wrist", "side"):
         assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, cam) >= 0
     has_ft = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force") >= 0
-    assert has_ft == (task == "insert")
+    assert has_ft == (task in ("insert", "pick_insert"))
     # the home posture is well conditioned: no small singular value of the tcp Jacobian
     d = mujoco.MjData(m)
     mujoco.mj_resetDataKeyframe(m, d, 0)
