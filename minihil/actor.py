@@ -13,6 +13,11 @@ TransitionBatch (actor -> learner), T transitions and E finished episodes:
     ``mask``            (T,)      float32, 0 only on true termination (a time limit bootstraps)
     ``done``            (T,)      bool, the episode ended here (termination or time limit)
     ``intervened``      (T,)      bool, the human acted at this step
+    ``grasp_action``    (T,)      int64, tasks with a gripper only: the executed gripper action
+                                  as an index of ``minihil.dqn``'s discrete set (the human's
+                                  during a takeover)
+    ``gripper_changed`` (T,)      bool, tasks with a gripper only: that action changed the
+                                  gripper's state (``info["gripper_changed"]``)
     ``episode/success`` (E,)      bool, ground truth at each finished episode's last step
     ``episode/length``  (E,)      int64, steps of each finished episode
     ``episode/intervened_steps`` (E,) int64
@@ -25,6 +30,8 @@ ParamSnapshot (learner -> actor):
 import io
 
 import numpy as np
+
+from minihil import dqn
 
 # Training episodes (and demos) draw env seeds below this; evaluation uses EVAL_SEED_BASE + i,
 # so a policy is never evaluated on a start state it was trained from.
@@ -108,6 +115,7 @@ class Actor:
         self._obs = None  # None: the next step starts a new episode
         self._length = 0
         self._intervened = 0
+        self.n_grippers = int(getattr(env, "n_grippers", 0))  # tasks with a gripper record its action
 
     def load_params(self, snapshot: dict) -> None:
         """Load a learner ``ParamSnapshot`` into the policy copy."""
@@ -127,6 +135,8 @@ class Actor:
         if self.steps < self.random_steps:
             return self.env.action_space.sample(self.rngs["policy"]).astype(np.float32)
         batch = {k: np.asarray(obs[k])[None] for k in self.keys}  # a batch of one: {k: (1, ...)}
+        if hasattr(self.policy, "step"):
+            self.policy.step = self.steps  # a grasp critic's epsilon schedule follows the actor's steps
         return np.asarray(self.policy.act(self.featurize(batch), self.rngs["policy"], False),
                           dtype=np.float32)[0]  # (A,)
 
@@ -139,6 +149,7 @@ class Actor:
         if max_steps < 1:
             raise ValueError(f"collect needs max_steps >= 1, got {max_steps}")
         obs_l, next_l, act_l, rew_l, mask_l, done_l, itv_l = [], [], [], [], [], [], []
+        grasp_l, changed_l = [], []
         episodes = {"success": [], "length": [], "intervened_steps": []}
         for _ in range(max_steps):
             if self._obs is None:
@@ -159,6 +170,9 @@ class Actor:
             mask_l.append(np.float32(0.0 if terminated else 1.0))  # a time limit still bootstraps
             done_l.append(bool(terminated or truncated))
             itv_l.append(intervened)
+            if self.n_grippers:  # what the gripper did, so the learner need not guess (dqn.py)
+                grasp_l.append(dqn.commands_to_index(action[-self.n_grippers:]))
+                changed_l.append(bool(info["gripper_changed"]))
             self.steps += 1
             self._length += 1
             self._intervened += int(intervened)
@@ -180,6 +194,9 @@ class Actor:
                    "episode/length": np.array(episodes["length"], np.int64),
                    "episode/intervened_steps": np.array(episodes["intervened_steps"], np.int64),
                    "policy_version": np.array(self.version, np.int64)}
+        if self.n_grippers:
+            message["grasp_action"] = np.array(grasp_l, np.int64)
+            message["gripper_changed"] = np.array(changed_l, bool)
         return message
 
     @property
@@ -204,7 +221,8 @@ def message_batch(message: dict) -> dict:
     """A TransitionBatch as the nested batch the buffers take: ``obs``/``next_obs`` dicts."""
     return {"obs": unpack_obs("obs", message), "next_obs": unpack_obs("next_obs", message),
             "action": message["action"], "reward": message["reward"], "mask": message["mask"],
-            "done": message["done"], "intervened": message["intervened"]}
+            "done": message["done"], "intervened": message["intervened"],
+            **{k: message[k] for k in dqn.GRASP_COLUMNS if k in message}}
 
 
 def evaluate(env, act, seeds, record: int = 0) -> dict:

@@ -18,13 +18,18 @@ same random crop, so that BC and RL differ only in the objective:
 
     policy = train_bc(obs, actions, encoder=PixelEncoder(space, rng), crop_rng=rng2, rng=rng)
     action = policy.act({k: (B, ...) arrays})                # -> (B, A)
+
+With a gripper (``n_grippers=G``, pick_insert) the last G action entries are discrete commands:
+BC then regresses the continuous part and trains a classification head (its own MLP, same sizes)
+with cross-entropy on the demonstrated discrete action (``minihil.dqn``'s index), and acts with
+its argmax -- the imitation counterpart of the grasp critic.
 """
 import dataclasses
 import json
 
 import numpy as np
 
-from minihil import nn
+from minihil import dqn, nn
 from minihil.encoders import flatten_obs
 
 
@@ -59,6 +64,16 @@ def bc_loss(predicted, action):
     return nn.square(predicted - action).mean()
 
 
+# Max-likelihood of the demonstrated discrete gripper action under a softmax policy.
+def gripper_cross_entropy(logits, index):
+    """Args: logits: Tensor (B, K); index: (B,) int demonstrated discrete actions.
+    Returns: scalar Tensor, mean of log-sum-exp(logits) - logits[index]."""
+    m = np.max(logits.data, axis=1, keepdims=True)                           # (B, 1), a constant
+    lse = nn.log(nn.exp(logits - m).sum(axis=1)) + m[:, 0]                   # (B,)
+    picked = nn.gather(logits, np.asarray(index, np.int64)[:, None], axis=1).reshape(-1)  # (B,)
+    return (lse - picked).mean()
+
+
 class BCPolicy:
     """A deterministic policy features -> action in [-1, 1].
 
@@ -68,16 +83,26 @@ class BCPolicy:
     -> Tensor (B, D)``; then observations are dicts of batches and D is its feature size).
     """
 
-    def __init__(self, obs_dim, act_dim, config, rng, obs_keys=None, encoder=None):
+    def __init__(self, obs_dim, act_dim, config, rng, obs_keys=None, encoder=None, n_grippers=0):
         self.obs_dim, self.act_dim, self.config = int(obs_dim), int(act_dim), config
         self.obs_keys = None if obs_keys is None else list(obs_keys)
         self.encoder = encoder
-        self.net = nn.MLP([self.obs_dim, *config.hidden_dims, self.act_dim], rng, layer_norm=config.layer_norm,
-                          activation=config.activation, final_activation="tanh")
+        self.n_grippers = int(n_grippers)   # the last G of the act_dim entries are gripper commands
+        self.net = nn.MLP([self.obs_dim, *config.hidden_dims, self.act_dim - self.n_grippers], rng,
+                          layer_norm=config.layer_norm, activation=config.activation, final_activation="tanh")
+        self.grip_net = None if not self.n_grippers else nn.MLP(
+            [self.obs_dim, *config.hidden_dims, dqn.n_actions(self.n_grippers)], rng,
+            layer_norm=config.layer_norm, activation=config.activation)
 
     def parameters(self):
         """What BC trains: the MLP, and the encoder's trainable layers (the backbone is frozen)."""
-        return self.net.parameters() + (list(self.encoder.parameters()) if self.encoder is not None else [])
+        return (self.net.parameters() + (self.grip_net.parameters() if self.grip_net is not None else [])
+                + (list(self.encoder.parameters()) if self.encoder is not None else []))
+
+    def heads(self, obs, crop_rng=None):
+        """(mean Tensor (B, A - G), gripper logits Tensor (B, K) or None), with a graph."""
+        f = self.encoder.encode(obs, crop_rng) if self.encoder is not None else nn.Tensor(self._features(obs))
+        return self.net(f), (self.grip_net(f) if self.grip_net is not None else None)
 
     def mean(self, obs, crop_rng=None):
         """The policy's action as a Tensor (B, A) (with a graph), from features (B, D) or, with an
@@ -102,18 +127,30 @@ class BCPolicy:
         with an encoder: a dict of (B, ...) batches -> (B, A), never cropped."""
         with nn.no_grad():
             if self.encoder is not None:
-                return self.mean(features).data
+                return self._with_gripper(features, self.mean(features).data)
             x = self._features(features)
-            a = self.net(nn.Tensor(x[None] if x.ndim == 1 else x)).data
+            x2 = x[None] if x.ndim == 1 else x
+            a = self._with_gripper(x2, self.net(nn.Tensor(x2)).data)
         return a[0] if x.ndim == 1 else a
+
+    def _with_gripper(self, obs, mean):
+        """mean (B, A - G), then the classification head's argmax as gripper commands: (B, A)."""
+        if self.grip_net is None:
+            return mean
+        f = self.encoder.encode(obs, None) if self.encoder is not None else nn.Tensor(obs)
+        k = np.argmax(self.grip_net(f).data, axis=1)                          # (B,)
+        return np.concatenate([mean, dqn.index_to_commands(k, self.n_grippers)], axis=1)
 
     def state_dict(self):
         """{name: array}: the weights (and the encoder's), plus dims, keys and config as JSON (no pickle)."""
         d = {f"net/{k}": v for k, v in self.net.state_dict().items()}
+        if self.grip_net is not None:
+            d.update({f"grip_net/{k}": v for k, v in self.grip_net.state_dict().items()})
         if self.encoder is not None:
             d.update({f"encoder/{k}": v for k, v in self.encoder.state_dict().items()})
         d["meta"] = np.array([json.dumps({"obs_dim": self.obs_dim, "act_dim": self.act_dim,
                                           "obs_keys": self.obs_keys, "encoder": self.encoder is not None,
+                                          "n_grippers": self.n_grippers,
                                           "config": dataclasses.asdict(self.config)})])
         return d
 
@@ -127,7 +164,12 @@ class BCPolicy:
                              f"{'reads images through an encoder' if meta.get('encoder') else 'has no encoder'}, "
                              f"this one {'has one' if self.encoder is not None else 'has none'}; build it with "
                              f"{'encoder=vision.PixelEncoder(observation_space, rng)' if meta.get('encoder') else 'encoder=None'}")
+        if int(meta.get("n_grippers", 0)) != self.n_grippers:
+            raise ValueError(f"BCPolicy.load_state_dict: saved n_grippers {meta.get('n_grippers', 0)}, "
+                             f"this policy has {self.n_grippers}")
         self.net.load_state_dict({k[4:]: v for k, v in d.items() if k.startswith("net/")})
+        if self.grip_net is not None:
+            self.grip_net.load_state_dict({k[9:]: v for k, v in d.items() if k.startswith("grip_net/")})
         if self.encoder is not None:
             self.encoder.load_state_dict({k[8:]: v for k, v in d.items() if k.startswith("encoder/")})
         self.obs_keys = meta.get("obs_keys", self.obs_keys)
@@ -147,7 +189,8 @@ class BCPolicy:
             raise ValueError(f"BCPolicy.load: {path} has no 'meta' entry; not a saved BC policy")
         meta = json.loads(str(d["meta"][0]))
         policy = cls(meta["obs_dim"], meta["act_dim"], BCConfig(**meta["config"]),
-                     np.random.default_rng(0), meta["obs_keys"], encoder=encoder)
+                     np.random.default_rng(0), meta["obs_keys"], encoder=encoder,
+                     n_grippers=meta.get("n_grippers", 0))
         policy.load_state_dict(d)
         return policy
 
@@ -200,7 +243,7 @@ def _image_demo_arrays(data, actions, encoder):
 
 
 def train_bc(data, actions=None, obs_keys=None, config=None, rng=None, steps=None, log_every=0,
-             encoder=None, crop_rng=None):
+             encoder=None, crop_rng=None, n_grippers=0):
     """Fit a BCPolicy to demonstrations.
 
     Args:
@@ -213,6 +256,8 @@ def train_bc(data, actions=None, obs_keys=None, config=None, rng=None, steps=Non
         encoder: an image encoder (``vision.PixelEncoder``) trained with the policy: then data is an
             observation dict with the cameras it reads. crop_rng: Generator for its random crop
             on every batch (None: no augmentation).
+        n_grippers: G > 0: the last G action entries are gripper commands, learnt by a
+            classification head (cross-entropy) instead of the regression.
     Returns: BCPolicy, with ``.losses`` the per-step training loss (list of floats).
     """
     if not isinstance(rng, np.random.Generator):
@@ -222,18 +267,24 @@ def train_bc(data, actions=None, obs_keys=None, config=None, rng=None, steps=Non
         config = dataclasses.replace(config, steps=int(steps))
     if encoder is None:
         x, a = _demo_arrays(data, actions, obs_keys)
-        policy = BCPolicy(x.shape[1], a.shape[1], config, rng, obs_keys)
+        policy = BCPolicy(x.shape[1], a.shape[1], config, rng, obs_keys, n_grippers=n_grippers)
         batch = lambda rows: x[rows]  # noqa: E731  (features (B, D))
     else:
         x, a = _image_demo_arrays(data, actions, encoder)
-        policy = BCPolicy(encoder.feature_dim, a.shape[1], config, rng, obs_keys, encoder=encoder)
+        policy = BCPolicy(encoder.feature_dim, a.shape[1], config, rng, obs_keys, encoder=encoder,
+                          n_grippers=n_grippers)
         batch = lambda rows: {k: v[rows] for k, v in x.items()}  # noqa: E731  ({k: (B, ...)})
     opt = nn.Adam(policy.parameters(), lr=config.lr)
     policy.losses = []
     for step in range(config.steps):
         rows = rng.integers(0, len(a), size=min(config.batch_size, len(a)))  # (B,)
         # ---- ALGO LOGIC: regress the demonstrated actions ----
-        loss = bc_loss(policy.mean(batch(rows), crop_rng), a[rows])
+        if n_grippers:   # regression for the motion, classification for the gripper
+            mean, logits = policy.heads(batch(rows), crop_rng)
+            G = int(n_grippers)
+            loss = bc_loss(mean, a[rows, :-G]) + gripper_cross_entropy(logits, dqn.commands_to_index(a[rows, -G:]))
+        else:
+            loss = bc_loss(policy.mean(batch(rows), crop_rng), a[rows])
         if not np.isfinite(loss.data):
             raise FloatingPointError(f"train_bc: the loss is {float(loss.data)} at step {step}")
         opt.zero_grad()

@@ -30,6 +30,10 @@ buffer simply holds fewer transitions (``len(buffer)`` always says how many).
 (the target does not bootstrap), ``done`` is 1 whenever the episode ended, including a time
 limit, where ``mask`` stays 1 and the target still bootstraps.
 
+Tasks with a gripper add integer columns per transition (``extras``, e.g. the grasp critic's
+``grasp_action`` and ``gripper_changed``, ``minihil.dqn.GRASP_COLUMNS``): stored, sampled, saved
+and loaded like ``reward``, in their own integer dtype.
+
 The learner thread samples while the actor thread adds; a lock guards every method that reads or
 writes the arrays (a race between add and sample was a known bug in another implementation).
 """
@@ -53,12 +57,14 @@ class ReplayBuffer:
         observation_space: ``{key: Box}``; each Box gives ``.shape`` and ``.dtype`` of that entry.
         action_dim: size A of the (continuous) action vector stored per transition.
         frame_capacity: frames kept (see the module docstring); default ``capacity + capacity//4 + 2``.
+        extras: ``{name: integer dtype}`` of extra per-transition columns (None: none); ``add`` and
+            ``add_batch`` then need each of them as a keyword argument, and ``sample`` returns them.
 
     ``sample`` returns ``dict(obs={key: (n, *shape)}, action=(n, A) float32, reward=(n,) float32,
     next_obs={key: (n, *shape)}, mask=(n,) float32, done=(n,) float32)``.
     """
 
-    def __init__(self, capacity, observation_space, action_dim, frame_capacity=None):
+    def __init__(self, capacity, observation_space, action_dim, frame_capacity=None, extras=None):
         capacity = int(capacity)
         if capacity < 1:
             raise ValueError(f"ReplayBuffer: capacity must be >= 1, got {capacity}")
@@ -84,6 +90,11 @@ class ReplayBuffer:
         self._reward = np.zeros(capacity, np.float32)
         self._mask = np.zeros(capacity, np.float32)
         self._done = np.zeros(capacity, np.float32)
+        self.extras = {k: np.dtype(v) for k, v in sorted((extras or {}).items())}
+        for k, dt in self.extras.items():
+            if dt.kind not in "iub":
+                raise ValueError(f"ReplayBuffer: extra column {k!r} must have an integer or bool dtype, got {dt}")
+        self._extra = {k: np.zeros(capacity, dt) for k, dt in self.extras.items()}
 
         self._tail = 0           # slot of the oldest live transition
         self._size = 0           # live transitions
@@ -101,7 +112,7 @@ class ReplayBuffer:
         """Bytes allocated by the arrays (frames and per-transition columns)."""
         frames = sum(a.nbytes for a in self._frames.values())
         columns = sum(a.nbytes for a in (self._obs_idx, self._next_idx, self._action,
-                                         self._reward, self._mask, self._done))
+                                         self._reward, self._mask, self._done, *self._extra.values()))
         return frames + columns
 
     @property
@@ -174,7 +185,21 @@ class ReplayBuffer:
             return False
         return all(np.array_equal(self._frames[k][self._last_next], obs[k]) for k in self.keys)
 
-    def add(self, obs, action, reward, next_obs, mask, done):
+    def _check_extras(self, extra, row=None):
+        """The extra columns of one transition, checked: {name: int}."""
+        where = "" if row is None else f" (row {row})"
+        if set(extra) != set(self.extras):
+            raise ValueError(f"ReplayBuffer.add: extra columns {sorted(extra)} given{where}, this buffer "
+                             f"stores {sorted(self.extras)}")
+        out = {}
+        for k, v in extra.items():
+            v = np.asarray(v)
+            if v.shape != () or v.dtype.kind not in "iub":
+                raise ValueError(f"ReplayBuffer.add: {k}{where} must be one integer, got {v!r}")
+            out[k] = v
+        return out
+
+    def add(self, obs, action, reward, next_obs, mask, done, **extra):
         """Store one transition.
 
         Args:
@@ -187,10 +212,11 @@ class ReplayBuffer:
         obs = self._check_obs(obs, "obs")
         next_obs = self._check_obs(next_obs, "next_obs")
         action, reward, mask, done = self._check_step(action, reward, mask, done)
+        extra = self._check_extras(extra)
         with self._lock:
-            self._add_checked(obs, action, reward, next_obs, mask, done)
+            self._add_checked(obs, action, reward, next_obs, mask, done, extra)
 
-    def _add_checked(self, obs, action, reward, next_obs, mask, done):
+    def _add_checked(self, obs, action, reward, next_obs, mask, done, extra=None):
         if self._size == self.capacity:  # transition ring full: drop the oldest
             self._tail = (self._tail + 1) % self.capacity
             self._size -= 1
@@ -206,10 +232,12 @@ class ReplayBuffer:
         self._reward[slot] = reward
         self._mask[slot] = mask
         self._done[slot] = done
+        for k, v in (extra or {}).items():
+            self._extra[k][slot] = v
         self._size += 1
         self._last_next = n
 
-    def add_batch(self, obs, action, reward, next_obs, mask, done):
+    def add_batch(self, obs, action, reward, next_obs, mask, done, **extra):
         """Store N transitions in order (e.g. one message from the actor).
 
         Args: ``obs``/``next_obs`` dicts of (N, *shape) arrays, ``action`` (N, A), ``reward``,
@@ -233,10 +261,14 @@ class ReplayBuffer:
         for i in range(n):  # validate everything first, so a bad row stores nothing
             o = self._check_obs({k: v[i] for k, v in obs.items()}, f"obs (row {i})")
             o2 = self._check_obs({k: v[i] for k, v in next_obs.items()}, f"next_obs (row {i})")
-            rows.append((o, *self._check_step(action[i], reward[i], mask[i], done[i]), o2))
+            for k, v in extra.items():
+                if np.shape(v) != (n,):
+                    raise ValueError(f"ReplayBuffer.add_batch: {k} has shape {np.shape(v)}, expected ({n},)")
+            e = self._check_extras({k: np.asarray(v)[i] for k, v in extra.items()}, row=i)
+            rows.append((o, *self._check_step(action[i], reward[i], mask[i], done[i]), o2, e))
         with self._lock:
-            for o, a, r, m, d, o2 in rows:
-                self._add_checked(o, a, r, o2, m, d)
+            for o, a, r, m, d, o2, e in rows:
+                self._add_checked(o, a, r, o2, m, d, e)
 
     # ---------------------------------------------------------------- reading
     def _gather(self, slots):
@@ -246,7 +278,8 @@ class ReplayBuffer:
                     reward=self._reward[slots].copy(),
                     next_obs={k: self._frames[k][n] for k in self.keys},
                     mask=self._mask[slots].copy(),
-                    done=self._done[slots].copy())
+                    done=self._done[slots].copy(),
+                    **{k: v[slots].copy() for k, v in self._extra.items()})
 
     def sample(self, n, rng):
         """Draw n transitions uniformly with replacement, using ``rng`` (np.random.Generator).
@@ -273,7 +306,7 @@ class ReplayBuffer:
         return dict(format="minihil.ReplayBuffer", version=FORMAT_VERSION, keys=self.keys,
                     shapes={k: list(self.shapes[k]) for k in self.keys},
                     dtypes={k: self.dtypes[k].str for k in self.keys},
-                    action_dim=self.action_dim)
+                    action_dim=self.action_dim, extras={k: v.str for k, v in self.extras.items()})
 
     def save(self, path):
         """Write the live transitions to ``path`` (.npz, no pickle; metadata as a JSON string).
@@ -291,7 +324,8 @@ class ReplayBuffer:
             remap[used] = np.arange(used.size)
             arrays = {f"frames/{k}": self._frames[k][used] for k in self.keys}
             arrays.update(obs_idx=remap[o], next_idx=remap[n], action=self._action[slots],
-                          reward=self._reward[slots], mask=self._mask[slots], done=self._done[slots])
+                          reward=self._reward[slots], mask=self._mask[slots], done=self._done[slots],
+                          **{f"extra/{k}": v[slots] for k, v in self._extra.items()})
             meta = self._meta()
         arrays["meta"] = np.array([json.dumps(meta)])
         with open(path, "wb") as f:  # exactly this path (np.savez on a name would append ".npz")
@@ -309,12 +343,13 @@ class ReplayBuffer:
                 raise ValueError(f"ReplayBuffer.load: {path} has no 'meta' entry; not a saved ReplayBuffer")
             meta = json.loads(str(f["meta"][0]))
             data = {name: f[name] for name in f.files if name != "meta"}
-        needed = ["obs_idx", "next_idx", "action", "reward", "mask", "done"]
+        needed = ["obs_idx", "next_idx", "action", "reward", "mask", "done"] + [f"extra/{k}" for k in self.extras]
         missing = [name for name in needed + [f"frames/{k}" for k in self.keys] if name not in data]
         if missing:
             raise ValueError(f"ReplayBuffer.load: {path} lacks the entries {missing}")
         mine = self._meta()
-        for field in ("format", "keys", "shapes", "dtypes", "action_dim"):
+        meta.setdefault("extras", {})  # files from before the extra columns have none
+        for field in ("format", "keys", "shapes", "dtypes", "action_dim", "extras"):
             if meta.get(field) != mine[field]:
                 raise ValueError(f"ReplayBuffer.load: {path} has {field}={meta.get(field)!r}, "
                                  f"this buffer has {mine[field]!r}")
@@ -326,7 +361,8 @@ class ReplayBuffer:
         want = {f"frames/{k}": ((n_frames, *self.shapes[k]), self.dtypes[k]) for k in self.keys}
         want.update(obs_idx=((n_trans,), None), next_idx=((n_trans,), None),
                     action=((n_trans, self.action_dim), None), reward=((n_trans,), None),
-                    mask=((n_trans,), None), done=((n_trans,), None))
+                    mask=((n_trans,), None), done=((n_trans,), None),
+                    **{f"extra/{k}": ((n_trans,), dt) for k, dt in self.extras.items()})
         for name, (shape, dtype) in want.items():
             if data[name].shape != shape or (dtype is not None and data[name].dtype != dtype):
                 raise ValueError(f"ReplayBuffer.load: {path}: {name} has shape {data[name].shape} and dtype "
@@ -343,6 +379,8 @@ class ReplayBuffer:
             self._reward[:n_trans] = data["reward"]
             self._mask[:n_trans] = data["mask"]
             self._done[:n_trans] = data["done"]
+            for k in self.extras:
+                self._extra[k][:n_trans] = data[f"extra/{k}"]
             self._tail, self._size = 0, n_trans
             self._frame_head = n_frames % self.frame_capacity
             self._last_next = int(data["next_idx"][-1]) if n_trans else -1
@@ -363,7 +401,7 @@ def sample_symmetric(demo, rl, batch_size, rng):
     batch_size = int(batch_size)
     if batch_size < 2 or batch_size % 2:
         raise ValueError(f"sample_symmetric: batch_size must be even and >= 2, got {batch_size}")
-    if demo.keys != rl.keys or demo.action_dim != rl.action_dim:
+    if demo.keys != rl.keys or demo.action_dim != rl.action_dim or demo.extras != rl.extras:
         raise ValueError(f"sample_symmetric: buffers differ (keys {demo.keys} vs {rl.keys}, "
                          f"action_dim {demo.action_dim} vs {rl.action_dim})")
     for name, buf in (("demo", demo), ("rl", rl)):
@@ -374,7 +412,7 @@ def sample_symmetric(demo, rl, batch_size, rng):
     batch = {}
     for field in ("obs", "next_obs"):
         batch[field] = {k: np.concatenate([a[field][k], b[field][k]]) for k in a[field]}
-    for field in ("action", "reward", "mask", "done"):
+    for field in ("action", "reward", "mask", "done", *demo.extras):
         batch[field] = np.concatenate([a[field], b[field]])
     batch["from_demo"] = np.arange(batch_size) < half  # (B,)
     return batch

@@ -33,6 +33,8 @@ from minihil import nn
 GRIPPER_ACTIONS = ("open", "stay", "close")   # per-gripper index 0, 1, 2
 GRIPPER_COMMANDS = np.array([-1.0, 0.0, 1.0], np.float32)   # the env's value for each index
 COMMAND_THRESHOLD = 0.5   # env: command <= -0.5 opens, >= 0.5 closes, anything between stays
+# The integer columns a gripper task's transitions carry (buffers, actor messages, demos).
+GRASP_COLUMNS = {"grasp_action": np.int64, "gripper_changed": np.bool_}
 
 
 def n_actions(n_grippers):

@@ -29,6 +29,7 @@ from minihil import nn
 # Measured (seed 0 and 1, 6000 transitions, --num-qs 2 --utd 0.5): eval success 0.00 -> 1.00.
 STATE_SCALES = {
     "target_pose": (100.0, 100.0, 100.0, 1.0, 10.0, 10.0, 10.0),  # m -> cm; quaternion x, y, z x10
+    "part_pose": (100.0, 100.0, 100.0, 1.0, 10.0, 10.0, 10.0),    # pick_insert's part, likewise
 }
 
 

@@ -187,5 +187,6 @@ def route_batch(batch: dict, buffers: dict) -> dict:
             obs={k: v[idx] for k, v in batch["obs"].items()},
             action=batch["action"][idx], reward=batch["reward"][idx],
             next_obs={k: v[idx] for k, v in batch["next_obs"].items()},
-            mask=batch["mask"][idx], done=batch["done"][idx])
+            mask=batch["mask"][idx], done=batch["done"][idx],
+            **{k: batch[k][idx] for k in buffer.extras})  # a gripper's integer columns
     return added

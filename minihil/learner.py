@@ -52,7 +52,7 @@ class Learner:
             raw = self.sample(demo, rl, self.batch_size, self.rng)
         return {"obs": self.featurize(raw["obs"]), "action": raw["action"],
                 "reward": raw["reward"], "next_obs": self.featurize(raw["next_obs"]),
-                "mask": raw["mask"]}
+                "mask": raw["mask"], **{k: raw[k] for k in self.buffers["rl"].extras}}  # a gripper's columns
 
     def update(self, n: int) -> dict:
         """Run ``n`` agent updates; the mean of each returned statistic.

@@ -44,10 +44,10 @@ from minihil.actor import EVAL_SEED_BASE  # noqa: E402  (evaluation seeds are EV
 
 # "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
 # the object flipping task" / "... for the RAM insertion task"): the online budget per task.
-PAPER_STEPS = {"flip": 25_000, "insert": 32_000}
+PAPER_STEPS = {"flip": 25_000, "insert": 32_000, "pick_insert": 50_000}  # pick_insert: "USB Grasp-Insertion"
 # Section 3.4 and the task descriptions: the toss cannot be corrected mid-air, so flip learns
 # from the 20 demonstrations alone; insert gets scripted interventions as well.
-PAPER_HUMAN = {"flip": "none", "insert": "scripted"}
+PAPER_HUMAN = {"flip": "none", "insert": "scripted", "pick_insert": "scripted"}
 # Defaults that depend on the observations: (state, pixels). See the TrainConfig fields.
 OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (None, 2)}
 
@@ -56,7 +56,7 @@ OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (N
 class TrainConfig:
     """Settings of one training run (``None`` means: the paper's value for the task)."""
     task: str = "flip"
-    """task to learn: flip or insert"""
+    """task to learn: flip, insert or pick_insert (grasp a free part, insert it, release: the gripper task)"""
     obs: str = "pixels"
     """observations: pixels (wrist and side cameras + proprioception, the paper's) or state (proprioception + object pose)"""
     reward: typing.Optional[str] = None
@@ -115,6 +115,12 @@ class TrainConfig:
     """online transitions between progress lines"""
     gif: bool = True
     """save rollout.gif of the first evaluation episode"""
+    grasp_critic: bool = True
+    """tasks with a gripper (pick_insert): learn the gripper action with the grasp critic (DQN, Eq. 3, minihil/dqn.py); --no-grasp-critic makes it one more continuous RLPD dimension, thresholded at +-0.5 by the env"""
+    grasp_epsilon: float = 0.1
+    """grasp critic: epsilon-greedy rate of the gripper action at the first step, decaying linearly to 0.01 over 10000 actor steps (0: the plain argmax)"""
+    grasp_penalty: float = -0.02
+    """grasp critic: reward added (to its own reward only) on every step whose gripper command changed the gripper's state"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -123,7 +129,7 @@ class TrainConfig:
 
 field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
 
-CHOICES = {"task": ("flip", "insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
+CHOICES = {"task": ("flip", "insert", "pick_insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
            "human": ("scripted", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
 
 
@@ -255,18 +261,38 @@ def agent_config(cfg: TrainConfig):
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def make_agent(env, keys: list, obs_mode: str, config, rng, crop_rng=None, policy_only=False):
+def grasp_config(cfg: TrainConfig, env):
+    """The grasp critic's settings (``dqn.GraspConfig``) for a task with a gripper run with
+    ``--grasp-critic``, else None (no gripper, or the gripper as a continuous RLPD dimension)."""
+    from minihil import dqn, rlpd
+    n = int(getattr(env, "n_grippers", 0))
+    if not n or not cfg.grasp_critic or cfg.algo != "rlpd":
+        return None
+    config = agent_config(cfg)
+    end = min(0.01, cfg.grasp_epsilon)
+    return dqn.GraspConfig(n_grippers=n, discount=rlpd.TASK_DISCOUNTS[cfg.task], tau=config.tau,
+                           penalty=cfg.grasp_penalty, epsilon_start=cfg.grasp_epsilon, epsilon_end=end,
+                           hidden_dims=config.hidden_dims)
+
+
+def make_agent(env, keys: list, obs_mode: str, config, rng, crop_rng=None, policy_only=False, grasp=None):
     """An RLPDAgent (the learner's), or with ``policy_only`` an ``rlpd.Policy`` (the actor's copy:
     the actor network alone, its weights from snapshots). With pixels either owns a PixelEncoder
     (Section 3.3) on the env's backbone, cropping on every update when ``crop_rng`` is given (the
-    learner's) and never without (the actor's)."""
-    from minihil import encoders, rlpd
-    act_dim = env.action_space.shape[0]
+    learner's) and never without (the actor's). With ``grasp`` (a ``dqn.GraspConfig``) RLPD gets
+    the continuous part of the action and a grasp critic is added (``dqn.GraspAgent``, or for the
+    actor ``dqn.GraspPolicy``): the policy's twist, then the critic's argmax (Section 3.3)."""
+    from minihil import dqn, encoders, rlpd
+    act_dim = env.action_space.shape[0] - (grasp.n_grippers if grasp is not None else 0)
     cls = rlpd.Policy if policy_only else rlpd.RLPDAgent
     if obs_mode == "pixels":
         enc = make_pixel_encoder(env, rng, crop_rng)
-        return cls(enc.feature_dim, act_dim, config, rng, encoder=enc)
-    return cls(encoders.obs_dim(env.observation_space, keys), act_dim, config, rng)
+        motion = cls(enc.feature_dim, act_dim, config, rng, encoder=enc)
+    else:
+        motion = cls(encoders.obs_dim(env.observation_space, keys), act_dim, config, rng)
+    if grasp is None:
+        return motion
+    return (dqn.GraspPolicy if policy_only else dqn.GraspAgent)(motion, grasp, rng)
 
 
 def make_pixel_encoder(env, rng, crop_rng=None):
@@ -276,9 +302,15 @@ def make_pixel_encoder(env, rng, crop_rng=None):
     return vision.PixelEncoder(env.observation_space, rng, backbone=backbone, augment_rng=crop_rng)
 
 
-def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int):
+def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int, extras=None):
     from minihil.buffers import ReplayBuffer
-    return ReplayBuffer(capacity, {k: observation_space[k] for k in keys}, act_dim)
+    return ReplayBuffer(capacity, {k: observation_space[k] for k in keys}, act_dim, extras=extras)
+
+
+def buffer_extras(env):
+    """The integer columns a task's transitions carry: the gripper's (``dqn.GRASP_COLUMNS``) or none."""
+    from minihil import dqn
+    return dict(dqn.GRASP_COLUMNS) if getattr(env, "n_grippers", 0) else None
 
 
 def only(obs: dict, keys: list) -> dict:
@@ -314,16 +346,21 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
                              env.action_space.low, env.action_space.high)
             next_obs, reward, terminated, truncated, info = env.step(action)
             steps.append((only(obs, keys), action, reward, only(next_obs, keys),
-                          0.0 if terminated else 1.0, float(terminated or truncated)))
+                          0.0 if terminated else 1.0, float(terminated or truncated), info))
             obs = next_obs
             if terminated or truncated:
                 break
         if info.get("success", False):
-            o, a, r, o2, m, d = zip(*steps)
+            o, a, r, o2, m, d, infos = zip(*steps)
             episodes.append({"obs": {k: np.stack([x[k] for x in o]) for k in keys},
                              "action": np.stack(a), "reward": np.array(r, np.float32),
                              "next_obs": {k: np.stack([x[k] for x in o2]) for k in keys},
                              "mask": np.array(m, np.float32), "done": np.array(d, np.float32)})
+            n_grip = int(getattr(env, "n_grippers", 0))
+            if n_grip:  # the gripper's columns, as the actor records them (minihil.dqn)
+                from minihil import dqn
+                episodes[-1]["grasp_action"] = dqn.commands_to_index(np.stack(a)[:, -n_grip:])
+                episodes[-1]["gripper_changed"] = np.array([i["gripper_changed"] for i in infos], bool)
     return episodes, attempts
 
 
@@ -456,15 +493,17 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     act_dim = env.action_space.shape[0]
     agent_cfg = agent_config(cfg)
     capacity = cfg.buffer_capacity or (cfg.steps + env.max_steps * cfg.demos + 1000)
-    demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
-    rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim)
+    demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env))
+    rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env))
     crop_rng = run.rngs["crop"] if cfg.augment != "none" else None
-    agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=crop_rng)
+    grasp = grasp_config(cfg, env)
+    agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=crop_rng, grasp=grasp)
     run.learner = Learner(agent, demo_buffer, rl_buffer, run.featurize, sample_symmetric,
                           run.rngs["sample"])  # batches of agent.rows_per_update rows
     # The actor's policy copy (an rlpd.Policy: no critics) gets its weights only from snapshots;
     # its own init is irrelevant, and it never crops (no crop_rng).
-    policy_copy = make_agent(env, keys, cfg.obs, agent_cfg, np.random.default_rng(0), policy_only=True)
+    policy_copy = make_agent(env, keys, cfg.obs, agent_cfg, np.random.default_rng(0), policy_only=True,
+                             grasp=grasp)
     run.actor = Actor(env, make_human(cfg, run.rngs), policy_copy, run.featurize, keys, run.rngs,
                       random_steps=cfg.random_steps)
     run.log = EpisodeLog(os.path.join(run.dir, "metrics.csv"), dt=env.dt)
@@ -568,7 +607,8 @@ class Progress:
             return
         now = time.time()
         last = log.rows[-1] if log.rows else {}
-        losses = " ".join(f"{k} {v:.3g}" for k, v in stats.items() if k in ("loss/critic", "q/mean", "alpha"))
+        losses = " ".join(f"{k} {v:.3g}" for k, v in stats.items()
+                          if k in ("loss/critic", "q/mean", "alpha", "loss/grasp"))
         print(f"step {actor.steps:6d}/{self.cfg.steps} | episodes {actor.episodes:4d} | "
               f"success(20) {last.get('avg20/success') or 0:.2f} | "
               f"intervention(20) {last.get('avg20/intervention_rate') or 0:.2f} | "
@@ -613,6 +653,8 @@ def write_config(run: Run, command: str) -> None:
                   "reward_classifier": reward_record(run.env)}
         if run.cfg.algo == "rlpd":
             config["agent"] = dataclasses.asdict(run.learner.agent.config)
+            if hasattr(run.learner.agent, "grasp_config"):
+                config["grasp"] = dataclasses.asdict(run.learner.agent.grasp_config)
     with open(path, "w") as f:
         json.dump(config, f, indent=2)
 
@@ -676,7 +718,8 @@ def train_bc(run: Run) -> dict:
     crop_rng = run.rngs["crop"] if cfg.obs == "pixels" and cfg.augment != "none" else None
     # ---------------- ALGO LOGIC: behaviour cloning on the demonstrations ----------------
     policy = bc.train_bc(obs, actions, obs_keys=None if encoder else run.keys, config=bc_cfg, steps=cfg.bc_steps,
-                         rng=run.rngs["bc"], encoder=encoder, crop_rng=crop_rng, log_every=max(1, cfg.bc_steps // 5))
+                         rng=run.rngs["bc"], encoder=encoder, crop_rng=crop_rng, log_every=max(1, cfg.bc_steps // 5),
+                         n_grippers=int(getattr(run.env, "n_grippers", 0)))
     # ------------------------------------------------------------------------------------
     policy.save(os.path.join(run.dir, "bc_policy.npz"))
     wall = time.time() - run.clock
@@ -736,7 +779,8 @@ def load_policy(run_dir: str) -> tuple:
         raise ValueError(f"{run_dir}: its policy file holds no policy snapshot (no 'version' entry)")
     env = make_env(cfg, evaluation=True)  # only for the spaces (and the backbone with pixels)
     keys = policy_keys(env.observation_space, cfg.obs)
-    agent = make_agent(env, keys, cfg.obs, agent_config(cfg), np.random.default_rng(0), policy_only=True)
+    agent = make_agent(env, keys, cfg.obs, agent_config(cfg), np.random.default_rng(0), policy_only=True,
+                       grasp=grasp_config(cfg, env))
     env.close()
     _, params = unpack_params(snapshot)
     try:
