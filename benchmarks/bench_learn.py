@@ -3,6 +3,7 @@
     python benchmarks/bench_learn.py                    # flip and insert, RLPD and BC, seed 0
     python benchmarks/bench_learn.py --runs flip-rlpd --seed 1
     python benchmarks/bench_learn.py --runs insert-rlpd -- --utd 0.5 --num-qs 2   # extra train flags
+    python benchmarks/bench_learn.py --runs pick_insert-rlpd pick_insert-nograsp -- --utd 0.5 --num-qs 2
 
 Each run is ``python -m minihil.train --task T --obs state --algo A --seed S`` with the paper's
 defaults (20 demos; flip without interventions, insert with the scripted human; budgets of 25,000
@@ -23,13 +24,18 @@ import sys
 import time
 
 RUNS = {"flip-rlpd": ("flip", "rlpd"), "insert-rlpd": ("insert", "rlpd"),
-        "flip-bc": ("flip", "bc"), "insert-bc": ("insert", "bc")}
-TARGETS = {"flip": (0.95, 25_000, 600.0), "insert": (0.95, 32_000, None)}
+        "flip-bc": ("flip", "bc"), "insert-bc": ("insert", "bc"),
+        # issue 9: the gripper task with the grasp critic, without it (the ablation), and BC
+        "pick_insert-rlpd": ("pick_insert", "rlpd"), "pick_insert-nograsp": ("pick_insert", "rlpd"),
+        "pick_insert-bc": ("pick_insert", "bc")}
+RUN_FLAGS = {"pick_insert-nograsp": ["--no-grasp-critic"]}
+TARGETS = {"flip": (0.95, 25_000, 600.0), "insert": (0.95, 32_000, None), "pick_insert": (0.95, 50_000, None)}
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--runs", nargs="+", default=list(RUNS), choices=list(RUNS))
+    parser.add_argument("--runs", nargs="+", default=["flip-rlpd", "insert-rlpd", "flip-bc", "insert-bc"],
+                        choices=list(RUNS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/bench_learn", help="parent folder of the run folders")
     parser.add_argument("extra", nargs="*", help="flags passed to every train command (after --)")
@@ -40,7 +46,7 @@ def main():
         task, algo = RUNS[name]
         out = os.path.join(args.out, f"{name}-seed{args.seed}-{stamp}")
         cmd = [sys.executable, "-m", "minihil.train", "--task", task, "--obs", "state", "--algo", algo,
-               "--seed", str(args.seed), "--out", out, *args.extra]
+               "--seed", str(args.seed), "--out", out, *RUN_FLAGS.get(name, []), *args.extra]
         print("$", " ".join(cmd[1:]), flush=True)
         code = subprocess.call(cmd)
         if code != 0:
@@ -53,7 +59,8 @@ def main():
           f"extra flags: {' '.join(args.extra) or 'none'}")
     for name, task, algo, ev in results:
         cycle = "n/a" if ev["mean_cycle_time_s"] is None else f"{ev['mean_cycle_time_s']:.2f} s"
-        line = (f"{task} {algo} seed {args.seed}: success {ev['success_rate']:.2f} over "
+        label = f"{task} {algo}" + "".join(" " + f for f in RUN_FLAGS.get(name, []))
+        line = (f"{label} seed {args.seed}: success {ev['success_rate']:.2f} over "
                 f"{ev['eval_trials']} trials | {ev['env_transitions']} transitions "
                 f"({ev['intervention_transitions']} intervened) | {ev['demo_transitions']} demo "
                 f"transitions | wall {ev['wall_seconds']:.0f} s | cycle {cycle}")

@@ -32,7 +32,7 @@ from minihil.spaces import Box
 # wrist_2"). Measured here, on rollouts of an insert policy that parks the peg part-way down the
 # slot: a wrist-only classifier called 541 of 823 frames a success, a wrist + wrist2 one 60 of
 # 1,002 (other rollouts of the same policy): the second view resolves the depth.
-DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2")}
+DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("side",)}  # pick_insert: "USB Grasp-Insertion" table, side_1
 POLICY_CAMERAS = ("wrist", "side")  # what the policy sees with pixels (the env's default cameras)
 DEFAULT_THRESHOLD = 0.75
 CLASSIFIER_FORMAT = "minihil-reward-classifier"

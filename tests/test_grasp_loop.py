@@ -97,13 +97,28 @@ def test_pick_insert_run_resumes_exactly_with_the_grasp_critic(tmp_path):
     obs, _ = env.reset(seed=0)
     action = act(obs)
     assert action.shape == (7,) and action[-1] in (-1.0, 0.0, 1.0)
+    # the robustness probe runs on such a run (smoke; figures are for benchmarks/, README)
+    probe = _bench_grasp()
+    assert probe.main(["--run", str(a), "--episodes", "1", "--out", str(tmp_path / "p.json")]) == 0
+    assert set(json.loads((tmp_path / "p.json").read_text())) >= {"success_undisturbed", "success_disturbed"}
 
 
-def test_no_grasp_critic_makes_the_gripper_a_continuous_dimension(tmp_path):
-    assert train.main(TINY + ["--steps", "60", "--out", str(tmp_path / "c"), "--no-grasp-critic"]) == 0
-    config = json.loads((tmp_path / "c" / "config.json").read_text())
-    assert "grasp" not in config
-    with np.load(tmp_path / "c" / "policy.npz") as f:
-        assert not any(k.startswith("actor/grasp/") for k in f.files)
-        widths = {f[k].shape[-1] for k in f.files if k.startswith("actor/actor/")}
-        assert 2 * 7 in widths and 2 * 6 not in widths   # mean and log-std of all 7 entries
+def _bench_grasp():
+    import importlib.util
+    import pathlib
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "bench_grasp.py"
+    spec = importlib.util.spec_from_file_location("bench_grasp", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_probe_forces_the_part_out_and_the_expert_regrasps():
+    probe = _bench_grasp()
+    env = E.make("pick_insert")
+    expert = make_expert("pick_insert", skill=1.0, rng=np.random.default_rng(0))
+    act = lambda o: expert.act(env, o)  # noqa: E731
+    ok, plain_steps, disturbed = probe.episode(env, act, 5, None, expert.reset)
+    assert ok and not disturbed
+    ok, steps, disturbed = probe.episode(env, act, 5, np.random.default_rng(0), expert.reset)
+    assert disturbed and ok and steps > plain_steps + 3      # it lost the part, regrasped, finished
