@@ -180,10 +180,11 @@ class GraspConfig:
     penalty: float = -0.02
     """added to the grasp critic's reward on every real gripper toggle (official code: about
     -0.02 to -0.1; the paper: "a small negative penalty")."""
-    epsilon_start: float = 0.1
-    """epsilon-greedy exploration of the gripper at the first actor step."""
-    epsilon_end: float = 0.01
-    """... and after ``epsilon_steps`` actor steps (0 with epsilon_start 0: the plain argmax)."""
+    epsilon_start: float = 0.0
+    """epsilon-greedy exploration of the gripper at the first actor step (0: the plain argmax, as
+    the official HIL-SERL code acts; a random "open" while carrying drops the part)."""
+    epsilon_end: float = 0.0
+    """... and after ``epsilon_steps`` actor steps."""
     epsilon_steps: int = 10_000
     """actor steps of the linear decay."""
 

@@ -117,8 +117,8 @@ class TrainConfig:
     """save rollout.gif of the first evaluation episode"""
     grasp_critic: bool = True
     """tasks with a gripper (pick_insert): learn the gripper action with the grasp critic (DQN, Eq. 3, minihil/dqn.py); --no-grasp-critic makes it one more continuous RLPD dimension, thresholded at +-0.5 by the env"""
-    grasp_epsilon: float = 0.1
-    """grasp critic: epsilon-greedy rate of the gripper action at the first step, decaying linearly to 0.01 over 10000 actor steps (0: the plain argmax)"""
+    grasp_epsilon: float = 0.0
+    """grasp critic: epsilon-greedy rate of the gripper action at the first step, decaying linearly to min(0.01, this) over 10000 actor steps. Default 0: the plain argmax, as the official HIL-SERL code acts (exploration of the gripper comes from demos and interventions); a random "open" during a carry drops the part (at 0.1, two carries in three of 30 steps would)"""
     grasp_penalty: float = -0.02
     """grasp critic: reward added (to its own reward only) on every step whose gripper command changed the gripper's state"""
 

@@ -181,6 +181,6 @@ with open(os.path.join(run_dir, "eval.json")) as f:
 #    that suggest for a two-arm task?
 # 3. Why must the penalty be paid only when the gripper's state changes? Think of a policy that
 #    outputs "close" on every step of a carry.
-# 4. The actor explores the gripper epsilon-greedily (`--grasp-epsilon`, decaying to 0.01). What
-#    happens to a carried part when the random action is "open"? Why might a small epsilon still
-#    help early in training?
+# 4. By default the actor takes the grasp critic's plain argmax, as the official code does;
+#    `--grasp-epsilon 0.1` explores epsilon-greedily instead. What happens to a carried part when
+#    the random action is "open"? Where, then, does the grasp critic see its other actions?
