@@ -1,4 +1,4 @@
-"""Scripted "humans": hand-written experts for the flip and insert tasks (HIL-SERL Section 3.4).
+"""Scripted "humans": hand-written experts for the flip, insert and pick_insert tasks (HIL-SERL Section 3.4).
 
 In the paper a person gives 20-30 demonstrations and then corrects the policy now and then. Here a
 feedback controller on privileged simulator state (``env.expert_state()``, which policies never
@@ -16,9 +16,11 @@ rng default_rng(0); December 2026)::
     flip    1.0    1.00     0.88 s
     insert  0.5    0.79     4.06 s
     insert  1.0    1.00     0.96 s
+    pick_insert 0.5 1.00    4.17 s   (2026-12-16; a quarter of its first grasps are too low and
+    pick_insert 1.0 1.00    2.96 s    are recovered by releasing over the slot)
 
 ``tests/test_human.py`` checks that the default expert's success over 50 episodes stays in the
-band flip 0.55-0.90, insert 0.60-0.95.
+band flip 0.55-0.90, insert 0.60-0.95, pick_insert 0.75-1.00.
 """
 import numpy as np
 
@@ -300,7 +302,7 @@ if __name__ == "__main__":
     parser.add_argument("--skill", type=float, nargs="+", default=[DEFAULT_SKILL, 1.0],
                         help="skills to measure (default 0.5 1.0)")
     args = parser.parse_args()
-    for task in ("flip", "insert"):
+    for task in ("flip", "insert", "pick_insert"):
         for skill in args.skill:
             rate, cycle = evaluate(task, args.episodes, skill, args.seed)
             print(f"{task} skill {skill}: success {rate:.2f}, mean cycle time {cycle:.2f} s "

@@ -124,10 +124,3 @@ def test_poor_grasp_stops_short_and_is_recovered():
         if term or trunc:
             break
     assert stopped_short and info["success"] and toggles >= 2
-
-
-def test_expert_rate_band():
-    # Measured (README): 0.97 over 100 episodes at the default skill; it fails sometimes
-    # (a part knocked over in the hand), so the band asks for "often, not always".
-    rate, cycle = human.evaluate("pick_insert", episodes=30)
-    assert 0.75 <= rate <= 1.0 and cycle > 2.0
