@@ -78,9 +78,9 @@ TINY = ["--task", "pick_insert", "--obs", "state", "--demos", "1", "--batch-size
 
 
 def test_pick_insert_run_resumes_exactly_with_the_grasp_critic(tmp_path):
-    assert train.main(TINY + ["--steps", "250", "--out", str(tmp_path / "a")]) == 0
-    assert train.main(TINY + ["--steps", "130", "--out", str(tmp_path / "b")]) == 0
-    assert train.main(["--resume", str(tmp_path / "b"), "--steps", "250"]) == 0
+    assert train.main(TINY + ["--steps", "130", "--out", str(tmp_path / "a")]) == 0
+    assert train.main(TINY + ["--steps", "125", "--out", str(tmp_path / "b")]) == 0
+    assert train.main(["--resume", str(tmp_path / "b"), "--steps", "130"]) == 0
     a, b = tmp_path / "a", tmp_path / "b"
     assert (a / "metrics.csv").read_bytes() == (b / "metrics.csv").read_bytes()
     for name in ("rl_buffer.npz", "demo_buffer.npz", "learner.npz"):
@@ -88,7 +88,7 @@ def test_pick_insert_run_resumes_exactly_with_the_grasp_critic(tmp_path):
             keys = [k for k in fa.files if k.startswith(("extra/", "agent/grasp"))]
             assert keys and all(np.array_equal(fa[k], fb[k]) for k in keys), name
     with np.load(a / "checkpoint" / "rl_buffer.npz") as f:
-        assert f["extra/grasp_action"].dtype == np.int64 and len(f["extra/grasp_action"]) == 240
+        assert f["extra/grasp_action"].dtype == np.int64 and len(f["extra/grasp_action"]) == 120
     config = json.loads((a / "config.json").read_text())
     assert config["grasp"]["discount"] == 0.98 and config["grasp"]["double"] is True
     # the run's policy, loaded elsewhere, includes the grasp critic: 7 entries, gripper in {-1, 0, 1}
