@@ -163,6 +163,10 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise ValueError(f"--augment {cfg.augment} crops camera views; it needs --obs pixels")
     if cfg.utd is not None and cfg.utd <= 0:
         raise ValueError(f"--utd must be positive, got {cfg.utd}")
+    if not 0.0 <= cfg.grasp_epsilon <= 1.0:
+        raise ValueError(f"--grasp-epsilon is a probability, in [0, 1]; got {cfg.grasp_epsilon}")
+    if not cfg.grasp_penalty <= 0.0:
+        raise ValueError(f"--grasp-penalty is a cost added to the grasp critic's reward, <= 0; got {cfg.grasp_penalty}")
     pixels = cfg.obs == "pixels"
     by_obs = {name: (getattr(cfg, name) if getattr(cfg, name) is not None else values[pixels])
               for name, values in OBS_DEFAULTS.items()}

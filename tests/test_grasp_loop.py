@@ -144,3 +144,10 @@ def test_classifier_command_runs_for_pick_insert(tmp_path):
                                       out=str(tmp_path / "c.npz"))
     clf, report = classifier.run(cfg, argv=[], log=lambda *a: None)
     assert clf.views == ("side",) and (tmp_path / "c.npz").is_file() and "held_out" in report
+
+
+def test_bad_grasp_flags_are_refused_with_a_clear_message(tmp_path, capsys):
+    assert train.main(TINY + ["--grasp-penalty", "0.5", "--out", str(tmp_path / "x")]) == 1
+    assert "--grasp-penalty" in capsys.readouterr().err
+    assert train.main(TINY + ["--grasp-epsilon", "1.5", "--out", str(tmp_path / "y")]) == 1
+    assert "--grasp-epsilon" in capsys.readouterr().err
