@@ -117,16 +117,16 @@ def shipped_classifiers(episodes, seed):
     from minihil import human, reward
     from minihil import env as envs
     print(f"5. shipped classifiers on {episodes} fresh episodes per task (seed {seed})")
-    for task in ("flip", "insert"):
+    for task in ("flip", "insert", "pick_insert"):
         clf = reward.load_classifier(task)
         env = envs.make(task, obs="pixels", image_size=clf.backbone.image_size, cameras=clf.views)
         expert = human.make_expert(task, rng=np.random.default_rng(seed))
         rng = np.random.default_rng(seed + 1)
-        y, p = [], []
+        y, p, fp_episodes = [], [], 0
         for ep in range(episodes):
             obs, info = env.reset(seed=10_000 + seed * 1000 + ep)
             expert.reset()
-            noise, held = (0.3 if ep % 2 else 0.0), 0
+            noise, held, ended = (0.3 if ep % 2 else 0.0), 0, False
             for _ in range(env.max_steps):
                 if info["success"]:
                     action, held = 0.02 * rng.standard_normal(env.action_space.shape), held + 1
@@ -135,13 +135,17 @@ def shipped_classifiers(episodes, seed):
                 obs, _, terminated, truncated, info = env.step(np.clip(action, -1, 1))
                 y.append(info["success"])
                 p.append(clf.reward(obs) > 0.5)
+                if p[-1] and not y[-1] and not ended and not held:
+                    fp_episodes += 1   # in training this false "success" would have ended the episode
+                ended |= p[-1] or y[-1]
                 if truncated or held >= 5 or (terminated and not info["success"]):
                     break
         y, p = np.array(y), np.array(p)
         fp, fn = int(np.sum(p & ~y)), int(np.sum(~p & y))
         print(f"   {task:6s} (views {','.join(clf.views)}, threshold {clf.threshold}): {len(y)} frames, "
               f"{int(y.sum())} successes; accuracy {np.mean(p == y):.3f}, FP {fp} ({fp / max((~y).sum(), 1):.3f} of "
-              f"negatives), FN {fn} ({fn / max(y.sum(), 1):.3f} of positives)")
+              f"negatives), FN {fn} ({fn / max(y.sum(), 1):.3f} of positives); episodes ended by a false "
+              f"positive {fp_episodes} of {episodes}")
 
 
 def reward_env_cost(steps=300):
