@@ -35,7 +35,7 @@ import numpy as np
 
 from minihil import env as E
 
-PICK_MAX_STEPS = 120                 # paper: "Max episode length 120 environment steps"
+PICK_MAX_STEPS = E.TASK_MAX_STEPS["pick_insert"]   # paper: "Max episode length 120 environment steps"
 PART_HALF = (0.015, 0.008, 0.02)     # m: 30 mm long (x), 16 mm wide (y, gripped), 40 mm tall
 PART_POS = (0.5, -0.05)              # nominal part centre on the table (x, y), m
 SLOT_XY = (0.5, 0.05)                # slot centre, m (10 cm from the part)
