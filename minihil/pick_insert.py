@@ -26,9 +26,10 @@ The task: a 30 x 16 x 40 mm part stands on the table at a random pose (+-2 cm in
 +-10 deg in yaw: the paper's table), 10 cm from a slot 15 mm deep with 1.5 mm clearance per
 side. Grasp, carry, insert, release. Success: the part's bottom within 3 mm of the slot bottom,
 inside the opening, AND the gripper open (and off the part). A poor grasp is a real failure
-mode here, and it is recoverable: the fingers reach 7 mm below the part's grip point, so a
-part gripped too low on its side cannot go fully in before the fingertips touch the slot block
-(release it, regrasp higher, push it home). 120 steps (paper), gamma 0.98.
+mode here, and it is recoverable: the fingertips (the tcp) cannot go below the slot block's top,
+so a part gripped with less than 15 mm of it below the fingertips stops short of the bottom (the
+expert's low grasp leaves 6 mm: 9 mm short). Released there, the part slides home by its own
+weight; dropped elsewhere, it is regrasped. 120 steps (paper), gamma 0.98.
 """
 import mujoco
 import numpy as np
