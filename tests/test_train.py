@@ -88,7 +88,10 @@ def test_smoke_run_writes_every_file(smoke):
         assert key in ev, key
     assert ev["eval_trials"] == 2 and 0 <= ev["success_rate"] <= 1
     assert ev["env_transitions"] == 200 and ev["demo_transitions"] > 0 and ev["wall_seconds"] > 0
-    assert Image.open(smoke / "rollout.gif").n_frames > 1
+    gif = Image.open(smoke / "rollout.gif")
+    assert gif.n_frames > 1 and gif.size == (320, 240)
+    first = np.asarray(gif.convert("RGB"))
+    assert first[:12].mean() < 80 and (first[:12] > 200).any()  # the step number on a dark band
     assert Image.open(smoke / "learning_curves.png").size[0] > 100
 
 
@@ -163,8 +166,9 @@ def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_p
 
 
 def test_bad_settings_are_refused_with_a_clear_message(tmp_path, capsys):
-    assert train.main(["--task", "insert", "--steps", "-5", "--out", str(tmp_path / "x")]) == 1
-    assert "--steps" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # argparse's usage error, naming the flag and its range
+        train.main(["--task", "insert", "--steps", "-5", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2 and "--steps: must be >= 0, got -5" in capsys.readouterr().err
     assert train.main(["--resume", str(tmp_path / "nowhere")]) == 1
     assert "config.json" in capsys.readouterr().err
     assert train.main(["--task", "flip", "--obs", "state", "--reward", "classifier",
@@ -278,7 +282,7 @@ def test_load_policy_acts_like_the_checkpointed_policy(smoke, tmp_path):
         shutil.copytree(older if "checkpoint" in name else smoke, broken)
         data = (broken / name).read_bytes()
         (broken / name).write_bytes(data[: len(data) // 2])
-        with pytest.raises(ValueError, match=os.path.basename(name) + " cannot be read"):
+        with pytest.raises(ValueError, match=os.path.basename(name) + ": not a readable"):
             train.load_policy(str(broken))
 
 
@@ -290,7 +294,7 @@ def test_pixel_crop_option_keeps_images_in_the_buffers_and_crops_them(tmp_path, 
     real_crop, real_code_crop = vision.random_crop, vision.random_crop_codes
     monkeypatch.setattr(vision, "random_crop", lambda x, pad, rng: crops.append(x.shape) or real_crop(x, pad, rng))
     monkeypatch.setattr(vision, "random_crop_codes",
-                        lambda x, cells, rng: code_crops.append(x.shape) or real_code_crop(x, cells, rng))
+                        lambda x, cells, rng, *scale: code_crops.append(x.shape) or real_code_crop(x, cells, rng, *scale))
     tiny = ["--task", "flip", "--demos", "1", "--steps", "30", "--eval-trials", "1", "--batch-size", "8",
             "--hidden", "16", "--learning-starts", "20", "--checkpoint-every", "30", "--log-every", "30", "--no-gif"]
     assert train.main(tiny + ["--augment", "pixels", "--out", str(tmp_path / "px")]) == 0
