@@ -85,6 +85,20 @@ def commands_to_index(commands):
     return gripper_actions_to_index(per)
 
 
+def gripper_changes(index, n_grippers=1):
+    """What a sequence of executed joint indices did to grippers that start open: (T,) bool,
+    True where a command changed some gripper's state (open -> closed or back; "stay" and a
+    repeated command change nothing). The env reports the same in ``info["gripper_changed"]``;
+    this recovers it for recorded episodes that lack it (demo files)."""
+    per = index_to_gripper_actions(np.asarray(index), n_grippers)           # (T, G)
+    closed = np.zeros(per.shape[1], bool)
+    out = np.zeros(per.shape[0], bool)
+    for t, a in enumerate(per):
+        new = np.where(a == 2, True, np.where(a == 0, False, closed))
+        out[t], closed = bool(np.any(new != closed)), new
+    return out
+
+
 # ====================================== the equations ===========================================
 
 # HIL-SERL Eq. (3): y = r + gamma * Q_theta'(s', argmax_a' Q_theta(s', a'))   (double DQN).

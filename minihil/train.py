@@ -561,6 +561,12 @@ def start(run: Run, point: dict | None) -> None:
     else:
         episodes, n = demonstrations(run)
         for ep in episodes:
+            extras = run.learner.buffers["demo"].extras
+            if extras and not set(extras) <= set(ep):  # a demo file's episodes: derive the gripper's columns
+                from minihil import dqn
+                G = int(getattr(run.env, "n_grippers", 1))
+                ep = dict(ep, grasp_action=dqn.commands_to_index(np.asarray(ep["action"])[:, -G:]))
+                ep["gripper_changed"] = dqn.gripper_changes(ep["grasp_action"], G)
             run.learner.buffers["demo"].add_batch(**ep)  # demos go to the demo buffer only
         run.snapshot = run.learner.snapshot()
         run.actor.load_params(run.snapshot)

@@ -156,3 +156,12 @@ def test_epsilon_schedule_and_greedy():
     assert np.all(dqn.epsilon_greedy(q, 0.0, rng) == 1)
     frac = np.mean(dqn.epsilon_greedy(q, 0.3, rng) != 1)
     assert 0.15 < frac < 0.25                      # 0.3 * 2/3 of the random picks differ
+
+
+def test_gripper_changes_match_the_env():
+    import minihil.env as E
+    env = E.make("pick_insert")
+    env.reset(seed=0)
+    index = np.array([1, 2, 2, 1, 0, 0, 2, 1, 0])
+    flags = [env.step(np.r_[np.zeros(6), dqn.index_to_commands(k, 1)])[4]["gripper_changed"] for k in index]
+    assert dqn.gripper_changes(index).tolist() == flags == [0, 1, 0, 0, 1, 0, 1, 0, 1]

@@ -151,3 +151,21 @@ def test_bad_grasp_flags_are_refused_with_a_clear_message(tmp_path, capsys):
     assert "--grasp-penalty" in capsys.readouterr().err
     assert train.main(TINY + ["--grasp-epsilon", "1.5", "--out", str(tmp_path / "y")]) == 1
     assert "--grasp-epsilon" in capsys.readouterr().err
+
+
+def test_demos_from_a_file_get_the_gripper_columns(tmp_path):
+    """A demo file (teleop's format) holds no gripper columns; train derives them from the actions."""
+    from minihil import demos
+    env = E.make("pick_insert")
+    keys = train.policy_keys(env.observation_space, "state")
+    (episodes, _) = train.collect_demos(env, make_expert("pick_insert", skill=1.0, rng=np.random.default_rng(0)),
+                                        1, np.random.default_rng(3), keys)
+    ep = dict(episodes[0], seed=int(np.random.default_rng(3).integers(0, A.EVAL_SEED_BASE)), success=True)
+    demos.save_demos(str(tmp_path / "d.npz"), [ep], {"task": "pick_insert", "seed": 0, "who": "test",
+                     "date_utc": "-", "action_dim": 7, "device": "script"},
+                     {k: env.observation_space[k] for k in keys})
+    out = tmp_path / "run"
+    assert train.main(TINY + ["--steps", "30", "--demos-from", str(tmp_path / "d.npz"), "--out", str(out)]) == 0
+    with np.load(out / "checkpoint" / "demo_buffer.npz") as f:
+        np.testing.assert_array_equal(f["extra/grasp_action"][:len(ep["action"])], ep["grasp_action"])
+        np.testing.assert_array_equal(f["extra/gripper_changed"][:len(ep["action"])], ep["gripper_changed"])
