@@ -144,8 +144,9 @@ class InsertEnv(_RegisteredEnv):
 
 def register():
     """Register every id of ENV_IDS with gymnasium (done once, when this module is imported)."""
-    for env_id, cls in (("minihil/Flip-v0", FlipEnv), ("minihil/Insert-v0", InsertEnv)):
-        assert ENV_IDS[env_id] == cls.TASK
+    classes = {cls.TASK: cls for cls in (FlipEnv, InsertEnv)}  # a new id in ENV_IDS needs its class here
+    for env_id, task in ENV_IDS.items():
+        cls = classes[task]
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=f"minihil.gym_adapter:{cls.__name__}")
 
