@@ -467,15 +467,15 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     keys = policy_keys(env.observation_space, cfg.obs)
     run = Run(cfg, cfg.resume or cfg.out, env, keys, make_featurize(cfg.obs, keys),
               make_rngs(cfg.seed), clock=clock)
-    if cfg.algo == "bc":
-        return run
     act_dim = env.action_space.shape[0]
-    agent_cfg = agent_config(cfg)
-    if cfg.demos_from:  # the whole file checked now, before the run folder is written
+    if cfg.demos_from:  # the whole file checked now, before the run folder is written (bc too)
         from minihil.demos import load_demos
         demo_room = load_demos(cfg.demos_from, task=cfg.task, action_dim=act_dim)[1]["transitions"]
     else:
         demo_room = env.max_steps * cfg.demos
+    if cfg.algo == "bc":
+        return run
+    agent_cfg = agent_config(cfg)
     capacity = cfg.buffer_capacity or (cfg.steps + demo_room + 1000)
     check_memory(capacity, {k: env.observation_space[k] for k in keys}, act_dim)
     run.capacity = capacity

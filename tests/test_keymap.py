@@ -358,7 +358,9 @@ def test_train_demos_from_smoke(demo_file, tmp_path):
     damaged.write_bytes(bytes(raw))
     assert train.main(["--task", "insert", "--obs", "state", "--demos-from", str(damaged), "--steps", "10",
                        "--out", str(tmp_path / "d")]) == 1
-    assert not (tmp_path / "d").exists() and not (tmp_path / "b").exists()
+    assert train.main(["--task", "insert", "--obs", "state", "--algo", "bc", "--demos-from", str(damaged),
+                       "--out", str(tmp_path / "e")]) == 1
+    assert not any((tmp_path / d).exists() for d in "bde")
 
 
 # ---------------------------------------------------------------------------------------------
