@@ -92,6 +92,19 @@ def hello(conn, actor="raw"):
     return counted
 
 
+def hung_up(conn, timeout=2.0) -> bool:
+    """True once the server has closed ``conn`` (end of file or reset), False after ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            tp.recv_frame(conn, 0.1)                  # heartbeats may come first
+        except (EOFError, ConnectionResetError, BrokenPipeError):
+            return True
+        except TimeoutError:
+            pass
+    return False
+
+
 # ----------------------------------------------------------------------------------------------
 
 def test_loopback_exchange_is_bit_identical_both_ways():
@@ -175,9 +188,7 @@ def test_bad_frames_are_refused_without_a_crash_while_another_client_is_served(d
         (_, reason), = server.refused
         expected = {"stalls mid-frame": "silent"}.get(damage, "bad frame")
         assert reason.startswith(expected), reason
-        with pytest.raises((EOFError, OSError)):  # the server hung up on the raw peer
-            while True:
-                raw.recv_bytes(10**6)
+        assert hung_up(raw)
         raw.close()
         good.send(real_batches(1)[0][0])             # the other client is still served
         assert good.flush(3.0) and good.acked == [1, 2]
@@ -293,3 +304,31 @@ def test_the_key_comes_from_a_private_file_or_the_environment(tmp_path):
         tp.load_authkey(path, environ={})
     with pytest.raises(ValueError, match="cannot read"):
         tp.load_authkey(tmp_path / "missing", environ={})
+
+
+def test_several_actors_are_served_and_a_batch_the_learner_refuses_drops_only_its_sender():
+    batches, snapshot = real_batches(2)
+
+    def on_batch(actor, seq, message):
+        if actor == "liar":
+            raise ValueError("observation out of range")
+        sink(actor, seq, message)
+
+    sink = Sink()
+    with tp.Server(on_batch, authkey=KEY, log=quiet, **FAST) as server:
+        clients = [tp.ActorClient(server.address, name, authkey=KEY, log=quiet, **FAST)
+                   for name in ("a", "b", "liar")]
+        server.publish(snapshot)
+        for c in clients:
+            for b in batches:
+                c.send(b)
+        assert clients[0].flush(3.0) and clients[1].flush(3.0)
+        for c in clients[:2]:
+            assert until(lambda: c.params is not None, step=lambda: c.poll(0.01))
+            assert same(c.take_params(), snapshot)
+        assert until(lambda: any("refused by the learner" in r for _, r in server.refused))
+        assert clients[2].outbox and 1 in clients[2].outbox   # never acknowledged, still kept
+        for c in clients:
+            c.close()
+    assert sink.seqs("a") == [1, 2] and sink.seqs("b") == [1, 2] and sink.seqs("liar") == []
+    assert server.last_seq == {"a": 2, "b": 2}
