@@ -41,7 +41,7 @@ import threading
 import time
 import zipfile
 from collections import OrderedDict
-from multiprocessing.connection import (AuthenticationError, Client, Listener, answer_challenge,
+from multiprocessing.connection import (AuthenticationError, Connection, Listener, answer_challenge,
                                         deliver_challenge)
 
 import numpy as np
@@ -53,6 +53,7 @@ MAX_FRAME_BYTES = 256 * 2**20       # a frame larger than this is refused before
 AUTHKEY_ENV = "MINIHIL_AUTHKEY"     # the environment variable that may hold the key
 MIN_AUTHKEY_BYTES = 16
 DEFAULT_HOST = "127.0.0.1"
+BACKLOG = 16                        # connections waiting to be accepted
 TYPES = ("hello", "welcome", "batch", "ack", "params", "heartbeat")
 BATCH_KEYS = ("action", "reward", "mask", "done", "intervened")
 
@@ -218,9 +219,14 @@ def send_frame(conn, kind: str, seq: int, message=None, actor: str = "") -> None
 
 
 def connect(address, authkey=None, timeout: float = 5.0):
-    """A connection to a ``Server`` (``Client`` plus the HMAC challenge, both under a timeout)."""
+    """A connection to a ``Server``: a TCP connect and the HMAC challenge, both under ``timeout``."""
     check_address(address, authkey)
-    conn = Client(address)  # no authkey here: the handshake below runs with a read timeout
+    # What Client(address) does for a TCP address, plus a timeout on connect (a listener whose
+    # queue is full would otherwise hold connect() for minutes); no authkey here: the handshake
+    # below runs once a read timeout is set.
+    sock = socket.create_connection(address, timeout=timeout)
+    sock.setblocking(True)
+    conn = Connection(sock.detach())
     try:
         set_timeouts(conn, timeout)
         if authkey is not None:
@@ -273,7 +279,7 @@ class Server:
         self._threads = []
         if state is not None:
             self.load_state_dict(state)
-        self._listener = Listener(address)  # no authkey: each peer's thread runs the handshake
+        self._listener = Listener(address, backlog=BACKLOG)  # no authkey: each peer's thread runs the handshake
         self.address = self._listener.address
         self._accepter = threading.Thread(target=self._accept_loop, daemon=True, name="transport-accept")
         self._accepter.start()
@@ -295,6 +301,7 @@ class Server:
         """Send ``snapshot`` (a ParamSnapshot) to every connected actor, and to later ones."""
         with self._lock:
             number = self._params[0] + 1
+            # one tuple, replaced whole: the connection threads read it without the lock
             self._params = (number, make_frame("params", number, snapshot))
 
     def _accept_loop(self):
@@ -331,7 +338,8 @@ class Server:
             if kind != "hello" or not actor or len(actor) > 64 or not actor.isprintable():
                 raise FrameError(f"first frame must be a hello with an actor id, got {kind!r} {actor!r}")
             with self._lock:
-                send_frame(conn, "welcome", self.last_seq.get(actor, 0))
+                counted = self.last_seq.get(actor, 0)
+            send_frame(conn, "welcome", counted)
             self._exchange(conn, actor)
             self.log(f"peer {peer[0]}:{peer[1]} ({actor}): server closing")
         except AuthenticationError as e:

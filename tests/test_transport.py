@@ -219,7 +219,7 @@ def test_every_receive_times_out_against_a_silent_peer():
     client.send({"action": np.zeros((1, 2), np.float32)})
     assert time.monotonic() - start < 2.0 and not client.connected and len(client.outbox) == 1
     with pytest.raises(TimeoutError):
-        tp.recv_frame(tp.Client(listener.address), 0.1)
+        tp.recv_frame(tp.connect(listener.address, None, 1.0), 0.1)
     t.join(1.0)
     for c in accepted:
         c.close()
@@ -272,6 +272,7 @@ def test_the_outbox_survives_a_server_restart_without_loss_or_duplicates():
     assert sink.seqs() == list(range(1, 9))            # each batch once, in order
     assert sorted(client.acked) == list(range(1, 9)) and len(set(client.acked)) == 8
     assert set(acked_before) <= set(sink.seqs()) and client.connects >= 2
+    assert server.duplicates == 0   # the welcome told the client what was counted: nothing resent twice
     for sent, (_, _, got) in zip(batches, sink.got):
         assert same(sent, got)
 
@@ -332,3 +333,38 @@ def test_several_actors_are_served_and_a_batch_the_learner_refuses_drops_only_it
             c.close()
     assert sink.seqs("a") == [1, 2] and sink.seqs("b") == [1, 2] and sink.seqs("liar") == []
     assert server.last_seq == {"a": 2, "b": 2}
+
+
+def test_the_welcome_tells_a_reconnecting_actor_which_unacked_batches_were_counted():
+    """A hand-made learner: counts batch 1, hangs up before its ack, then welcomes the actor back."""
+    batch = real_batches(1)[0][0]
+    listener = tp.Listener(("127.0.0.1", 0))
+    seen = []
+
+    def fake_learner():
+        for counted in (0, 1):
+            conn = listener.accept()
+            tp.set_timeouts(conn, 1.0)
+            assert tp.recv_frame(conn, 1.0)[0] == "hello"
+            tp.send_frame(conn, "welcome", counted)
+            end = time.monotonic() + (1.0 if counted == 0 else 0.3)
+            while time.monotonic() < end:
+                try:
+                    kind, seq, _, _ = tp.recv_frame(conn, 0.05)
+                except TimeoutError:
+                    continue
+                seen.append((counted, kind, seq))
+                if kind == "batch":
+                    break                        # counted, and the ack is never sent
+            conn.close()
+
+    t = threading.Thread(target=fake_learner, daemon=True)
+    t.start()
+    client = tp.ActorClient(listener.address, "a", log=quiet, backoff=(0.02, 0.05), heartbeat=0.05, timeout=0.5)
+    client.send(batch)
+    assert until(lambda: client.connects == 2 and not client.outbox, step=lambda: client.poll(0.01))
+    t.join(2.0)
+    client.close()
+    listener.close()
+    assert client.acked == [1] and ("batch" in [k for c, k, _ in seen if c == 0])
+    assert [k for c, k, _ in seen if c == 1 and k == "batch"] == []   # not resent after the welcome
