@@ -46,6 +46,7 @@ from multiprocessing.connection import (AuthenticationError, Connection, Listene
 
 import numpy as np
 
+from minihil import npzfile
 from minihil.actor import decode, encode
 
 PROTOCOL = 1                       # bump when a frame's meaning changes
@@ -146,17 +147,22 @@ def _scalar(arrays: dict, name: str, kinds: str):
 def read_frame(data: bytes) -> tuple:
     """``(type, seq, actor, message)`` from the bytes of a frame; FrameError for anything wrong.
 
-    The members must be stored, not compressed (``actor.encode`` never compresses), so that a
-    frame cannot inflate to more memory than its length: what ``recv_bytes`` bounded stays bounded.
+    The members must be stored, not compressed (``actor.encode`` never compresses), and each
+    header's shape must match the bytes the member holds (``npzfile``'s checks, read before any
+    array), so a frame never takes more memory than its length: ``recv_bytes`` bounded that.
     """
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             for info in z.infolist():
                 if info.compress_type != zipfile.ZIP_STORED or not info.filename.endswith(".npy"):
                     raise FrameError(f"member {info.filename!r} is compressed or not an .npy array")
+                # the checks of every minihil loader: plain dtypes, a shape that fits the bytes held
+                npzfile._check_member(info, *npzfile._header(z, info), len(data))
         arrays = decode(data)
     except FrameError:
         raise
+    except npzfile._Refused as e:
+        raise FrameError(str(e)) from None
     except Exception as e:  # BadZipFile, EOFError, ValueError (object arrays, bad headers), ...
         raise FrameError(f"not a readable .npz frame ({type(e).__name__}: {e})") from None
     protocol = _scalar(arrays, "frame/protocol", "iu")

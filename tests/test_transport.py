@@ -158,7 +158,7 @@ def _frame_bytes(kind="batch", seq=1, protocol=tp.PROTOCOL):
 
 
 @pytest.mark.parametrize("damage", ["garbage", "truncated npz", "wrong version", "oversized",
-                                    "not a batch", "stalls mid-frame", "compressed"])
+                                    "not a batch", "stalls mid-frame", "huge shape", "compressed"])
 def test_bad_frames_are_refused_without_a_crash_while_another_client_is_served(damage):
     sink = Sink()
     with tp.Server(sink, authkey=KEY, log=quiet, max_frame_bytes=20_000, **FAST) as server:
@@ -179,6 +179,16 @@ def test_bad_frames_are_refused_without_a_crash_while_another_client_is_served(d
             raw.send_bytes(tp.make_frame("batch", 1, {"reward": np.zeros(3, np.float32)}, "raw"))
         elif damage == "stalls mid-frame":  # a length that promises 1000 bytes, then 10 of them
             os.write(raw.fileno(), struct.pack("!i", 1000) + b"0123456789")
+        elif damage == "huge shape":  # a header that claims 8 GB, with 8 bytes behind it
+            import io
+            import zipfile
+            npy = io.BytesIO()
+            np.lib.format.write_array_header_1_0(npy, {"descr": "<f4", "fortran_order": False,
+                                                       "shape": (10**9, 2)})
+            buf = io.BytesIO()
+            with zipfile.ZipFile(buf, "w") as z:
+                z.writestr("action.npy", npy.getvalue() + b"\0" * 8)
+            raw.send_bytes(buf.getvalue())
         elif damage == "compressed":
             import io
             buf = io.BytesIO()
@@ -188,6 +198,8 @@ def test_bad_frames_are_refused_without_a_crash_while_another_client_is_served(d
         (_, reason), = server.refused
         expected = {"stalls mid-frame": "silent"}.get(damage, "bad frame")
         assert reason.startswith(expected), reason
+        if damage == "huge shape":
+            assert "claims shape (1000000000, 2)" in reason
         assert hung_up(raw)
         raw.close()
         good.send(real_batches(1)[0][0])             # the other client is still served
