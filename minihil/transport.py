@@ -423,7 +423,7 @@ class ActorClient:
     """The actor's end: an outbox of batches kept until acknowledged, across reconnects.
 
     Single-threaded: the actor calls ``send`` after each ``collect`` and ``poll`` now and then
-    (``send`` polls too). Nothing blocks for longer than ``timeout``. When the learner is gone,
+    (``send`` polls too). Every connect, read and write is under ``timeout``. When the learner is gone,
     batches stay in ``outbox`` and the client reconnects with exponential backoff (``backoff``:
     first and largest delay in seconds; no jitter, so runs stay reproducible); on reconnect, the
     learner's welcome says which batches it already counted, and the rest are sent again in order.
@@ -442,7 +442,7 @@ class ActorClient:
         self.address, self.actor_id, self.authkey = address, actor_id, authkey
         self.heartbeat, self.timeout, self.backoff = heartbeat, timeout, backoff
         self.max_frame_bytes, self.log = max_frame_bytes, log
-        self.outbox = OrderedDict()   # seq -> frame bytes, sent or not, until acknowledged
+        self.outbox = OrderedDict()   # seq -> TransitionBatch, sent or not, until acknowledged
         self.next_seq = 1
         self.acked = []               # sequence numbers acknowledged, in order
         self.params = None            # the newest ParamSnapshot not yet taken by take_params
@@ -456,12 +456,15 @@ class ActorClient:
         return self._conn is not None
 
     def send(self, message: dict) -> int:
-        """Queue a TransitionBatch; returns its sequence number. Sent now if connected."""
+        """Queue a TransitionBatch; returns its sequence number. Sent now if connected.
+
+        The number shifts if the learner turns out to know an earlier actor with this id
+        (``_renumber``); ``acked`` lists the numbers the learner acknowledged."""
         seq = self.next_seq
-        self.outbox[seq] = make_frame("batch", seq, message, self.actor_id)
+        self.outbox[seq] = message
         self.next_seq += 1
         if self._conn is not None:
-            self._write(self.outbox[seq])
+            self._write(make_frame("batch", seq, message, self.actor_id))
         self.poll(0.0)
         return seq
 
@@ -533,13 +536,26 @@ class ActorClient:
         self._conn, self._delay = conn, self.backoff[0]
         self._last_heard = self._last_sent = time.monotonic()
         self.connects += 1
+        if counted >= self.next_seq:
+            self._renumber(counted)
         for seq in [s for s in self.outbox if s <= counted]:  # counted, but the ack was lost
             del self.outbox[seq]
             self.acked.append(seq)
-        for frame in list(self.outbox.values()):
+        for seq, message in list(self.outbox.items()):
             if self._conn is None:
                 break
-            self._write(frame)
+            self._write(make_frame("batch", seq, message, self.actor_id))
+
+    def _renumber(self, counted: int) -> None:
+        """The learner counted more batches from this id than this client sent: they came from an
+        earlier actor with the same id (a restarted process). Number ours after them, or the
+        learner would take them for resends and drop them."""
+        first = next(iter(self.outbox), self.next_seq)
+        offset = counted + 1 - first                  # the oldest unacknowledged batch -> counted + 1
+        self.outbox = OrderedDict((seq + offset, m) for seq, m in self.outbox.items())
+        self.next_seq += offset
+        self.log(f"the learner already counted {counted} batches from {self.actor_id!r} (an earlier "
+                 f"actor with this id); numbering this actor's batches from {counted + 1}")
 
     def _drop(self, reason: str) -> None:
         if self._conn is not None:

@@ -380,3 +380,18 @@ def test_the_welcome_tells_a_reconnecting_actor_which_unacked_batches_were_count
     listener.close()
     assert client.acked == [1] and ("batch" in [k for c, k, _ in seen if c == 0])
     assert [k for c, k, _ in seen if c == 1 and k == "batch"] == []   # not resent after the welcome
+
+
+def test_a_restarted_actor_with_the_same_id_is_numbered_after_its_earlier_life():
+    batches, _ = real_batches(2)
+    sink = Sink()
+    with tp.Server(sink, authkey=KEY, log=quiet, state={"transport/actor": np.array(["a"]),
+                                                        "transport/last_seq": np.array([5])},
+                   **FAST) as server:
+        client = tp.ActorClient(server.address, "a", authkey=KEY, log=quiet, **FAST)
+        for b in batches:
+            client.send(b)
+        assert client.flush(3.0)
+        client.close()
+    assert sink.seqs() == [6, 7] and client.acked == [6, 7] and server.duplicates == 0
+    assert same(sink.got[0][2], batches[0]) and same(sink.got[1][2], batches[1])
