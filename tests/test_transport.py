@@ -92,6 +92,14 @@ def hello(conn, actor="raw"):
     return counted
 
 
+def local_port(conn) -> int:
+    s = socket.socket(fileno=os.dup(conn.fileno()))
+    try:
+        return s.getsockname()[1]
+    finally:
+        s.close()
+
+
 def hung_up(conn, timeout=2.0) -> bool:
     """True once the server has closed ``conn`` (end of file or reset), False after ``timeout`` s."""
     end = time.monotonic() + timeout
@@ -194,8 +202,9 @@ def test_bad_frames_are_refused_without_a_crash_while_another_client_is_served(d
             buf = io.BytesIO()
             np.savez_compressed(buf, **tp.decode(frame))
             raw.send_bytes(buf.getvalue())
-        assert until(lambda: len(server.refused) >= 1, timeout=3.0)
-        (_, reason), = server.refused
+        port = local_port(raw)   # the good client, left silent meanwhile, may be dropped too
+        assert until(lambda: [r for p, r in server.refused if p[1] == port], timeout=3.0)
+        (reason,) = [r for p, r in server.refused if p[1] == port]
         expected = {"stalls mid-frame": "silent"}.get(damage, "bad frame")
         assert reason.startswith(expected), reason
         if damage == "huge shape":
