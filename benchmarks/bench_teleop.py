@@ -8,6 +8,8 @@ Runs ``python -m minihil.train --human keyboard`` in this process, on the X disp
   when each press reached the viewer's key callback and when the env step that uses it began.
   Latency = that step's start - the send (xdotool's own start-up included). Target: at most one
   control step, 100 ms (the next step is at most 100 ms away at real time).
+  ``callback_to_step_ms`` is minihil's own share (key callback -> the step that uses the key);
+  ``callback_delay_ms`` is xdotool's and the X server's (send -> callback).
 - frames/s: an XDamage counter (ctypes on libX11 and libXdamage, no extra package) counts the
   frames the viewer's window presents to the X server (at most one per 2 ms poll), over the
   seconds between the takeover and the end of training. Target: at least 30.
@@ -110,6 +112,14 @@ class DamageCounter(threading.Thread):
                 self.x11.XFlush(self.dpy)
             time.sleep(0.002)
 
+    def close(self):
+        """Stops counting and closes the X connection, before the X server goes away (Xlib would
+        otherwise end the process with exit code 1 when the benchmark kills its Xvfb)."""
+        self.stop = True
+        self.join(timeout=1.0)
+        self.x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+        self.x11.XCloseDisplay(self.dpy)
+
 
 def xdotool(*args) -> str:
     return subprocess.run(["xdotool", *args], capture_output=True, text=True, timeout=10).stdout
@@ -154,7 +164,7 @@ def main(argv=None):
     t_end = time.perf_counter()
     thread.join(timeout=5)
     counter = log["counter"]
-    counter.stop = True
+    counter.close()
     key_log = humans[0].key_log
     n = min(len(key_log), len(log["sent"]))
     sent = np.array(log["sent"][:n])
@@ -174,6 +184,13 @@ def main(argv=None):
                        "max": float(latency_ms.max()), "within_100ms": float(np.mean(latency_ms <= 100.0))},
         "callback_delay_ms": {"median": float(np.median((callback - sent) * 1e3)),
                               "max": float(((callback - sent) * 1e3).max())},
+        # minihil's own share: from the viewer's key callback to the start of the step that uses
+        # the key. At most one control step (100 ms at real time) means the key acts in the very
+        # next step; the rest of latency_ms is xdotool's start-up and the X server, which a
+        # physical keyboard does not have.
+        "callback_to_step_ms": {"median": float(np.median((applied - callback) * 1e3)),
+                                "max": float(((applied - callback) * 1e3).max()),
+                                "within_one_step": float(np.mean((applied - callback) <= 0.1))},
         "viewer_fps_while_training": fps,
         "train_seconds": t_end - t0, "online_seconds_after_takeover": t_last - log["takeover"],
         "intervention_transitions": summary["intervention_transitions"], "updates": summary["updates"],
@@ -188,5 +205,11 @@ def main(argv=None):
 if __name__ == "__main__":
     code = main()
     if "_XVFB" in globals():
-        _XVFB.kill()
+        # Xlib ends a process whose X server dies under an open connection (GLFW's, which the
+        # viewer never closes) with exit code 1, so this process leaves first and a detached
+        # child stops its Xvfb a second later.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        subprocess.Popen(["sh", "-c", f"sleep 1; kill {_XVFB.pid}"], start_new_session=True)
+        os._exit(code)
     sys.exit(code)
