@@ -357,6 +357,9 @@ class ReplayBuffer:
             raise ValueError(f"ReplayBuffer.load: {path} lacks the entries {missing}")
         mine = self._meta()
         meta.setdefault("extras", {})  # files from before the extra columns have none
+        if type(meta.get("version")) is not int or not 1 <= meta["version"] <= FORMAT_VERSION:
+            raise ValueError(f"ReplayBuffer.load: {path} has format version {meta.get('version')!r}; "
+                             f"this minihil reads versions 1 to {FORMAT_VERSION}")
         for field in ("format", "keys", "shapes", "dtypes", "action_dim", "extras"):
             if meta.get(field) != mine[field]:
                 raise ValueError(f"ReplayBuffer.load: {path} has {field}={meta.get(field)!r}, "

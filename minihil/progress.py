@@ -1,7 +1,10 @@
 """Progress lines for the long phases of a run (demos, training, evaluation), with elapsed time and ETA.
 
 A line comes when asked for (``update(..., force=True)``, e.g. every ``--log-every`` steps) and in
-any case at least every ``EVERY_S`` seconds, so a student never watches a silent terminal::
+any case at least every 10 seconds, so a student never watches a silent terminal. The clock is
+read only when the loop calls ``update`` (once per actor message in training, after its updates),
+so a line is due once ``EVERY_S`` (8 s) have passed: the 2 s left over cover the gap between two
+calls (measured: lines 10.3-13 s apart with a 10 s threshold)::
 
     eval: 37/100 episodes | elapsed 0:41 | ETA 1:10 | success so far 0.81
 
@@ -12,7 +15,7 @@ report progress without changing the loops that run them) and draws the rollout 
 import sys
 import time
 
-EVERY_S = 10.0  # the longest silence between two progress lines, seconds
+EVERY_S = 8.0  # a line is due after this many seconds (so at most ~10 s between lines)
 
 
 def clock(seconds: float) -> str:
@@ -24,8 +27,8 @@ def clock(seconds: float) -> str:
 
 
 class Ticker:
-    """Prints ``label: done/total unit | elapsed | ETA | extra`` at most every call and at least
-    every ``EVERY_S`` seconds while ``update`` is being called. The ETA assumes the rate so far
+    """Prints ``label: done/total unit | elapsed | ETA | extra`` when forced, or when ``EVERY_S``
+    seconds have passed at an ``update`` call. The ETA assumes the rate so far
     (counted from ``start``, the amount already done when this process began)."""
 
     def __init__(self, label: str, total: int, unit: str, start: int = 0, stream=None):

@@ -15,12 +15,18 @@ over the old one (``atomic_write``), so a kill leaves the old file or the new on
 one. And ``check_resume`` reads and cross-checks the whole folder before ``--resume`` changes
 anything: a damaged file is refused by name, and the folder is left as it was.
 """
+import contextlib
 import csv
 import json
 import math
 import os
 import shutil
 import warnings
+
+try:
+    import fcntl  # the run folder's lock (POSIX)
+except ImportError:  # Windows
+    fcntl = None
 
 import numpy as np
 
@@ -115,6 +121,38 @@ def read_config(run_dir) -> dict:
     if clf is not None and not (isinstance(clf, dict) and isinstance(clf.get("fingerprint"), str)):
         raise ValueError(f"{path}: 'reward_classifier' must be null or a record with a fingerprint, got {clf!r}")
     return config
+
+
+@contextlib.contextmanager
+def exclusive(run_dir):
+    """Hold ``run_dir`` for this process while the block runs: a second ``minihil.train`` on the
+    same folder is refused (two writers would interleave its checkpoints and CSVs).
+
+    An advisory ``flock`` on the folder itself: nothing is written into it, and the kernel drops
+    the lock when the process ends, even by kill -9. A folder that does not exist yet is made for
+    the lock and removed again if the run left it empty (a refused command leaves nothing). Where
+    there is no ``fcntl`` (Windows) the block runs unlocked.
+    """
+    if fcntl is None or (os.path.exists(run_dir) and not os.path.isdir(run_dir)):
+        yield  # (check_new_folder / check_resume name a path that is not a folder)
+        return
+    made = not os.path.exists(run_dir)
+    os.makedirs(run_dir, exist_ok=True)
+    fd = os.open(run_dir, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"{run_dir} is in use by another minihil.train process (a run folder has one "
+                             f"writer); wait for it to end, or choose another --out") from None
+        yield
+    finally:
+        os.close(fd)
+        if made:
+            try:
+                os.rmdir(run_dir)  # only succeeds while it is still empty
+            except OSError:
+                pass
 
 
 def holds_run(folder) -> list:

@@ -690,9 +690,15 @@ def write_config(run: Run, command: str, saved: dict | None = None) -> None:
 
 def train(cfg: TrainConfig, argv=None) -> dict:
     """Run one experiment into ``cfg.out`` (or continue ``cfg.resume``); returns eval.json's dict
-    (the counters alone with ``eval_trials`` 0)."""
+    (the counters alone with ``eval_trials`` 0). The run folder has one writer: a second train on
+    it while this one runs is refused (``runfolder.exclusive``)."""
     clock = time.time()  # wall time counts from here: demonstrations included
     cfg = resolve(cfg)
+    with runfolder.exclusive(cfg.resume or cfg.out):
+        return _train(cfg, argv, clock)
+
+
+def _train(cfg: TrainConfig, argv, clock: float) -> dict:
     run_dir = cfg.resume or cfg.out
     command = " ".join(shlex.quote(a) for a in ["python", "-m", "minihil.train"] +
                        list(sys.argv[1:] if argv is None else argv))

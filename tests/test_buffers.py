@@ -173,6 +173,21 @@ def test_load_rejects_a_damaged_file_and_changes_nothing(tmp_path):
         np.testing.assert_array_equal(after["next_obs"]["image"], before["next_obs"]["image"])
 
 
+@pytest.mark.parametrize("version", [10**12, "abc", None, 0, True, 1.0])
+def test_load_refuses_a_format_version_it_does_not_read(tmp_path, version):
+    import json
+    buf = ReplayBuffer(9, SPACE, A)
+    fill(buf, [4])
+    buf.save(tmp_path / "buf.npz")
+    with np.load(tmp_path / "buf.npz", allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays["meta"].reshape(-1)[0]))
+    meta["version"] = version
+    np.savez(tmp_path / "bad.npz", **{**arrays, "meta": np.array(json.dumps(meta))})
+    with pytest.raises(ValueError, match="format version"):
+        ReplayBuffer(9, SPACE, A).load(tmp_path / "bad.npz")
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(obs={"state": np.zeros(3, np.float32)}), "keys"),
     (dict(obs={"state": np.zeros(4, np.float32), "image": np.zeros((4, 4, 3), np.uint8)}), "shape"),

@@ -258,6 +258,22 @@ def test_out_into_another_run_is_refused_unless_overwrite(reference, tmp_path, c
     assert hashes(out) == before and not (out / "sub").exists()
 
 
+def test_a_run_folder_in_use_by_another_train_is_refused(reference, tmp_path, capsys):
+    out = tmp_path / "busy"
+    shutil.copytree(reference, out)
+    before = hashes(out)
+    with runfolder.exclusive(str(out)):  # stands for a train process still writing the folder
+        assert resume(out, "--steps", "300") == 1
+        assert "in use by another minihil.train" in capsys.readouterr().err
+        assert run(tmp_path / "busy", 100, "--overwrite") == 1
+        assert "in use by another minihil.train" in capsys.readouterr().err
+    assert hashes(out) == before
+    fresh = tmp_path / "fresh"
+    with runfolder.exclusive(str(fresh)):
+        assert run(fresh) == 1
+    assert not fresh.exists()  # made for the lock, removed again while empty
+
+
 def test_resume_refuses_fewer_steps_than_done(reference, tmp_path, capsys):
     out = tmp_path / "fewer"
     shutil.copytree(reference, out)
