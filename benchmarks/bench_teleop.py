@@ -125,14 +125,19 @@ def xdotool(*args) -> str:
     return subprocess.run(["xdotool", *args], capture_output=True, text=True, timeout=10).stdout
 
 
-def sender(s: Settings, log: dict):
+def sender(s: Settings, log: dict, humans: list):
     """Takes over, then taps; notes the send times and starts the frame counter."""
     while not (found := xdotool("search", "--name", "MuJoCo").split()):
         time.sleep(0.05)
     win = found[0]
     log["counter"] = DamageCounter(int(win))
     log["counter"].start()
-    time.sleep(3.0)  # demos and checkpoint 0 first, then the actor runs
+    # The window opens before the demos are collected; a key sent then waits for the online phase
+    # (it measured about 1 s of "latency" for the first presses). Start once the actor steps.
+    deadline = time.perf_counter() + 120.0
+    while not (humans and humans[0].last_step is not None) and time.perf_counter() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.5)
     log["sent"].append(time.perf_counter())
     xdotool("key", "--window", win, "Return")
     log["takeover"] = time.perf_counter()
@@ -157,7 +162,7 @@ def main(argv=None):
         return humans[-1]
 
     train.make_human = keep
-    thread = threading.Thread(target=sender, args=(s, log), daemon=True)
+    thread = threading.Thread(target=sender, args=(s, log, humans), daemon=True)
     thread.start()
     t0 = time.perf_counter()
     summary = train.train(cfg, argv=[])
@@ -191,6 +196,8 @@ def main(argv=None):
         "callback_to_step_ms": {"median": float(np.median((applied - callback) * 1e3)),
                                 "max": float(((applied - callback) * 1e3).max()),
                                 "within_one_step": float(np.mean((applied - callback) <= 0.1))},
+        "per_press_ms": {"send_to_step": [round(float(x), 1) for x in latency_ms],
+                         "callback_to_step": [round(float(x), 1) for x in (applied - callback) * 1e3]},
         "viewer_fps_while_training": fps,
         "train_seconds": t_end - t0, "online_seconds_after_takeover": t_last - log["takeover"],
         "intervention_transitions": summary["intervention_transitions"], "updates": summary["updates"],
