@@ -29,6 +29,7 @@ import ast
 import dataclasses
 import inspect
 import math
+import sys
 import textwrap
 import types
 import typing
@@ -239,3 +240,19 @@ def parse_dataclass(cls, argv=None, **kw):
     argparse's usage error (code 2), as every command line does; ``--help`` prints and exits 0.
     """
     return cls(**vars(dataclass_parser(cls, **kw).parse_args(argv)))
+
+
+def run_command(prog: str, body, errors=(ValueError,)) -> int:
+    """A command's body with its failures as messages: ``errors`` (bad input, a damaged file) and
+    OSError (an --out that cannot be written, a full disk) print one line on stderr, naming
+    ``prog``, and give exit code 1; anything else is a bug and keeps its traceback. 0 when
+    ``body()`` returns (whatever it returns)."""
+    try:
+        body()
+    except errors as err:
+        print(f"{prog}: {err}", file=sys.stderr, flush=True)
+        return 1
+    except OSError as err:
+        print(f"{prog}: {err.strerror or err}: {err.filename or ''}", file=sys.stderr, flush=True)
+        return 1
+    return 0

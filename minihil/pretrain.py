@@ -242,15 +242,7 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     cfg = parse_args(argv)
-    try:
-        run(cfg, argv)
-    except ValueError as err:
-        print(f"minihil.pretrain: {err}", file=sys.stderr, flush=True)
-        return 1
-    except OSError as err:  # an --out folder that does not exist or cannot be written, a full disk
-        print(f"minihil.pretrain: {err.strerror or err}: {err.filename or ''}", file=sys.stderr, flush=True)
-        return 1
-    return 0
+    return cli.run_command("minihil.pretrain", lambda: run(cfg, argv))
 
 
 if __name__ == "__main__":

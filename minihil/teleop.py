@@ -405,16 +405,10 @@ def main(argv=None) -> int:
     tasks = tuple(t for t in env_lib.TASKS if t in keymap.LAYOUTS)
     cfg = cli.parse_dataclass(TeleopConfig, argv, prog="python -m minihil.teleop",
                               description=__doc__.split("\n")[0], choices={"task": tasks})
-    try:
-        n = record(cfg)
-    except ValueError as err:
-        print(f"minihil.teleop: {err}", file=sys.stderr, flush=True)
-        return 1
-    except OSError as err:  # a full disk while saving (the demos kept so far are in --out)
-        print(f"minihil.teleop: {err.strerror or err}: {err.filename or ''}", file=sys.stderr, flush=True)
-        return 1
-    print(f"{n} demos in {cfg.out}", flush=True)
-    return 0
+
+    def body():  # (a full disk while saving: the demos kept so far are in --out)
+        print(f"{record(cfg)} demos in {cfg.out}", flush=True)
+    return cli.run_command("minihil.teleop", body)
 
 
 if __name__ == "__main__":

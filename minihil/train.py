@@ -901,17 +901,10 @@ def config_for_resume(run_dir: str, cfg: TrainConfig, given: set) -> TrainConfig
 
 def main(argv=None) -> int:
     cfg, given = parse_args(argv)
-    try:
-        if cfg.resume:
-            cfg = config_for_resume(cfg.resume, cfg, given)
-        train(cfg, argv)
-    except (TrainingStopped, ValueError) as err:
-        print(f"minihil.train: {err}", file=sys.stderr, flush=True)
-        return 1
-    except OSError as err:  # a full disk, a folder without write permission, ...
-        print(f"minihil.train: {err.strerror or err}: {err.filename or ''}", file=sys.stderr, flush=True)
-        return 1
-    return 0
+
+    def body():
+        train(config_for_resume(cfg.resume, cfg, given) if cfg.resume else cfg, argv)
+    return cli.run_command("minihil.train", body, errors=(TrainingStopped, ValueError))
 
 
 if __name__ == "__main__":

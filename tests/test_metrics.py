@@ -117,6 +117,9 @@ def test_progress_lines_come_at_least_every_interval_with_elapsed_and_eta(monkey
         now["t"] += 1.0  # one episode a second
         ticker.update(done, "x")
     lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 4  # at 10, 20, 30 and 40 s
-    assert lines[0] == "eval: 10/100 episodes | elapsed 0:10 | ETA 1:30 | x"
+    assert progress.EVERY_S == 8.0  # due after 8 s, so a loop that calls every <= 2 s prints every <= 10 s
+    assert len(lines) == 5  # at 8, 16, 24, 32 and 40 s
+    assert lines[0] == "eval: 8/100 episodes | elapsed 0:08 | ETA 1:32 | x"
+    gaps = np.diff([int(line.split("elapsed 0:")[1][:2]) for line in lines])
+    assert gaps.max() <= 10
     assert progress.clock(3725) == "1:02:05"
