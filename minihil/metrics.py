@@ -93,12 +93,7 @@ class EpisodeLog:
 
     def _append(self, row):
         """Add one line to the CSV as each episode ends, so the file can be watched live."""
-        new_file = not os.path.exists(self.path) or len(self.rows) == 1
-        with open(self.path, "w" if new_file else "a", newline="") as f:
-            writer = csv.writer(f)
-            if new_file:
-                writer.writerow(EPISODE_COLUMNS)
-            writer.writerow([_fmt(row.get(c)) for c in EPISODE_COLUMNS])
+        append_row(self.path, EPISODE_COLUMNS, row, new_file=len(self.rows) == 1)
 
     def restore(self, rows: list) -> None:
         """Continue a log from rows read back from its CSV (``read_csv``), e.g. on resume."""
@@ -144,12 +139,7 @@ class LearnerLog:
                **{k: (acc["sums"][k] / n if n and k in acc["sums"] else None) for k in LEARNER_STATS}}
         self.rows.append(row)
         self.interval = {"sums": {}, "updates": 0, "transitions": 0}
-        new_file = not os.path.exists(self.path) or len(self.rows) == 1
-        with open(self.path, "w" if new_file else "a", newline="") as f:
-            writer = csv.writer(f)
-            if new_file:
-                writer.writerow(LEARNER_COLUMNS)
-            writer.writerow([_fmt(row.get(c)) for c in LEARNER_COLUMNS])
+        append_row(self.path, LEARNER_COLUMNS, row, new_file=len(self.rows) == 1)
         return row
 
     def restore(self, rows: list, interval: dict | None) -> None:
@@ -170,6 +160,17 @@ def _fmt(value):
     if isinstance(value, float):
         return f"{value:.6g}"
     return str(value)
+
+
+def append_row(path, columns, row, new_file=False):
+    """Append one dict row to the CSV at ``path`` (a header first when the file is new, or when
+    ``new_file``: the log's first row starts the file again), so the file can be watched live."""
+    new_file = new_file or not os.path.exists(path)
+    with open(path, "w" if new_file else "a", newline="") as f:
+        writer = csv.writer(f)
+        if new_file:
+            writer.writerow(columns)
+        writer.writerow([_fmt(row.get(c)) for c in columns])
 
 
 def write_csv(path, columns, rows):
