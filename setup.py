@@ -22,8 +22,9 @@ setup(
     ],
     # gym: the optional Gymnasium adapter (minihil/gym_adapter.py); minihil never imports it.
     # spacemouse: the paper's input device, for --human spacemouse (raw HID through hidapi).
+    # ray: actor and learner as Ray actors on many machines (minihil/ray_roles.py; tested with 2.61).
     extras_require={"test": ["pytest>=7"], "gym": ["gymnasium>=1.0"],
-                    "spacemouse": ["pyspacemouse>=1.0"]},
+                    "spacemouse": ["pyspacemouse>=1.0"], "ray": ["ray>=2.9"]},
     setup_requires=["cffi>=1.15"],
     cffi_modules=["minihil/_build_controller.py:ffibuilder", "minihil/_build_controller.py:kernels_builder"],
 )

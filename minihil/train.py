@@ -688,17 +688,18 @@ def write_config(run: Run, command: str, saved: dict | None = None) -> None:
     runfolder.write_json(os.path.join(run.dir, runfolder.CONFIG), config)
 
 
-def train(cfg: TrainConfig, argv=None) -> dict:
+def train(cfg: TrainConfig, argv=None, loop=None) -> dict:
     """Run one experiment into ``cfg.out`` (or continue ``cfg.resume``); returns eval.json's dict
     (the counters alone with ``eval_trials`` 0). The run folder has one writer: a second train on
-    it while this one runs is refused (``runfolder.exclusive``)."""
+    it while this one runs is refused (``runfolder.exclusive``). ``loop(run)``: the training loop,
+    ``learn`` by default (``minihil.ray_roles`` gives the learner's side of a Ray run)."""
     clock = time.time()  # wall time counts from here: demonstrations included
     cfg = resolve(cfg)
     with runfolder.exclusive(cfg.resume or cfg.out):
-        return _train(cfg, argv, clock)
+        return _train(cfg, argv, clock, loop)
 
 
-def _train(cfg: TrainConfig, argv, clock: float) -> dict:
+def _train(cfg: TrainConfig, argv, clock: float, loop=None) -> dict:
     run_dir = cfg.resume or cfg.out
     command = " ".join(shlex.quote(a) for a in ["python", "-m", "minihil.train"] +
                        list(sys.argv[1:] if argv is None else argv))
@@ -738,7 +739,7 @@ def _train(cfg: TrainConfig, argv, clock: float) -> dict:
     if point is not None and run.actor.steps < cfg.steps and os.path.exists(os.path.join(run_dir, POLICY)):
         os.remove(os.path.join(run_dir, POLICY))  # training goes on: the checkpoint is the newest policy
     start(run, point)
-    learn(run)
+    (loop or learn)(run)
     finish_curves(run)
     wall = elapsed(run)
     save_policy(run)
@@ -900,6 +901,9 @@ def config_for_resume(run_dir: str, cfg: TrainConfig, given: set) -> TrainConfig
 
 
 def main(argv=None) -> int:
+    if any(a == "--ray" or a.startswith("--ray=") for a in (sys.argv[1:] if argv is None else argv)):
+        from minihil import ray_roles  # many machines, on Ray (optional extra: pip install -e '.[ray]')
+        return ray_roles.main(argv)
     cfg, given = parse_args(argv)
 
     def body():

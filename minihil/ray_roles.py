@@ -1,0 +1,646 @@
+"""Actor and learner as Ray actors, for many machines (HIL-SERL Section 3.2, Fig. 2). Optional.
+
+    pip install -e '.[ray]'
+    ray start --head                          # on the machine that keeps the run folder
+    ray start --address HEAD_IP:6379          # on every other machine (each with minihil installed)
+    python -m minihil.train --ray auto --actors 4 --task insert --obs state --steps 6000
+    python -m minihil.train --ray local --actors 2 ...   # a Ray instance on this machine alone
+
+(``python -m minihil.ray_roles`` is the same command.) The learner is one Ray actor, placed on the
+node of this command, since it writes the run folder there (the one-process run's files: plots,
+``--resume`` and ``load_policy`` work on it, in one process or on Ray again). ``--actors N`` actors
+are Ray actors on any node; each owns an env, a scripted human (or none) and a policy copy
+(``minihil.actor.Actor``), pulls parameter snapshots and pushes TransitionBatch messages.
+
+What Ray gives: the cluster (nodes join with ``ray start``), scheduling the actors onto its nodes,
+restarting an actor that dies (``max_restarts``), and carrying bytes between processes.
+
+What minihil keeps doing itself, as ``minihil.transport`` does over a socket:
+* every value between the Ray actors is a frame, the bytes of ``transport.make_frame`` (an npz,
+  never pickle), checked on receipt with ``transport.read_frame``; a malformed frame is refused
+  (``FrameError`` to its sender, recorded in the learner's status) and the learner keeps serving.
+  (Ray itself pickles the call around those bytes: a Ray cluster must be on a trusted network, as
+  Ray's documentation says; minihil adds no key of its own.)
+* acks: each batch frame has a sequence number per actor, and the learner acknowledges it with
+  the number of transitions it took; a batch is counted once even if it is sent again (after a
+  timeout, say): a resend of the last counted batch is acknowledged again and not counted.
+* the budget: the learner takes exactly ``--steps`` transitions (the last batch is cut to fit).
+* timeouts on every ``ray.get`` (``--ray-timeout``); an actor that dies is reported, restarted by
+  Ray up to ``--ray-restarts`` times, and the learner goes on with the others; the run stops with a
+  message when every actor is gone. A learner that dies ends the run: its last checkpoint is in the
+  run folder (``--resume``).
+
+The learner's loop (``LearnerRole.serve``) is ``train.learn`` seen from the learner's side: it
+takes the batches the actors pushed, in the order they came, routes them, runs ``--utd`` updates
+per transition received, and publishes a snapshot every ``--sync-every`` transitions. Pushes only
+queue a batch (they return at once), so the actors never wait for updates. A Ray run is not
+repeatable from its seed: the actors and the learner interleave as the machines schedule them.
+Actor ``i`` draws its streams from ``SeedSequence([seed, i + 1, transitions received when it said
+hello])``, so two actors (or an actor restarted by Ray) never replay the same episode seeds.
+
+Only this module imports ``ray``, and only when a Ray run starts (``import_ray``).
+"""
+import argparse
+import contextlib
+import json
+import os
+import queue
+import shlex
+import socket
+import sys
+import threading
+import time
+
+import numpy as np
+
+from minihil import cli, runfolder, train
+from minihil.transport import FrameError, make_frame, read_frame
+
+EXTRA = "pip install -e '.[ray]'"
+QUEUE_MESSAGES = 256     # batches waiting for the learner; a push beyond this is answered "busy"
+BUSY_WAIT_S = 0.05       # an actor told "busy" sends the same batch again after this long
+RESENDS = 3              # an unanswered push is sent again this many times before the actor gives up
+CPUS_PER_ROLE = 1        # the Ray resources each role asks for (num_cpus)
+
+
+def import_ray():
+    """The ``ray`` module, or an ImportError that names the extra to install."""
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError(f"--ray needs Ray, an optional extra of minihil: {EXTRA} "
+                          f"(ImportError: {e})") from None
+    return ray
+
+
+# ----------------------------------------------------------------------------------------------
+# Small pure pieces
+
+def cut_batch(message: dict, k: int) -> dict:
+    """The first ``k`` transitions of a TransitionBatch (the budget's last batch).
+
+    A message never spans two episodes and an episode ends only at its last transition, so a cut
+    batch has no finished episode: its ``episode/*`` entries become empty (E = 0).
+    """
+    T = len(message["action"])
+    if not 0 <= k <= T:
+        raise ValueError(f"cut_batch: k must be in 0..{T}, got {k}")
+    if k == T:
+        return message
+    cut = {}
+    for name, value in message.items():
+        if name.startswith("episode/"):
+            cut[name] = value[:0]
+        elif name == "policy_version":
+            cut[name] = value
+        else:
+            cut[name] = value[:k]  # (k, ...)
+    return cut
+
+
+def actor_rngs(seed: int, index: int, start: int) -> dict:
+    """Actor ``index``'s random streams (``train.STREAMS``), apart from the learner's
+    (``train.make_rngs(seed)``) and from every other actor's, and new after each restart
+    (``start``: the transitions the learner had received when this actor said hello)."""
+    children = np.random.SeedSequence([int(seed), int(index) + 1, int(start)]).spawn(len(train.STREAMS))
+    return {name: np.random.default_rng(child) for name, child in zip(train.STREAMS, children)}
+
+
+def config_to_json(cfg) -> str:
+    """A TrainConfig as JSON text: what crosses to the Ray actors (no pickled objects of ours)."""
+    import dataclasses
+    return json.dumps(dataclasses.asdict(cfg))
+
+
+def config_from_json(text: str):
+    return train.TrainConfig(**json.loads(text))
+
+
+def frame_entries(**values) -> dict:
+    """Scalars as the 0-d arrays a frame's message holds."""
+    return {k: np.asarray(v) for k, v in values.items()}
+
+
+def receive(data, kinds: tuple, what: str) -> tuple:
+    """``read_frame(data)``, refusing anything but bytes and the frame types ``kinds``."""
+    if not isinstance(data, (bytes, bytearray)):
+        raise FrameError(f"{what}: expected the bytes of a frame, got {type(data).__name__}")
+    kind, seq, actor, message = read_frame(bytes(data))
+    if kind not in kinds:
+        raise FrameError(f"{what}: expected a {' or '.join(kinds)} frame, got {kind!r}")
+    return kind, seq, actor, message
+
+
+def check_actor_id(actor: str) -> str:
+    if not actor or len(actor) > 64 or not actor.isprintable():
+        raise FrameError(f"an actor id must be 1..64 printable characters, got {actor!r}")
+    return actor
+
+
+# ----------------------------------------------------------------------------------------------
+# The learner's side (a Ray actor with a few threads: ``run`` in one, pushes in the others)
+
+class LearnerRole:
+    """Buffers, agent and run folder (a ``train`` run); frames in through ``push``, out through
+    ``params``. ``run`` runs ``train``'s whole command (folder checks, demos, checkpoints,
+    evaluation) with ``serve`` as its loop. Thread-safe: ``push``/``hello``/``params``/``status``
+    touch only the counts (under a lock), the queue and the newest snapshot frame; the learner's
+    objects belong to ``run``'s thread alone."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._queue = queue.Queue(QUEUE_MESSAGES)
+        self.last = {}            # actor id -> (last counted seq, transitions taken from it)
+        self.heard = {}           # actor id -> time.time() of its last frame
+        self.taken = {}           # actor id -> transitions taken (acknowledged) in all
+        self.duplicates = 0       # resent batches acknowledged again, not counted
+        self.refused = []         # reasons of every frame refused
+        self.accepted = 0         # transitions in the learner or its queue (the budget's count)
+        self.steps = None         # the run's budget, once known
+        self.received = 0         # transitions the loop has ingested
+        self.state = "starting"   # starting -> serving -> done | failed
+        self._params = make_frame("heartbeat", -1)  # the newest ParamSnapshot frame (none yet)
+        self._version = -1
+        self._abort = None
+        # the updates hold the GIL for long stretches; pushes wait for it at most this long
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
+
+    # ---- the frames the actors send ----
+
+    def hello(self, data) -> bytes:
+        """A hello frame -> a welcome frame: ``seq`` is the last batch counted from that actor,
+        the message holds ``received`` (transitions so far) and ``params_version``."""
+        try:
+            _, _, actor, _ = receive(data, ("hello",), "hello")
+            check_actor_id(actor)
+        except FrameError as e:
+            self._refused(f"hello: {e}")
+            raise
+        with self._lock:
+            self.heard[actor] = time.time()
+            counted = self.last.get(actor, (0, 0))[0]
+            return make_frame("welcome", counted, frame_entries(received=self.accepted,
+                                                                params_version=self._version))
+
+    def push(self, data) -> bytes:
+        """A batch frame -> an ack frame with ``seq`` = the batch's and the entries ``taken``
+        (transitions counted from it; 0 for the budget's surplus), ``busy`` (queue full: send it
+        again later), ``stop`` (the budget is reached) and ``params_version``."""
+        try:
+            _, seq, actor, message = receive(data, ("batch",), "push")
+            check_actor_id(actor)
+        except FrameError as e:
+            self._refused(f"push: {e}")
+            raise
+        with self._lock:
+            self.heard[actor] = time.time()
+            last, last_taken = self.last.get(actor, (0, 0))
+            busy = False
+            if seq == last:                   # a resend after a lost or late ack: same answer, no count
+                self.duplicates += 1
+                taken = last_taken
+            elif seq < last:                  # an older batch, already acknowledged
+                self.duplicates += 1
+                taken = 0
+            elif seq != last + 1:
+                reason = f"push: batch {seq} from {actor!r} after batch {last}: batches were skipped"
+                self.refused.append(reason)
+                raise FrameError(reason)
+            elif self.steps is None or self.state != "serving":
+                busy = True                   # not serving yet (demos) or any more
+                taken = 0
+            else:
+                taken = min(len(message["action"]), max(0, self.steps - self.accepted))
+                try:
+                    if taken:
+                        self._queue.put_nowait(cut_batch(message, taken))
+                except queue.Full:
+                    busy, taken = True, 0
+                if not busy:
+                    self.last[actor] = (seq, taken)
+                    self.accepted += taken
+                    self.taken[actor] = self.taken.get(actor, 0) + taken
+            stop = self.steps is not None and self.accepted >= self.steps or self.state in ("done", "failed")
+            return make_frame("ack", seq, frame_entries(taken=taken, busy=busy, stop=stop,
+                                                        params_version=self._version))
+
+    def params(self) -> bytes:
+        """The newest ParamSnapshot as a params frame (``seq`` its version), or a heartbeat
+        frame before the first one."""
+        return self._params
+
+    def status(self) -> bytes:
+        """A heartbeat frame: ``seq`` = transitions received; state, budget, counts, refusals,
+        and each actor's id, transitions taken and seconds since it was last heard."""
+        with self._lock:
+            ids = sorted(self.heard)
+            now = time.time()
+            return make_frame("heartbeat", self.received, {
+                **frame_entries(state=self.state, accepted=self.accepted, steps=-1 if self.steps is None else self.steps,
+                                duplicates=self.duplicates, refused=len(self.refused),
+                                last_refusal=self.refused[-1] if self.refused else ""),
+                "actors": np.array(ids, dtype=str).reshape(len(ids)),
+                "actors/taken": np.array([self.taken.get(i, 0) for i in ids], np.int64),
+                "actors/silent_s": np.array([now - self.heard[i] for i in ids], np.float64)})
+
+    def stop(self, reason: str) -> None:
+        """End the run early: ``serve`` raises ``TrainingStopped(reason)`` (the last checkpoint stays)."""
+        self._abort = str(reason)
+
+    def _refused(self, reason: str) -> None:
+        with self._lock:
+            self.refused.append(reason)
+        print(f"minihil.ray_roles: learner refused a frame ({reason}); serving on", file=sys.stderr, flush=True)
+
+    def _publish(self, snapshot: dict) -> None:
+        version = int(snapshot["version"])
+        frame = make_frame("params", version, snapshot)
+        with self._lock:
+            self._params, self._version = frame, version
+
+    # ---- the command and its loop (one thread) ----
+
+    def run(self, cfg_json: str, argv_json: str) -> str:
+        """``train``'s command with ``serve`` as the loop; JSON of eval.json's dict (or of the
+        counters), or ``{"error": message}`` for a refusal or a stop (bad input, a damaged run
+        folder, every actor gone)."""
+        try:
+            summary = train.train(config_from_json(cfg_json), json.loads(argv_json), loop=self.serve)
+        except (train.TrainingStopped, ValueError, OSError) as e:
+            self.state = "failed"
+            return json.dumps({"error": str(e)})
+        except BaseException:
+            self.state = "failed"
+            raise
+        self.state = "done"
+        return json.dumps(summary)
+
+    def _next_message(self, cfg, step: int) -> dict:
+        """The next queued batch; waits, but raises TrainingStopped once ``stop`` was called."""
+        while True:
+            if self._abort is not None:
+                raise train.TrainingStopped(f"training stopped at step {step}: {self._abort}")
+            try:
+                return self._queue.get(timeout=0.2)
+            except queue.Empty:
+                continue
+
+    def serve(self, run) -> None:
+        """``train.learn`` on the learner's side: batches from the queue until ``cfg.steps``.
+
+        ``run.actor`` (built by ``train.build_run``) never steps here: it stands for all actors
+        together in the counters and checkpoints (steps, episodes), so the run folder is the one
+        of a one-process run, and ``--resume`` works either way.
+        """
+        from minihil.progress import Ticker
+        cfg, learner, counters, total = run.cfg, run.learner, run.counters, run.actor
+        ticker = Ticker("train", cfg.steps, "transitions", start=total.steps)
+        next_row = (total.steps // cfg.log_every + 1) * cfg.log_every
+        stats = {}
+        self._publish(run.snapshot)
+        with self._lock:
+            self.accepted = self.received = total.steps
+            self.steps, self.state = cfg.steps, "serving"
+        while total.steps < cfg.steps:
+            message = self._next_message(cfg, total.steps)
+            learner.ingest(message)  # routing: interventions to both buffers (Section 3.4)
+            n, n_updates = len(message["action"]), 0
+            total.steps += n
+            total.episodes += len(message["episode/success"])
+            self.received = total.steps
+            counters["intervention_transitions"] += int(message["intervened"].sum())
+            # ---------------- ALGO LOGIC: RLPD updates at the update-to-data ratio ----------------
+            if learner.received >= cfg.learning_starts:
+                n_updates = int(cfg.utd * learner.received) - int(cfg.utd * (learner.received - n))
+                try:
+                    stats = learner.update(n_updates) or stats
+                except FloatingPointError as err:
+                    train.finish_curves(run)
+                    raise train.TrainingStopped(f"training stopped at step {total.steps}: {err} Continue from "
+                                                f"the last good checkpoint with --resume {run.dir}") from err
+            if total.steps - counters["last_sync"] >= cfg.sync_every:
+                run.snapshot = learner.snapshot()
+                self._publish(run.snapshot)  # learner -> actors: the only way weights travel
+                counters["last_sync"] = total.steps
+            # ------------------------------------------------------------------------------------
+            run.learner_log.add(stats if n_updates else {}, n_updates, n)
+            for success, length, itv in zip(message["episode/success"], message["episode/length"],
+                                            message["episode/intervened_steps"]):
+                run.log.add(total.steps, bool(success), int(length), int(itv))
+            row_due = total.steps >= next_row or total.steps >= cfg.steps
+            if row_due:
+                run.learner_log.row(total.steps, learner.updates)
+                next_row = (total.steps // cfg.log_every + 1) * cfg.log_every
+            if total.steps >= counters["next_checkpoint"]:  # (no episode boundary: actors are mid-episode)
+                run.log.write()
+                counters["next_checkpoint"] = total.steps + cfg.checkpoint_every
+                train.checkpoint(run)
+            ticker.update(total.steps, train.progress_text(total, learner, run.log, stats) +
+                          f" | actors {len(self.heard)}", force=row_due)
+        if counters.get("env_transitions") != total.steps or counters.get("episode_cut") is None:
+            train.checkpoint(run)
+        with self._lock:
+            self.state = "evaluating"
+
+
+# ----------------------------------------------------------------------------------------------
+# An actor's side (a Ray actor, one thread)
+
+class ActorRole:
+    """One env + ``minihil.actor.Actor``; ``run(learner)`` pulls snapshots and pushes batches
+    until the learner says stop. Every ``ray.get`` has ``timeout``; an unanswered push is sent
+    again (the learner counts it once) up to ``RESENDS`` times."""
+
+    def __init__(self, cfg_json: str, index: int, timeout: float):
+        self.cfg = cfg = config_from_json(cfg_json)
+        self.index, self.id, self.timeout = int(index), f"actor-{int(index)}", float(timeout)
+        self.env = train.make_env(cfg)
+        self.keys = train.policy_keys(self.env.observation_space, cfg.obs)
+        grasp = train.grasp_config(cfg, self.env)
+        self.policy = train.make_agent(self.env, self.keys, cfg.obs, train.agent_config(cfg),
+                                       np.random.default_rng(0), policy_only=True, grasp=grasp)  # weights: snapshots
+        self.actor = None  # made in run, once the learner's welcome gives the streams' start
+        self.counts = {"batches": 0, "taken": 0, "resent": 0, "busy": 0, "action_sum": 0.0}
+
+    def _get(self, ref):
+        import ray
+        return ray.get(ref, timeout=self.timeout)
+
+    def _pull_params(self, learner) -> None:
+        kind, version, _, message = receive(self._get(learner.params.remote()), ("params", "heartbeat"), "params")
+        if kind == "params":
+            self.actor.load_params(message)
+
+    def _push(self, learner, frame: bytes, seq: int) -> dict:
+        import ray
+        for attempt in range(RESENDS + 1):
+            try:
+                data = self._get(learner.push.remote(frame))
+            except ray.exceptions.GetTimeoutError:
+                self.counts["resent"] += 1
+                print(f"minihil.ray_roles: {self.id}: no ack for batch {seq} within {self.timeout} s; "
+                      f"sending it again ({attempt + 1} of {RESENDS})", file=sys.stderr, flush=True)
+                continue
+            _, ack, _, message = receive(data, ("ack",), "ack")
+            if ack != seq:
+                raise FrameError(f"ack for batch {ack}, expected {seq}")
+            if bool(message["busy"]) and not bool(message["stop"]):
+                self.counts["busy"] += 1
+                time.sleep(BUSY_WAIT_S)
+                return self._push(learner, frame, seq)
+            return message
+        raise TimeoutError(f"{self.id}: the learner did not acknowledge batch {seq} in {RESENDS + 1} tries of "
+                           f"{self.timeout} s (--ray-timeout)")
+
+    def run(self, learner) -> bytes:
+        """Collect and push until the learner's budget is reached; a heartbeat frame with this
+        actor's counts (``taken`` transitions acknowledged, ``action_sum`` over them)."""
+        _, counted, _, welcome = receive(self._get(learner.hello.remote(make_frame("hello", 0, None, self.id))),
+                                         ("welcome",), "welcome")
+        from minihil.actor import Actor
+        cfg, rngs = self.cfg, actor_rngs(self.cfg.seed, self.index, int(welcome["received"]))
+        self.actor = Actor(self.env, train.make_human(cfg, rngs, self.env), self.policy,
+                           train.make_featurize(cfg.obs, self.keys), self.keys, rngs, random_steps=cfg.random_steps)
+        while self.actor.version < 0:  # no snapshot before the learner's demos are in
+            self._pull_params(learner)
+            if self.actor.version < 0:
+                time.sleep(0.2)
+        seq = counted
+        while True:
+            message = self.actor.collect(self.cfg.send_every)
+            seq += 1
+            ack = self._push(learner, make_frame("batch", seq, message, self.id), seq)
+            taken = int(ack["taken"])
+            self.counts["batches"] += 1
+            self.counts["taken"] += taken
+            self.counts["action_sum"] += float(np.asarray(message["action"][:taken], np.float64).sum())
+            if bool(ack["stop"]):
+                break
+            if int(ack["params_version"]) > self.actor.version:
+                self._pull_params(learner)
+        return make_frame("heartbeat", self.counts["taken"], frame_entries(**self.counts, steps=self.actor.steps))
+
+    def ping(self) -> bytes:
+        return make_frame("heartbeat", 0 if self.actor is None else self.actor.steps)
+
+
+# ----------------------------------------------------------------------------------------------
+# The driver: the command
+
+def check_ray_address(address: str) -> str:
+    """``auto``, ``local`` or ``HOST:PORT`` (a Ray head's GCS port, 6379 by default); for
+    HOST:PORT, something must listen there (``ray.init`` itself would wait for minutes)."""
+    if address in ("auto", "local"):
+        return address
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--ray {address!r}: expected auto (the cluster this machine joined with ray "
+                         f"start), local (a Ray instance for this command alone) or HOST:PORT of a Ray "
+                         f"head (e.g. 10.0.0.5:6379)")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5.0).close()
+    except OSError as e:
+        raise ValueError(f"--ray {address}: cannot reach a Ray head there ({type(e).__name__}: {e}); "
+                         f"start one with 'ray start --head' on that machine, or give --ray auto") from None
+    return address
+
+
+def connect(address: str, cpus: int = 1):
+    """``ray.init`` for ``--ray``: joins a cluster (``auto``, ``HOST:PORT``), or starts a local
+    instance (``local``, with at least ``cpus`` logical CPUs: one per role, which Ray counts, not
+    measures); nothing when Ray is already initialised (tests start their own). In the
+    main thread: Ray ties the processes it starts to the life of the thread that started them."""
+    ray = import_ray()
+    if ray.is_initialized():
+        return ray
+    check_ray_address(address)
+    kwargs = ({"include_dashboard": False, "num_cpus": max(os.cpu_count() or 1, cpus)} if address == "local"
+              else {"address": address})
+    try:
+        ray.init(**kwargs)
+    except (ConnectionError, ValueError, RuntimeError) as e:
+        raise ValueError(f"--ray {address}: cannot join a Ray cluster ({type(e).__name__}: {e}); start one "
+                         f"with 'ray start --head', or give --ray local for a Ray instance on this machine") from None
+    return ray
+
+
+def learner_options(ray, actors: int) -> dict:
+    """The learner on this node (it writes the run folder here), with a thread per actor."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+    here = ray.get_runtime_context().get_node_id()
+    return {"num_cpus": CPUS_PER_ROLE, "max_concurrency": actors + 4, "max_restarts": 0,
+            "scheduling_strategy": NodeAffinitySchedulingStrategy(here, soft=False)}
+
+
+class Driver:
+    """Starts the learner and ``n`` actors, restarts or drops actors that die, and waits for the
+    learner's ``run`` (all with timeouts); ``events`` lists what happened, for the report."""
+
+    def __init__(self, ray, cfg, argv, n_actors: int, timeout: float, restarts: int, log=print):
+        self.ray, self.cfg, self.n, self.timeout, self.restarts = ray, cfg, n_actors, timeout, restarts
+        self.log, self.events = log, []
+        cfg_json = config_to_json(cfg)
+        self.learner = ray.remote(LearnerRole).options(**learner_options(ray, n_actors)).remote()
+        self.run_ref = self.learner.run.remote(cfg_json, json.dumps(list(argv)))
+        remote_actor = ray.remote(ActorRole).options(num_cpus=CPUS_PER_ROLE, max_restarts=restarts,
+                                                     max_task_retries=0)
+        self.actors = [remote_actor.remote(cfg_json, i, timeout) for i in range(n_actors)]
+        self.started = [False] * n_actors
+        self.deaths = [0] * n_actors
+        self.refs = {}         # run ref -> actor index
+        self.results = {}      # actor index -> its final heartbeat message
+        self.last_kill = [0.0] * n_actors
+        self.started_at = [0.0] * n_actors
+        self.unplaced = set()  # actors reported as not running yet
+
+    def status(self) -> tuple:
+        """``(transitions received, the status frame's message)``; TrainingStopped if the learner died."""
+        try:
+            data = self.ray.get(self.learner.status.remote(), timeout=self.timeout)
+        except self.ray.exceptions.RayActorError as e:
+            raise self.learner_died(e) from None
+        _, received, _, message = receive(data, ("heartbeat",), "status")
+        return received, message
+
+    def learner_died(self, e) -> Exception:
+        return train.TrainingStopped(f"the learner died ({str(e).splitlines()[-1] if str(e) else e!r}); its last "
+                                     f"checkpoint is in {self.cfg.resume or self.cfg.out}: continue with --resume")
+
+    def event(self, text: str) -> None:
+        self.events.append(text)
+        self.log(f"minihil.ray_roles: {text}", file=sys.stderr, flush=True)
+
+    def start_actor(self, i: int) -> None:
+        self.refs[self.actors[i].run.remote(self.learner)] = i
+        self.started[i], self.started_at[i] = True, time.time()
+
+    def actor_ended(self, ref) -> None:
+        i = self.refs.pop(ref)
+        try:
+            _, taken, _, message = receive(self.ray.get(ref, timeout=self.timeout), ("heartbeat",), "actor result")
+            self.results[i] = {k: v.item() for k, v in message.items()}
+            return
+        except self.ray.exceptions.RayActorError as e:
+            why = "it died" + (f" ({str(e).splitlines()[-1]})" if str(e) else "")
+        except Exception as e:  # an error raised inside the actor (a timeout, a refused frame)
+            why = f"it stopped: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+        self.deaths[i] += 1
+        if self.deaths[i] <= self.restarts:
+            self.event(f"actor-{i}: {why}; starting it again ({self.deaths[i]} of --ray-restarts {self.restarts}); "
+                       f"the learner goes on")
+            self.start_actor(i)
+        else:
+            self.event(f"actor-{i}: {why}; no restarts left, the learner goes on with "
+                       f"{len(self.refs)} actor(s)")
+
+    def check_actors(self, message) -> None:
+        """Report an actor not running ``timeout`` s after its start (no node had a CPU for it);
+        kill one that said hello but has sent nothing for ``timeout`` s (Ray restarts it)."""
+        heard = {str(a) for a in message["actors"]}
+        for i in set(self.refs.values()) - self.unplaced:
+            if f"actor-{i}" not in heard and time.time() - self.started_at[i] > self.timeout:
+                self.unplaced.add(i)
+                self.event(f"actor-{i}: not running {self.timeout:g} s after its start; each actor needs "
+                           f"{CPUS_PER_ROLE} free CPU on a node of the cluster (see ray status)")
+        for actor, silent in zip(message["actors"], message["actors/silent_s"]):
+            name, _, i = str(actor).rpartition("-")
+            if name != "actor" or not i.isdigit() or int(i) >= self.n:
+                continue
+            i = int(i)
+            if silent > self.timeout and i in self.refs.values() and time.time() - self.last_kill[i] > self.timeout:
+                self.last_kill[i] = time.time()
+                self.event(f"{actor}: silent for {silent:.0f} s (--ray-timeout {self.timeout:g}); killing it")
+                self.ray.kill(self.actors[i], no_restart=False)
+
+    def wait(self) -> dict:
+        """Until the learner's ``run`` returns: its summary (eval.json's dict or the counters)."""
+        ray = self.ray
+        while True:
+            ready, _ = ray.wait([self.run_ref] + list(self.refs), num_returns=1, timeout=1.0)
+            if self.run_ref in ready:
+                break
+            for ref in ready:
+                self.actor_ended(ref)
+            received, message = self.status()
+            if str(message["state"]) == "serving":
+                for i in range(self.n):
+                    if not self.started[i]:
+                        self.start_actor(i)
+                if not self.refs and int(message["accepted"]) < int(message["steps"]):
+                    self.learner.stop.remote(f"every actor is gone ({'; '.join(self.events[-self.n:])})")
+                self.check_actors(message)
+        try:
+            result = json.loads(ray.get(self.run_ref, timeout=self.timeout))
+        except ray.exceptions.RayActorError as e:
+            raise self.learner_died(e) from None
+        # the actors stop at the budget's ack; give them a moment (close() kills the others)
+        ready, _ = ray.wait(list(self.refs), num_returns=len(self.refs), timeout=min(self.timeout, 5.0))
+        for ref in ready:
+            self.actor_ended(ref)
+        if "error" in result:
+            raise train.TrainingStopped(result["error"])
+        return result
+
+    def close(self) -> None:
+        for handle in self.actors:
+            self.ray.kill(handle, no_restart=True)
+        self.ray.kill(self.learner, no_restart=True)
+
+
+def train_on_ray(cfg, argv, address: str, n_actors: int, timeout: float = 60.0, restarts: int = 3) -> dict:
+    """One training run with the learner and ``n_actors`` actors on Ray; eval.json's dict."""
+    if cfg.human in train.PEOPLE:
+        raise ValueError(f"--human {cfg.human}: a person drives the robot in the MuJoCo viewer of their own "
+                         f"machine; run it with the one-process loop (without --ray)")
+    if cfg.algo != "rlpd":
+        raise ValueError(f"--algo {cfg.algo} learns from the demos alone, with no actors; run it without --ray")
+    cfg = train.resolve(cfg)  # bad settings are refused before Ray starts
+    ray = connect(address, cpus=n_actors + 1)
+    driver = Driver(ray, cfg, argv, n_actors, timeout, restarts)
+    try:
+        return driver.wait()
+    finally:
+        driver.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line: the train flags, plus these
+
+def ray_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m minihil.train --ray", add_help=False)
+    p.add_argument("--ray", required=True, metavar="auto|local|HOST:PORT",
+                   help="run on Ray: auto (the cluster this machine joined with ray start), local (a Ray "
+                        "instance for this command) or HOST:PORT of a Ray head; needs " + EXTRA)
+    p.add_argument("--actors", type=cli.ranged(int, 1, 1024), default=2,
+                   help="actors (each an env and a policy copy) as Ray actors, on any node (default 2)")
+    p.add_argument("--ray-timeout", type=cli.ranged(float, 1, 3600), default=60.0,
+                   help="seconds every ray.get waits; an actor silent this long is killed and restarted (default 60)")
+    p.add_argument("--ray-restarts", type=cli.ranged(int, 0, 1000), default=3,
+                   help="times Ray restarts an actor that dies before the run goes on without it (default 3)")
+    return p
+
+
+def parse(argv) -> tuple:
+    """``(ray options, TrainConfig, given, train's argv)`` from a ``--ray`` command line."""
+    if any(a in ("-h", "--help") for a in argv):
+        ray_parser().print_help()
+        print("\nand every flag of python -m minihil.train:\n")
+        train.build_parser().print_help()
+        sys.exit(0)
+    opts, rest = ray_parser().parse_known_args(argv)
+    cfg, given = train.parse_args(rest)
+    return opts, cfg, given
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    opts, cfg, given = parse(argv)
+
+    def body():
+        c = train.config_for_resume(cfg.resume, cfg, given) if cfg.resume else cfg
+        train_on_ray(c, argv, opts.ray, opts.actors, opts.ray_timeout, opts.ray_restarts)
+    return cli.run_command("minihil.train --ray", body, errors=(train.TrainingStopped, ValueError, ImportError))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
