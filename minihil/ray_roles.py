@@ -116,6 +116,12 @@ def config_from_json(text: str):
     return train.TrainConfig(**json.loads(text))
 
 
+def last_line(e) -> str:
+    """The last line of an exception's message (Ray's carry a traceback before it)."""
+    lines = str(e).strip().splitlines()
+    return lines[-1] if lines else type(e).__name__
+
+
 def frame_entries(**values) -> dict:
     """Scalars as the 0-d arrays a frame's message holds."""
     return {k: np.asarray(v) for k, v in values.items()}
@@ -445,22 +451,38 @@ def check_ray_address(address: str) -> str:
     return address
 
 
-def connect(address: str, cpus: int = 1):
+def connect(address: str, cpus: int = 1, exit_after=None):
     """``ray.init`` for ``--ray``: joins a cluster (``auto``, ``HOST:PORT``), or starts a local
     instance (``local``, with at least ``cpus`` logical CPUs: one per role, which Ray counts, not
     measures); nothing when Ray is already initialised (tests start their own). In the
-    main thread: Ray ties the processes it starts to the life of the thread that started them."""
+    main thread: Ray ties the processes it starts to the life of the thread that started them.
+
+    ``exit_after`` (commands only): seconds after which a ``ray.init`` that has not returned (a
+    HOST:PORT where something other than Ray listens: Ray retries for minutes) ends the process
+    with exit code 1 and a message; nothing has been written by then."""
     ray = import_ray()
     if ray.is_initialized():
         return ray
     check_ray_address(address)
     kwargs = ({"include_dashboard": False, "num_cpus": max(os.cpu_count() or 1, cpus)} if address == "local"
               else {"address": address})
+    advice = "start one with 'ray start --head', or give --ray local for a Ray instance on this machine"
+
+    def give_up():
+        print(f"minihil.train --ray: --ray {address}: no Ray cluster answered within {exit_after:g} s "
+              f"(--ray-timeout); {advice}", file=sys.stderr, flush=True)
+        os._exit(1)
+    watchdog = threading.Timer(exit_after, give_up) if exit_after else None
+    if watchdog is not None:
+        watchdog.daemon = True
+        watchdog.start()
     try:
         ray.init(**kwargs)
     except (ConnectionError, ValueError, RuntimeError) as e:
-        raise ValueError(f"--ray {address}: cannot join a Ray cluster ({type(e).__name__}: {e}); start one "
-                         f"with 'ray start --head', or give --ray local for a Ray instance on this machine") from None
+        raise ValueError(f"--ray {address}: cannot join a Ray cluster ({type(e).__name__}: {e}); {advice}") from None
+    finally:
+        if watchdog is not None:
+            watchdog.cancel()
     return ray
 
 
@@ -492,6 +514,8 @@ class Driver:
         self.last_kill = [0.0] * n_actors
         self.started_at = [0.0] * n_actors
         self.unplaced = set()  # actors reported as not running yet
+        self.died_at = [0.0] * n_actors
+        self.retry_at = {}     # actor index -> when to start its run again
 
     def status(self) -> tuple:
         """``(transitions received, the status frame's message)``; TrainingStopped if the learner died."""
@@ -503,7 +527,7 @@ class Driver:
         return received, message
 
     def learner_died(self, e) -> Exception:
-        return train.TrainingStopped(f"the learner died ({str(e).splitlines()[-1] if str(e) else e!r}); its last "
+        return train.TrainingStopped(f"the learner died ({last_line(e)}); its last "
                                      f"checkpoint is in {self.cfg.resume or self.cfg.out}: continue with --resume")
 
     def event(self, text: str) -> None:
@@ -515,23 +539,33 @@ class Driver:
         self.started[i], self.started_at[i] = True, time.time()
 
     def actor_ended(self, ref) -> None:
+        """An actor's ``run`` returned: its counts, or a death to report (and its run to start
+        again once Ray has restarted it)."""
+        exc = self.ray.exceptions
         i = self.refs.pop(ref)
         try:
             _, taken, _, message = receive(self.ray.get(ref, timeout=self.timeout), ("heartbeat",), "actor result")
             self.results[i] = {k: v.item() for k, v in message.items()}
             return
-        except self.ray.exceptions.RayActorError as e:
-            why = "it died" + (f" ({str(e).splitlines()[-1]})" if str(e) else "")
-        except Exception as e:  # an error raised inside the actor (a timeout, a refused frame)
-            why = f"it stopped: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
-        self.deaths[i] += 1
-        if self.deaths[i] <= self.restarts:
-            self.event(f"actor-{i}: {why}; starting it again ({self.deaths[i]} of --ray-restarts {self.restarts}); "
-                       f"the learner goes on")
-            self.start_actor(i)
-        else:
-            self.event(f"actor-{i}: {why}; no restarts left, the learner goes on with "
-                       f"{len(self.refs)} actor(s)")
+        except exc.ActorDiedError as e:  # for good: killed without restart, or Ray's restarts used up
+            self.event(f"actor-{i}: gone ({last_line(e)}); the learner goes on with {len(self.refs)} actor(s)")
+            return
+        except exc.RayActorError as e:  # its process died; Ray is restarting it (ActorUnavailableError)
+            if time.time() - self.died_at[i] < self.timeout:
+                self.retry_at[i] = time.time() + 0.5  # still restarting: try again shortly, no new report
+                return
+            self.deaths[i] += 1
+            self.died_at[i] = time.time()
+            why = f"its process died ({last_line(e)}); Ray restarts it ({self.deaths[i]} of --ray-restarts {self.restarts})"
+        except Exception as e:  # an error raised inside its run (no ack in time, a refused frame)
+            self.deaths[i] += 1
+            if self.deaths[i] > self.restarts:
+                self.event(f"actor-{i}: stopped ({type(e).__name__}: {last_line(e)}) more than --ray-restarts "
+                           f"{self.restarts} times; the learner goes on with {len(self.refs)} actor(s)")
+                return
+            why = f"stopped ({type(e).__name__}: {last_line(e)}); starting it again"
+        self.event(f"actor-{i}: {why}; the learner goes on")
+        self.retry_at[i] = time.time() + 0.5
 
     def check_actors(self, message) -> None:
         """Report an actor not running ``timeout`` s after its start (no node had a CPU for it);
@@ -561,12 +595,16 @@ class Driver:
                 break
             for ref in ready:
                 self.actor_ended(ref)
+            for i, when in list(self.retry_at.items()):
+                if time.time() >= when:
+                    del self.retry_at[i]
+                    self.start_actor(i)
             received, message = self.status()
             if str(message["state"]) == "serving":
                 for i in range(self.n):
                     if not self.started[i]:
                         self.start_actor(i)
-                if not self.refs and int(message["accepted"]) < int(message["steps"]):
+                if not self.refs and not self.retry_at and int(message["accepted"]) < int(message["steps"]):
                     self.learner.stop.remote(f"every actor is gone ({'; '.join(self.events[-self.n:])})")
                 self.check_actors(message)
         try:
@@ -587,15 +625,17 @@ class Driver:
         self.ray.kill(self.learner, no_restart=True)
 
 
-def train_on_ray(cfg, argv, address: str, n_actors: int, timeout: float = 60.0, restarts: int = 3) -> dict:
-    """One training run with the learner and ``n_actors`` actors on Ray; eval.json's dict."""
+def train_on_ray(cfg, argv, address: str, n_actors: int, timeout: float = 60.0, restarts: int = 3,
+                 exit_after=None) -> dict:
+    """One training run with the learner and ``n_actors`` actors on Ray; eval.json's dict
+    (``exit_after``: see ``connect``)."""
     if cfg.human in train.PEOPLE:
         raise ValueError(f"--human {cfg.human}: a person drives the robot in the MuJoCo viewer of their own "
                          f"machine; run it with the one-process loop (without --ray)")
     if cfg.algo != "rlpd":
         raise ValueError(f"--algo {cfg.algo} learns from the demos alone, with no actors; run it without --ray")
     cfg = train.resolve(cfg)  # bad settings are refused before Ray starts
-    ray = connect(address, cpus=n_actors + 1)
+    ray = connect(address, cpus=n_actors + 1, exit_after=exit_after)
     driver = Driver(ray, cfg, argv, n_actors, timeout, restarts)
     try:
         return driver.wait()
@@ -607,7 +647,7 @@ def train_on_ray(cfg, argv, address: str, n_actors: int, timeout: float = 60.0, 
 # Command line: the train flags, plus these
 
 def ray_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m minihil.train --ray", add_help=False)
+    p = argparse.ArgumentParser(prog="python -m minihil.train", add_help=False)
     p.add_argument("--ray", required=True, metavar="auto|local|HOST:PORT",
                    help="run on Ray: auto (the cluster this machine joined with ray start), local (a Ray "
                         "instance for this command) or HOST:PORT of a Ray head; needs " + EXTRA)
@@ -638,7 +678,7 @@ def main(argv=None) -> int:
 
     def body():
         c = train.config_for_resume(cfg.resume, cfg, given) if cfg.resume else cfg
-        train_on_ray(c, argv, opts.ray, opts.actors, opts.ray_timeout, opts.ray_restarts)
+        train_on_ray(c, argv, opts.ray, opts.actors, opts.ray_timeout, opts.ray_restarts, exit_after=opts.ray_timeout)
     return cli.run_command("minihil.train --ray", body, errors=(train.TrainingStopped, ValueError, ImportError))
 
 

@@ -175,8 +175,8 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
     kind, seq, _, ack = read_frame(_get(ray, learner.push.remote(make_frame("batch", 2, message, "hand"))))
     assert (seq, int(ack["taken"])) == (2, T)  # still serving
 
-    # ---- two Ray actors feed it; one is killed; the learner goes on with the other ----
-    remote_actor = ray.remote(ray_roles.ActorRole).options(num_cpus=1, max_restarts=0)
+    # ---- two Ray actors feed it; one is killed (restarted by Ray, then for good); the learner goes on ----
+    remote_actor = ray.remote(ray_roles.ActorRole).options(num_cpus=1, max_restarts=1, max_task_retries=0)
     actors = [remote_actor.remote(ray_roles.config_to_json(cfg), i, 30.0) for i in range(2)]
     refs = [a.run.remote(learner) for a in actors]
 
@@ -184,18 +184,32 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
         s = _status(ray, learner)
         return dict(zip(s["actors"], s["actors/taken"]))
 
+    def wait_for(condition, what):
+        deadline = time.monotonic() + 60
+        while not condition(taken()):
+            assert time.monotonic() < deadline, f"{what}: {taken()}"
+            time.sleep(0.2)
+
+    wait_for(lambda t: min(t.get("actor-0", 0), t.get("actor-1", 0)) > 0, "the actors never both pushed")
+    ray.kill(actors[0], no_restart=False)  # Ray restarts it; its run is started again by hand here
+    with pytest.raises(ray.exceptions.RayActorError):
+        _get(ray, refs[0])
+    first_life = taken()["actor-0"]
     deadline = time.monotonic() + 60
-    while min(taken().get("actor-0", 0), taken().get("actor-1", 0)) == 0:
-        assert time.monotonic() < deadline, f"the actors never both pushed: {taken()}"
-        time.sleep(0.2)
+    while True:  # calls fail (ActorUnavailableError) until the restart is complete
+        try:
+            _get(ray, actors[0].ping.remote())
+            break
+        except ray.exceptions.RayActorError:
+            assert time.monotonic() < deadline, "the killed actor was never restarted"
+    refs[0] = actors[0].run.remote(learner)
+    wait_for(lambda t: t["actor-0"] > first_life + 50, "the restarted actor did not feed the learner again")
+    assert _status(ray, learner)["refused"] == len(bad)  # it went on numbering its batches, nothing refused
     ray.kill(actors[0], no_restart=True)
     with pytest.raises(ray.exceptions.RayActorError):
         _get(ray, refs[0])
     before = taken()
-    deadline = time.monotonic() + 60
-    while taken()["actor-1"] < before["actor-1"] + 100:
-        assert time.monotonic() < deadline, "the learner stopped taking batches after an actor was killed"
-        time.sleep(0.2)
+    wait_for(lambda t: t["actor-1"] >= before["actor-1"] + 100, "the learner stopped taking batches after a kill")
     assert taken()["actor-0"] == before["actor-0"]
     learner.stop.remote("the test is over")
     result = json.loads(_get(ray, run_ref))
