@@ -100,6 +100,46 @@ except nn.GradcheckError as err:
 # input 0 where backward gives 3x and finite differences give 2x.
 
 # %% [markdown]
+# How small should `eps` be? The centered difference has two errors that pull opposite ways:
+# truncation, about eps^2 * |L'''|, shrinks with eps; rounding, about 1e-16 * |L| / eps (float64
+# keeps 16 digits of L(x + eps) and L(x - eps), and their difference is divided by 2 eps), grows
+# as eps shrinks. The sweep below prints the largest gap between backward and finite differences
+# over every element of `x` and `y`, and whether `nn.gradcheck` (atol 1e-5, rtol 1e-4) passes.
+
+
+# %%
+def largest_gap(eps):
+    """max |backward - centered difference| over every element of x and y, at this eps."""
+    w = np.random.default_rng(0).standard_normal(5)
+    out = f_fn(x, y)
+    x.grad = y.grad = None
+    out.backward(w)
+    gap = 0.0
+    for t in (x, y):
+        grad = t.grad.copy()
+        for k in range(t.data.size):
+            x0 = t.data[k]
+            t.data[k] = x0 + eps
+            up = float(np.sum(w * f_fn(x, y).data))
+            t.data[k] = x0 - eps
+            down = float(np.sum(w * f_fn(x, y).data))
+            t.data[k] = x0
+            gap = max(gap, abs(grad[k] - (up - down) / (2 * eps)))
+    return gap
+
+
+print("   eps    largest gap   gradcheck")
+for eps in [1e-1, 1e-2, 1e-4, 1e-6, 1e-8, 1e-10, 1e-12, 1e-14]:
+    try:
+        verdict = nn.gradcheck(f_fn, [x, y], eps=eps) and "passes"
+    except nn.GradcheckError:
+        verdict = "FAILS"
+    print(f"{eps:8.0e}  {largest_gap(eps):11.1e}   {verdict}")
+# Expected output: a U shape. The gap is 6e-4 at eps = 1e-1 (gradcheck fails), shrinks by 100x
+# for each 10x smaller eps down to about 1e-10 near eps = 1e-6 (gradcheck's default), then grows
+# again: 5e-7 at 1e-10 (passes), 1e-4 at 1e-12 and 6e-3 at 1e-14 (both fail).
+
+# %% [markdown]
 # ## 3. A small MLP fitted to a toy function
 #
 # `nn.MLP([1, 64, 64, 1], rng)` stacks Linear -> LayerNorm -> tanh twice and ends with a plain
@@ -162,8 +202,10 @@ for name, p in ens.named_parameters().items():
 # 1. In section 1, `a` is used twice. Where in `minihil/autodiff.py` do its two contributions
 #    get added up, and why must that code never modify the incoming gradient array in place?
 #    (Hint: `Tensor._accum`, and what `add`'s backward passes to both of its inputs.)
-# 2. Change `eps` in `nn.gradcheck` to 1e-2 and to 1e-10. Which one fails first, and which error
-#    term (truncation or rounding) is responsible?
+# 2. In the sweep of section 2, which error term (truncation or rounding) makes gradcheck fail at
+#    eps = 1e-1, and which at 1e-12? From the two error formulas, at which eps are they equal, and
+#    is that where the sweep's gap is smallest? Why must gradcheck run in float64 (at which eps
+#    would the two errors balance in float32, which keeps about 7 digits)?
 # 3. Fit the MLP of section 3 with `layer_norm=False` and with `activation="relu"`. How do the
 #    curves of the mse change?
 # 4. Why is the ensemble in section 4 computed as one stacked matmul of shape (E, B, in) x

@@ -249,11 +249,11 @@ else:      # about ten minutes on 2 cores with the paper's networks (10 critics,
     args = ["--steps", "3000", "--eval-trials", "20", "--log-every", "500"]
 cmd = [sys.executable, "-m", "minihil.train", "--task", "insert", "--obs", "state", "--seed", "0",
        "--out", run_dir, *args]
-print(" ".join(cmd[1:]))
-result = subprocess.run(cmd, capture_output=True, text=True)
-print(result.stdout[-2000:])
+print(" ".join(cmd[1:]), flush=True)
+# The run prints its own progress lines (with an ETA) as it goes; nothing is captured here.
+result = subprocess.run(cmd)
 if result.returncode != 0:
-    raise SystemExit(f"training failed:\n{result.stderr[-3000:]}")
+    raise SystemExit(f"training failed with exit code {result.returncode} (its messages are above)")
 
 with open(os.path.join(run_dir, "eval.json")) as f:
     summary = json.load(f)

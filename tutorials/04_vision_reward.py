@@ -187,9 +187,10 @@ if QUICK:
 else:
     cmd = [sys.executable, "-m", "minihil.train", "--task", "flip", "--obs", "pixels", "--steps", "2000",
            "--out", os.path.join(OUT, "04_pixels_run")]
-    print("running:", " ".join(cmd[1:]))
-    result = subprocess.run(cmd, capture_output=True, text=True)
-    print(result.stdout[-1500:] if result.returncode == 0 else "not available yet: " + result.stderr[-500:])
+    print("running:", " ".join(cmd[1:]), flush=True)
+    result = subprocess.run(cmd)  # its progress lines (with an ETA) appear as it goes
+    if result.returncode != 0:
+        raise SystemExit(f"the pixel run failed with exit code {result.returncode} (its messages are above)")
 
 # %% [markdown]
 # ## 6. When the policy finds the classifier's mistakes
@@ -242,8 +243,11 @@ insert_env.close()
 #    produce, and why might that matter less for a frozen backbone than for a trained one?
 #    (Measured on flip, README "Figures": both crops reach 1.00, but the pixel crop learns faster
 #    per transition; without any crop RL reaches 0.37. What does the crop buy the critic?)
-# 3. Replace the learned spatial embedding by a global average over positions. What information
-#    does the policy lose about where the pancake is?
+# 3. Average pooling over positions is the spatial embedding with every weight K[c, p, f] = 1/256.
+#    In section 3, render a second flip frame with the pancake elsewhere (`env.reset(seed=5)`),
+#    and compare the two frames' pooled codes (`x.mean(axis=2)`) with their embeddings `out`:
+#    which of the two can tell where the pancake is, and what would a policy built on the pooled
+#    one lose? (No edit of minihil is needed: build the second `x` as section 3 builds the first.)
 # 4. Section 6: the peg part-way down the slot looks almost like the peg seated. Why does a second
 #    camera at another angle help more than more frames from the same camera? What would happen
 #    to training if the threshold were lowered to 0.5?
