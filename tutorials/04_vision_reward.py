@@ -176,7 +176,13 @@ for i in order:
 # `python -m minihil.train --task flip --obs pixels` puts all of this in front of RLPD:
 # `CachedFeaturesEnv` turns each camera image into codes as it is recorded, `PixelEncoder`
 # (built with `augment_rng` on the learner) crops and embeds them on every update, and the
-# classifier's `reward(next_obs)` replaces the simulator's reward.
+# classifier's `reward(next_obs)` replaces the simulator's reward. The run below is a third of
+# the README's 6,000-transition run (which evaluated 1.00): about 4 minutes on a 2-core laptop,
+# with a progress line every few seconds. Expected result: the policy is only starting to flip,
+# about 0.1 success (0.13 over 100 trials on seed 0, measured 2026-12-16 at load 3; 20 trials
+# here, so expect 0.0-0.3); the learning curves in `04_pixels_run/` show the running success
+# starting to rise. Continue it with `python -m minihil.train --resume tutorial_out/04_pixels_run
+# --steps 6000` to see it reach the README's figure.
 
 # %%
 import subprocess
@@ -186,7 +192,7 @@ if QUICK:
     print("MINIHIL_QUICK=1: skipping the pixel training run")
 else:
     cmd = [sys.executable, "-m", "minihil.train", "--task", "flip", "--obs", "pixels", "--steps", "2000",
-           "--out", os.path.join(OUT, "04_pixels_run")]
+           "--eval-trials", "20", "--out", os.path.join(OUT, "04_pixels_run")]
     print("running:", " ".join(cmd[1:]), flush=True)
     result = subprocess.run(cmd)  # its progress lines (with an ETA) appear as it goes
     if result.returncode != 0:
