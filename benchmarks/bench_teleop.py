@@ -50,7 +50,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from minihil import cli, train  # noqa: E402
+from minihil import cli, train, wiring  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -155,13 +155,13 @@ def main(argv=None):
                             learning_starts=s.learning_starts, num_qs=s.num_qs, eval_trials=1, gif=False, out=os.path.join(run_dir, "run"))
     log = {"sent": []}
     humans = []
-    make_human = train.make_human
+    make_human = wiring.make_human
 
     def keep(cfg_, rngs, env=None):  # the run's KeyboardHuman, to read its key_log afterwards
         humans.append(make_human(cfg_, rngs, env))
         return humans[-1]
 
-    train.make_human = keep
+    wiring.make_human = keep  # (build_run finds make_human in minihil.wiring)
     thread = threading.Thread(target=sender, args=(s, log, humans), daemon=True)
     thread.start()
     t0 = time.perf_counter()

@@ -202,7 +202,7 @@ def wander_actions(act_dim, steps, rng, smooth=0.8):
 
 
 def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
-    """Frames from rollouts of a training run's policy (``minihil.train.load_policy``), labelled by
+    """Frames from rollouts of a training run's policy (``minihil.wiring.load_policy``), labelled by
     the simulator's success flag: the states RL actually visits, where reward hacking happens.
 
     The policy samples its actions (as the actor does in training) and each episode runs until the
@@ -210,10 +210,10 @@ def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
     classifier would have stopped it at. Returns the same dict as ``collect`` (episode ids count
     from 0 here too: they are unique within one source, which is all ``holdout_split`` needs).
     """
-    from minihil import train
+    from minihil import wiring  # (the parts of a run, below the commands; not the train command)
 
     check_policy_run(run_dir, task)
-    act, run_cfg = train.load_policy(run_dir)
+    act, run_cfg = wiring.load_policy(run_dir)
     as_codes = run_cfg.augment != "pixels"  # the observations the policy was trained on
     env = make_pixel_env(run_cfg.task, reward="env", codes=as_codes,
                          cameras=tuple(dict.fromkeys(POLICY_CAMERAS + tuple(views))))
@@ -243,8 +243,8 @@ def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
 def check_policy_run(run_dir, task=None):
     """Refuse, before any work, a ``--hard-policy`` folder that is not a finished or checkpointed
     RLPD run from pixels (of ``task``). Returns its TrainConfig."""
-    from minihil import train
-    cfg = train.load_run_config(run_dir)
+    from minihil import settings
+    cfg = settings.load_run_config(run_dir)
     if cfg.obs != "pixels" or cfg.algo != "rlpd":
         raise ValueError(f"--hard-policy {run_dir}: an {cfg.algo} run with --obs {cfg.obs}; it needs an "
                          f"RLPD run trained with --obs pixels (its policy must see the cameras)")

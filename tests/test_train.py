@@ -317,3 +317,23 @@ def test_pixel_crop_option_keeps_images_in_the_buffers_and_crops_them(tmp_path, 
     assert len(crops) == calls and not code_crops  # no crop of either kind
     assert train.main(tiny + ["--out", str(tmp_path / "codes")]) == 0
     assert len(crops) == calls and code_crops  # the default: the feature-map shift
+
+
+def test_imports_run_one_way_nothing_imports_the_train_command():
+    """The train command sits on top: no module of minihil imports it, not even inside a function
+    (``classifier --hard-policy`` reads a run through ``minihil.wiring``), so there is no cycle
+    train -> reward -> classifier -> train."""
+    import ast
+    folder = os.path.dirname(train.__file__)
+    importers = []
+    for name in sorted(os.listdir(folder)):
+        if not name.endswith(".py") or name == "train.py":
+            continue
+        tree = ast.parse(open(os.path.join(folder, name)).read())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import) and any(a.name == "minihil.train" for a in node.names):
+                importers.append(name)
+            elif isinstance(node, ast.ImportFrom) and (node.module == "minihil.train" or (
+                    node.module == "minihil" and any(a.name == "train" for a in node.names))):
+                importers.append(name)
+    assert not importers, f"these modules import the train command: {importers}"

@@ -1,0 +1,209 @@
+"""The settings of ``python -m minihil.train``: ``TrainConfig``, its command line, the paper's values.
+
+One dataclass of settings (each field with a one-line docstring, its range in ``cli.field``),
+parsed from the command line by ``minihil.cli``; ``resolve`` fills the ``None`` settings with the
+paper's per-task values. A run folder's config.json holds the resolved settings
+(``saved_config``, ``load_run_config``); ``--resume`` may change only a few of them
+(``config_for_resume``). Nothing here builds anything: ``minihil.wiring`` does that.
+"""
+import argparse
+import dataclasses
+import os
+import time
+import typing
+from dataclasses import dataclass
+
+from minihil import cli, runfolder
+
+DESCRIPTION = "``python -m minihil.train``: HIL-SERL's training loop (Sections 3.1-3.4, Fig. 2), in one process."
+
+# "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
+# the object flipping task" / "... for the RAM insertion task"): the online budget per task.
+PAPER_STEPS = {"flip": 25_000, "insert": 32_000, "pick_insert": 50_000}  # pick_insert: "USB Grasp-Insertion"
+# Section 3.4 and the task descriptions: the toss cannot be corrected mid-air, so flip learns
+# from the 20 demonstrations alone; insert gets scripted interventions as well.
+PAPER_HUMAN = {"flip": "none", "insert": "scripted", "pick_insert": "scripted"}
+PEOPLE = ("keyboard", "spacemouse")  # --human values that are a person at a device (minihil.teleop)
+# Defaults that depend on the observations: (state, pixels). See the TrainConfig fields.
+OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (None, 2)}
+
+
+@dataclass
+class TrainConfig:
+    """Settings of one training run (``None`` means: the paper's value for the task)."""
+    task: str = "flip"
+    """task to learn: flip, insert or pick_insert (grasp a free part, insert it, release: the gripper task)"""
+    obs: str = "pixels"
+    """observations: pixels (wrist and side cameras + proprioception, the paper's) or state (proprioception + object pose)"""
+    reward: typing.Optional[str] = None
+    """training reward: classifier (the task's learned reward classifier; needs pixels) or env (the simulator's ground truth); default classifier with pixels, env with state. Evaluation always uses the ground truth"""
+    algo: str = "rlpd"
+    """rlpd (HIL-SERL) or bc (behaviour cloning on the same demos, the baseline; from pixels it trains the same image encoder as RLPD's)"""
+    seed: int = cli.field(0, low=0)
+    """seed of every random stream (env, demos, human, agent, actor sampling, batch sampling)"""
+    steps: typing.Optional[int] = cli.field(None, low=0)
+    """online env transitions (interventions included); default the paper's: flip 25000, insert 32000"""
+    demos: int = cli.field(20, low=0, high=10_000)
+    """successful expert demonstrations put in the demo buffer before training"""
+    demos_from: typing.Optional[str] = None
+    """a demo file recorded with python -m minihil.teleop: its episodes, replayed in the training env, replace the scripted expert's demos (--demos is then not used)"""
+    human: typing.Optional[str] = None
+    """who may intervene: scripted, keyboard (you, in the MuJoCo viewer: Enter takes over and gives back; needs a display), spacemouse (pip install -e '.[spacemouse]') or none; default none for flip, scripted for insert"""
+    human_speed: float = cli.field(1.0, low=0, low_open=True, high=100)
+    """--human keyboard/spacemouse: the pace of the env as a multiple of real time (1: 10 steps/s, a slower training step is not slowed further); '-' and '=' change it in the viewer"""
+    expert_skill: typing.Optional[float] = cli.field(None, low=0, low_open=True, high=1)
+    """skill of the scripted expert (demos and interventions); default the expert's own"""
+    out: typing.Optional[str] = None
+    """run folder; default runs/<task>-<obs>-<algo>-seed<seed>-<time>"""
+    resume: typing.Optional[str] = None
+    """run folder to continue from its checkpoint (settings are taken from its config.json)"""
+    eval_trials: int = cli.field(100, low=0, high=100_000)
+    """evaluation episodes after training, on seeds never used in training (0: no evaluation; a later --resume RUN --eval-trials N evaluates the finished run)"""
+    utd: typing.Optional[float] = cli.field(None, low=0, low_open=True, high=100)
+    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 1.0 with state; 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
+    learning_starts: int = cli.field(100, low=0)
+    """online transitions before the first update"""
+    random_steps: int = cli.field(0, low=0)
+    """first online steps taken uniformly at random (0: the demos seed exploration)"""
+    batch_size: typing.Optional[int] = cli.field(None, low=2, high=65_536)
+    """transitions per update, half demo half RL; default RLPDConfig's (256)"""
+    augment: str = "codes"
+    """random crop of the camera views on every update (pixels): codes (shift the cached backbone feature map by up to one cell, i.e. 4 px: cheap, the default), pixels (the paper's crop of the images with 4-px edge padding, then the frozen backbone on every batch: a flip run took 6x the wall time, README Figures; the buffers then hold images), none (no augmentation)"""
+    num_qs: typing.Optional[int] = cli.field(None, low=2, high=100)
+    """critics in the ensemble; default RLPDConfig's 10 (RLPD) with state, 2 with pixels, the ensemble of the official HIL-SERL code, so that a pixel run fits a laptop CPU"""
+    hidden: typing.Optional[int] = cli.field(None, low=1, high=8192)
+    """width of the two hidden layers of actor and critics; default RLPDConfig's (256)"""
+    buffer_capacity: typing.Optional[int] = cli.field(None, low=1)
+    """transitions each buffer keeps; default steps + demo transitions (keep everything)"""
+    send_every: int = cli.field(10, low=1)
+    """most transitions per actor message (a message never spans two episodes)"""
+    sync_every: int = cli.field(10, low=1)
+    """online transitions between parameter snapshots sent to the actor"""
+    itv_p_start: float = cli.field(0.1, low=0, high=1)
+    """scripted human: takeover chance per off-course step at running success 0"""
+    itv_max_steps: int = cli.field(10, low=1)
+    """scripted human: N, the longest takeover in steps"""
+    itv_max_per_episode: int = cli.field(20, low=0)
+    """scripted human: cap on intervened steps per episode"""
+    itv_off_course: float = cli.field(0.25, low=0)
+    """scripted human: RMS action gap to the expert that counts as off course"""
+    bc_steps: int = cli.field(2000, low=1)
+    """--algo bc: gradient steps on the demos"""
+    checkpoint_every: int = cli.field(5000, low=1)
+    """online transitions between checkpoints (taken at the next episode end); one more at the end of the budget"""
+    log_every: int = cli.field(1000, low=1)
+    """online transitions between learner.csv rows and progress lines (a progress line also comes at least every 10 s)"""
+    gif: bool = True
+    """save rollout.gif of the first evaluation episode"""
+    overwrite: bool = False
+    """start a new run in an --out folder that already holds one (its run files are deleted first)"""
+    grasp_critic: bool = True
+    """tasks with a gripper (pick_insert): learn the gripper action with the grasp critic (DQN, Eq. 3, minihil/dqn.py); --no-grasp-critic makes it one more continuous RLPD dimension, thresholded at +-0.5 by the env"""
+    grasp_epsilon: float = 0.0
+    """grasp critic: epsilon-greedy rate of the gripper action at the first step, decaying linearly to min(0.01, this) over 10000 actor steps. Default 0: the plain argmax, as the official HIL-SERL code acts (exploration of the gripper comes from demos and interventions); a random "open" during a carry drops the part (at 0.1, two carries in three of 30 steps would)"""
+    grasp_penalty: float = -0.02
+    """grasp critic: reward added (to its own reward only) on every step whose gripper command changed the gripper's state"""
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line: argparse built from the dataclass (minihil.cli), so --help lists every field and
+# its default.
+
+field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
+
+CHOICES = {"task": ("flip", "insert", "pick_insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
+           "human": ("scripted", "keyboard", "spacemouse", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
+
+
+
+def build_parser(suppress_defaults: bool = False) -> argparse.ArgumentParser:
+    """The parser of ``TrainConfig``; with ``suppress_defaults`` only given flags appear."""
+    return cli.dataclass_parser(TrainConfig, prog="python -m minihil.train",
+                                description=DESCRIPTION, choices=CHOICES,
+                                suppress_defaults=suppress_defaults)
+
+
+def parse_args(argv=None) -> tuple:
+    """``(TrainConfig, set of the field names given on the command line)``."""
+    args = build_parser().parse_args(argv)
+    given = set(vars(build_parser(suppress_defaults=True).parse_args(argv)))
+    return TrainConfig(**vars(args)), given
+
+
+def resolve(cfg: TrainConfig) -> TrainConfig:
+    """Fill the ``None`` settings with the paper's per-task (and per-observation) values; check the rest."""
+    if cfg.task not in PAPER_STEPS:
+        raise ValueError(f"unknown task {cfg.task!r}; known tasks: {sorted(PAPER_STEPS)}")
+    cli.check(cfg)  # every number against its field's range (TrainConfig), NaN and inf refused
+    if cfg.obs not in ("state", "pixels"):
+        raise ValueError(f"--obs must be pixels or state, got {cfg.obs!r}")
+    if cfg.augment not in CHOICES["augment"]:
+        raise ValueError(f"--augment must be one of {', '.join(CHOICES['augment'])}, got {cfg.augment!r}")
+    if cfg.augment != "codes" and cfg.obs != "pixels":
+        raise ValueError(f"--augment {cfg.augment} crops camera views; it needs --obs pixels")
+    if cfg.algo == "bc" and cfg.demos == 0 and cfg.demos_from is None:
+        raise ValueError("--algo bc learns from the demos alone; it needs --demos >= 1 or --demos-from FILE")
+    if cfg.demos_from is not None and not os.path.isfile(cfg.demos_from):
+        raise ValueError(f"--demos-from {cfg.demos_from}: no such file (record one with python -m minihil.teleop)")
+    if not 0.0 <= cfg.grasp_epsilon <= 1.0:
+        raise ValueError(f"--grasp-epsilon is a probability, in [0, 1]; got {cfg.grasp_epsilon}")
+    if not cfg.grasp_penalty <= 0.0:
+        raise ValueError(f"--grasp-penalty is a cost added to the grasp critic's reward, <= 0; got {cfg.grasp_penalty}")
+    pixels = cfg.obs == "pixels"
+    by_obs = {name: (getattr(cfg, name) if getattr(cfg, name) is not None else values[pixels])
+              for name, values in OBS_DEFAULTS.items()}
+    if by_obs["reward"] == "classifier" and not pixels:
+        raise ValueError("--reward classifier needs --obs pixels (the classifier reads camera images); "
+                         "with --obs state use --reward env")
+    steps = PAPER_STEPS[cfg.task] if cfg.steps is None else cfg.steps
+    human = PAPER_HUMAN[cfg.task] if cfg.human is None else cfg.human
+    out = cfg.out or os.path.join(
+        "runs", f"{cfg.task}-{cfg.obs}-{cfg.algo}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+    return dataclasses.replace(cfg, steps=steps, human=human, out=out, **by_obs)
+
+
+
+# ----------------------------------------------------------------------------------------------
+# The settings a run folder was made with.
+
+RESUMABLE = {"resume", "steps", "eval_trials", "log_every", "checkpoint_every", "gif"}
+
+
+def saved_config(run_dir: str) -> TrainConfig:
+    """The TrainConfig in a run folder's config.json, checked (not resolved); ValueError naming the
+    file when it is missing, damaged or holds settings this version does not know."""
+    path = os.path.join(run_dir, runfolder.CONFIG)
+    saved = runfolder.read_config(run_dir)["train"]
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(saved) - names)
+    if unknown:
+        raise ValueError(f"{path} is not a minihil run's config: unknown settings {unknown}")
+    try:
+        cfg = TrainConfig(**saved)
+        cli.check(cfg)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path} is not a minihil run's config ({e})") from None
+    for name, allowed in CHOICES.items():
+        value = getattr(cfg, name)
+        if value is not None and value not in allowed:
+            raise ValueError(f"{path}: setting {name!r} is {value!r}, expected one of {allowed}")
+    return cfg
+
+
+def load_run_config(run_dir: str) -> TrainConfig:
+    """The resolved TrainConfig a run folder was made with (its config.json)."""
+    return resolve(saved_config(run_dir))
+
+
+def config_for_resume(run_dir: str, cfg: TrainConfig, given: set) -> TrainConfig:
+    """The run's saved settings, with only the few that may change on resume taken from ``cfg``."""
+    if not os.path.isfile(os.path.join(run_dir, runfolder.CONFIG)):
+        raise ValueError(f"--resume {run_dir}: no config.json there (not a minihil run folder?)")
+    changed = sorted(given - RESUMABLE)
+    if changed:
+        raise ValueError(f"--resume keeps the run's settings; only {sorted(RESUMABLE - {'resume'})} "
+                         f"may be given again, got {changed}")
+    saved = saved_config(run_dir)
+    return dataclasses.replace(saved, resume=run_dir, overwrite=False,
+                               **{name: getattr(cfg, name) for name in given - {"resume"}})
+
