@@ -26,6 +26,30 @@ PAPER_HUMAN = {"flip": "none", "insert": "scripted", "pick_insert": "scripted"}
 PEOPLE = ("keyboard", "spacemouse")  # --human values that are a person at a device (minihil.teleop)
 # Defaults that depend on the observations: (state, pixels). See the TrainConfig fields.
 OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (None, 2)}
+# --preset: what fills steps, utd and num_qs when they are not given.
+#   paper: the paper's budgets (PAPER_STEPS) and RLPD's 10 critics at one update per transition
+#     with state (OBS_DEFAULTS; from pixels the official code's 2 critics at 0.5);
+#   laptop (the default): what learns on a 2-core laptop CPU in minutes, measured (README
+#     "Defaults"): 2 critics at 0.5 updates per transition, and budgets in transitions per task,
+#     (state, pixels). The state runs of flip and insert reach 1.00 training success by about
+#     3,000 transitions, so 25,000-32,000 at 10 critics (35 minutes here) bought nothing.
+#     A task without an entry gets the paper's budget.
+LAPTOP_STEPS = {"flip": (6_000, 6_000), "insert": (6_000, 10_000), "pick_insert": (50_000, 50_000)}
+LAPTOP_DEFAULTS = {"utd": (0.5, 0.5), "num_qs": (2, 2)}
+PRESETS = ("laptop", "paper")
+
+
+def preset_defaults(preset: str, task: str, pixels: bool) -> dict:
+    """{steps, utd, num_qs, reward}: the values --preset gives the settings left unset (num_qs None:
+    RLPDConfig's own, 10)."""
+    if preset not in PRESETS:
+        raise ValueError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    values = {name: by_obs[pixels] for name, by_obs in OBS_DEFAULTS.items()}
+    values["steps"] = PAPER_STEPS[task]
+    if preset == "laptop":
+        values.update({name: by_obs[pixels] for name, by_obs in LAPTOP_DEFAULTS.items()})
+        values["steps"] = LAPTOP_STEPS.get(task, (PAPER_STEPS[task],) * 2)[pixels]
+    return values
 
 
 @dataclass
@@ -42,7 +66,9 @@ class TrainConfig:
     seed: int = cli.field(0, low=0)
     """seed of every random stream (env, demos, human, agent, actor sampling, batch sampling)"""
     steps: typing.Optional[int] = cli.field(None, low=0)
-    """online env transitions (interventions included); default the paper's: flip 25000, insert 32000"""
+    """online env transitions (interventions included); default --preset's: laptop flip 6000, insert 6000 (state) or 10000 (pixels), pick_insert 50000; paper flip 25000, insert 32000, pick_insert 50000"""
+    preset: str = "laptop"
+    """what fills --steps, --utd and --num-qs when they are not given: laptop (2 critics, 0.5 updates per transition and short budgets, measured to learn in minutes on a 2-core CPU, README Defaults) or paper (the paper's budgets, and RLPD's 10 critics at 1 update per transition with state)"""
     demos: int = cli.field(20, low=0, high=10_000)
     """successful expert demonstrations put in the demo buffer before training"""
     demos_from: typing.Optional[str] = None
@@ -60,7 +86,7 @@ class TrainConfig:
     eval_trials: int = cli.field(100, low=0, high=100_000)
     """evaluation episodes after training, on seeds never used in training (0: no evaluation; a later --resume RUN --eval-trials N evaluates the finished run)"""
     utd: typing.Optional[float] = cli.field(None, low=0, low_open=True, high=100)
-    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 1.0 with state; 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
+    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 0.5 (--preset laptop); --preset paper: 1.0 with state, 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
     learning_starts: int = cli.field(100, low=0)
     """online transitions before the first update"""
     random_steps: int = cli.field(0, low=0)
@@ -70,7 +96,9 @@ class TrainConfig:
     augment: str = "codes"
     """random crop of the camera views on every update (pixels): codes (shift the cached backbone feature map by up to one cell, i.e. 4 px: cheap, the default), pixels (the paper's crop of the images with 4-px edge padding, then the frozen backbone on every batch: a flip run took 6x the wall time, README Figures; the buffers then hold images), none (no augmentation)"""
     num_qs: typing.Optional[int] = cli.field(None, low=2, high=100)
-    """critics in the ensemble; default RLPDConfig's 10 (RLPD) with state, 2 with pixels, the ensemble of the official HIL-SERL code, so that a pixel run fits a laptop CPU"""
+    """critics in the ensemble; default 2, the ensemble of the official HIL-SERL code, so that a run fits a laptop CPU; --preset paper: RLPDConfig's 10 (RLPD) with state, 2 with pixels"""
+    num_min_qs: typing.Optional[int] = cli.field(None, low=1, high=100)
+    """critics in the random subset whose minimum makes the target (Eq. 1); default RLPDConfig's 2; --num-min-qs equal to --num-qs takes the minimum over the whole ensemble"""
     hidden: typing.Optional[int] = cli.field(None, low=1, high=8192)
     """width of the two hidden layers of actor and critics; default RLPDConfig's (256)"""
     buffer_capacity: typing.Optional[int] = cli.field(None, low=1)
@@ -111,7 +139,7 @@ class TrainConfig:
 
 field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
 
-CHOICES = {"task": ("flip", "insert", "pick_insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
+CHOICES = {"task": ("flip", "insert", "pick_insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"), "preset": PRESETS,
            "human": ("scripted", "keyboard", "spacemouse", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
 
 
@@ -150,12 +178,18 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if not cfg.grasp_penalty <= 0.0:
         raise ValueError(f"--grasp-penalty is a cost added to the grasp critic's reward, <= 0; got {cfg.grasp_penalty}")
     pixels = cfg.obs == "pixels"
-    by_obs = {name: (getattr(cfg, name) if getattr(cfg, name) is not None else values[pixels])
-              for name, values in OBS_DEFAULTS.items()}
+    defaults = preset_defaults(cfg.preset, cfg.task, pixels)
+    by_obs = {name: (getattr(cfg, name) if getattr(cfg, name) is not None else defaults[name])
+              for name in OBS_DEFAULTS}
+    from minihil.rlpd import RLPDConfig  # (RLPD's own default ensemble size when num_qs is None)
+    num_qs = by_obs["num_qs"] or RLPDConfig.num_qs
+    if cfg.num_min_qs is not None and cfg.num_min_qs > num_qs:
+        raise ValueError(f"--num-min-qs {cfg.num_min_qs} is more than the {num_qs} critics (--num-qs); "
+                         f"it must be between 1 and --num-qs")
     if by_obs["reward"] == "classifier" and not pixels:
         raise ValueError("--reward classifier needs --obs pixels (the classifier reads camera images); "
                          "with --obs state use --reward env")
-    steps = PAPER_STEPS[cfg.task] if cfg.steps is None else cfg.steps
+    steps = defaults["steps"] if cfg.steps is None else cfg.steps
     human = PAPER_HUMAN[cfg.task] if cfg.human is None else cfg.human
     out = cfg.out or os.path.join(
         "runs", f"{cfg.task}-{cfg.obs}-{cfg.algo}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -175,6 +209,8 @@ def saved_config(run_dir: str) -> TrainConfig:
     path = os.path.join(run_dir, runfolder.CONFIG)
     saved = runfolder.read_config(run_dir)["train"]
     names = {f.name for f in dataclasses.fields(TrainConfig)}
+    # A run made before --preset existed filled its unset settings with the paper's values.
+    saved = {"preset": "paper", **saved}
     unknown = sorted(set(saved) - names)
     if unknown:
         raise ValueError(f"{path} is not a minihil run's config: unknown settings {unknown}")

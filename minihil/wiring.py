@@ -98,7 +98,7 @@ def agent_config(cfg: TrainConfig):
     """RLPD settings: the paper's for the task, with any command-line overrides applied."""
     from minihil import rlpd
     config = rlpd.RLPDConfig.for_task(cfg.task)
-    overrides = {"batch_size": cfg.batch_size, "num_qs": cfg.num_qs}
+    overrides = {"batch_size": cfg.batch_size, "num_qs": cfg.num_qs, "num_min_qs": cfg.num_min_qs}
     if cfg.hidden is not None:
         overrides["hidden_dims"] = (cfg.hidden, cfg.hidden)
     return dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})

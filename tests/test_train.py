@@ -51,17 +51,47 @@ def test_help_lists_every_setting_with_its_default():
 
 
 def test_paper_defaults_per_task():
-    flip = train.resolve(train.TrainConfig(task="flip"))
-    insert = train.resolve(train.TrainConfig(task="insert"))
+    flip = train.resolve(train.TrainConfig(task="flip", preset="paper"))
+    insert = train.resolve(train.TrainConfig(task="insert", preset="paper"))
     assert (flip.steps, flip.human, flip.demos) == (25_000, "none", 20)
     assert (insert.steps, insert.human, insert.demos) == (32_000, "scripted", 20)
-    # the paper's system by default: cameras and the learned reward; 2 critics (official code)
+    # the paper's system: cameras and the learned reward; 2 critics (official code) from pixels
     assert (flip.obs, flip.reward, flip.num_qs, flip.utd) == ("pixels", "classifier", 2, 0.5)
-    state = train.resolve(train.TrainConfig(task="flip", obs="state"))
+    state = train.resolve(train.TrainConfig(task="flip", obs="state", preset="paper"))
     assert (state.reward, state.num_qs, state.utd) == ("env", None, 1.0)  # None: RLPDConfig's 10
     assert train.agent_config(state).num_qs == rlpd.RLPDConfig().num_qs
     with pytest.raises(ValueError, match="known tasks"):
         train.resolve(train.TrainConfig(task="juggle"))
+
+
+def test_laptop_preset_is_the_default_and_given_flags_win():
+    state = train.resolve(train.TrainConfig(task="insert", obs="state"))
+    assert (state.preset, state.steps, state.num_qs, state.utd, state.human) == ("laptop", 6_000, 2, 0.5, "scripted")
+    pixels = train.resolve(train.TrainConfig(task="insert"))
+    assert (pixels.steps, pixels.num_qs, pixels.utd, pixels.reward) == (10_000, 2, 0.5, "classifier")
+    given = train.resolve(train.TrainConfig(task="flip", obs="state", steps=123, num_qs=5, utd=2.0))
+    assert (given.steps, given.num_qs, given.utd) == (123, 5, 2.0)
+    with pytest.raises(ValueError, match="--preset"):
+        train.resolve(train.TrainConfig(preset="fast"))
+
+
+def test_num_min_qs_reaches_the_agent_and_is_checked():
+    cfg = train.resolve(train.TrainConfig(task="flip", obs="state", num_qs=4, num_min_qs=4))
+    assert train.agent_config(cfg).num_min_qs == 4
+    assert train.agent_config(train.resolve(train.TrainConfig(obs="state"))).num_min_qs == rlpd.RLPDConfig().num_min_qs
+    with pytest.raises(ValueError, match="--num-min-qs 3 is more than the 2 critics"):
+        train.resolve(train.TrainConfig(obs="state", num_min_qs=3))
+
+
+def test_a_run_made_before_presets_resumes_with_the_papers_values(tmp_path):
+    """An older config.json has no 'preset' and num_qs None: it meant RLPD's 10 critics, not 2."""
+    from minihil import runfolder, settings
+    cfg = train.resolve(train.TrainConfig(task="flip", obs="state", preset="paper", out=str(tmp_path)))
+    saved = {k: v for k, v in train.dataclasses.asdict(cfg).items() if k not in ("preset", "num_min_qs")}
+    saved.update(num_qs=None, utd=None, steps=None)
+    runfolder.write_json(str(tmp_path / runfolder.CONFIG), {"train": saved, "command": "old"})
+    again = settings.load_run_config(str(tmp_path))
+    assert (again.preset, again.num_qs, again.steps, again.utd) == ("paper", None, 25_000, 1.0)
 
 
 def test_smoke_run_writes_every_file(smoke):
