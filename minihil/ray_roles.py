@@ -30,7 +30,7 @@ What minihil keeps doing itself, as ``minihil.transport`` does over a socket:
   message when every actor is gone. A learner that dies ends the run: its last checkpoint is in the
   run folder (``--resume``).
 
-The learner's loop (``LearnerRole.serve``) is ``train.learn`` seen from the learner's side: it
+The learner's loop (``LearnerRole.serve``) is ``loop.learn`` seen from the learner's side: it
 takes the batches the actors pushed, in the order they came, routes them, runs ``--utd`` updates
 per transition received, and publishes a snapshot every ``--sync-every`` transitions. Pushes only
 queue a batch (they return at once), so the actors never wait for updates. A Ray run is not
@@ -41,11 +41,9 @@ hello])``, so two actors (or an actor restarted by Ray) never replay the same ep
 Only this module imports ``ray``, and only when a Ray run starts (``import_ray``).
 """
 import argparse
-import contextlib
 import json
 import os
 import queue
-import shlex
 import socket
 import sys
 import threading
@@ -53,7 +51,7 @@ import time
 
 import numpy as np
 
-from minihil import cli, runfolder, train
+from minihil import cli, loop, settings, train, wiring
 from minihil.transport import FrameError, make_frame, read_frame
 
 EXTRA = "pip install -e '.[ray]'"
@@ -99,11 +97,11 @@ def cut_batch(message: dict, k: int) -> dict:
 
 
 def actor_rngs(seed: int, index: int, start: int) -> dict:
-    """Actor ``index``'s random streams (``train.STREAMS``), apart from the learner's
-    (``train.make_rngs(seed)``) and from every other actor's, and new after each restart
+    """Actor ``index``'s random streams (``wiring.STREAMS``), apart from the learner's
+    (``wiring.make_rngs(seed)``) and from every other actor's, and new after each restart
     (``start``: the transitions the learner had received when this actor said hello)."""
-    children = np.random.SeedSequence([int(seed), int(index) + 1, int(start)]).spawn(len(train.STREAMS))
-    return {name: np.random.default_rng(child) for name, child in zip(train.STREAMS, children)}
+    children = np.random.SeedSequence([int(seed), int(index) + 1, int(start)]).spawn(len(wiring.STREAMS))
+    return {name: np.random.default_rng(child) for name, child in zip(wiring.STREAMS, children)}
 
 
 def config_to_json(cfg) -> str:
@@ -113,7 +111,7 @@ def config_to_json(cfg) -> str:
 
 
 def config_from_json(text: str):
-    return train.TrainConfig(**json.loads(text))
+    return settings.TrainConfig(**json.loads(text))
 
 
 def last_line(e) -> str:
@@ -272,7 +270,7 @@ class LearnerRole:
         folder, every actor gone)."""
         try:
             summary = train.train(config_from_json(cfg_json), json.loads(argv_json), loop=self.serve)
-        except (train.TrainingStopped, ValueError, OSError) as e:
+        except (loop.TrainingStopped, ValueError, OSError) as e:
             self.state = "failed"
             return json.dumps({"error": str(e)})
         except BaseException:
@@ -285,16 +283,16 @@ class LearnerRole:
         """The next queued batch; waits, but raises TrainingStopped once ``stop`` was called."""
         while True:
             if self._abort is not None:
-                raise train.TrainingStopped(f"training stopped at step {step}: {self._abort}")
+                raise loop.TrainingStopped(f"training stopped at step {step}: {self._abort}")
             try:
                 return self._queue.get(timeout=0.2)
             except queue.Empty:
                 continue
 
     def serve(self, run) -> None:
-        """``train.learn`` on the learner's side: batches from the queue until ``cfg.steps``.
+        """``loop.learn`` on the learner's side: batches from the queue until ``cfg.steps``.
 
-        ``run.actor`` (built by ``train.build_run``) never steps here: it stands for all actors
+        ``run.actor`` (built by ``wiring.build_run``) never steps here: it stands for all actors
         together in the counters and checkpoints (steps, episodes), so the run folder is the one
         of a one-process run, and ``--resume`` works either way.
         """
@@ -321,8 +319,8 @@ class LearnerRole:
                 try:
                     stats = learner.update(n_updates) or stats
                 except FloatingPointError as err:
-                    train.finish_curves(run)
-                    raise train.TrainingStopped(f"training stopped at step {total.steps}: {err} Continue from "
+                    loop.finish_curves(run)
+                    raise loop.TrainingStopped(f"training stopped at step {total.steps}: {err} Continue from "
                                                 f"the last good checkpoint with --resume {run.dir}") from err
             if total.steps - counters["last_sync"] >= cfg.sync_every:
                 run.snapshot = learner.snapshot()
@@ -340,11 +338,11 @@ class LearnerRole:
             if total.steps >= counters["next_checkpoint"]:  # (no episode boundary: actors are mid-episode)
                 run.log.write()
                 counters["next_checkpoint"] = total.steps + cfg.checkpoint_every
-                train.checkpoint(run)
-            ticker.update(total.steps, train.progress_text(total, learner, run.log, stats) +
+                loop.checkpoint(run)
+            ticker.update(total.steps, loop.progress_text(total, learner, run.log, stats) +
                           f" | actors {len(self.heard)}", force=row_due)
         if counters.get("env_transitions") != total.steps or counters.get("episode_cut") is None:
-            train.checkpoint(run)
+            loop.checkpoint(run)
         with self._lock:
             self.state = "evaluating"
 
@@ -360,10 +358,10 @@ class ActorRole:
     def __init__(self, cfg_json: str, index: int, timeout: float):
         self.cfg = cfg = config_from_json(cfg_json)
         self.index, self.id, self.timeout = int(index), f"actor-{int(index)}", float(timeout)
-        self.env = train.make_env(cfg)
-        self.keys = train.policy_keys(self.env.observation_space, cfg.obs)
-        grasp = train.grasp_config(cfg, self.env)
-        self.policy = train.make_agent(self.env, self.keys, cfg.obs, train.agent_config(cfg),
+        self.env = wiring.make_env(cfg)
+        self.keys = wiring.policy_keys(self.env.observation_space, cfg.obs)
+        grasp = wiring.grasp_config(cfg, self.env)
+        self.policy = wiring.make_agent(self.env, self.keys, cfg.obs, wiring.agent_config(cfg),
                                        np.random.default_rng(0), policy_only=True, grasp=grasp)  # weights: snapshots
         self.actor = None  # made in run, once the learner's welcome gives the streams' start
         self.counts = {"batches": 0, "taken": 0, "resent": 0, "busy": 0, "action_sum": 0.0}
@@ -405,8 +403,8 @@ class ActorRole:
                                          ("welcome",), "welcome")
         from minihil.actor import Actor
         cfg, rngs = self.cfg, actor_rngs(self.cfg.seed, self.index, int(welcome["received"]))
-        self.actor = Actor(self.env, train.make_human(cfg, rngs, self.env), self.policy,
-                           train.make_featurize(cfg.obs, self.keys), self.keys, rngs, random_steps=cfg.random_steps)
+        self.actor = Actor(self.env, wiring.make_human(cfg, rngs, self.env), self.policy,
+                           wiring.make_featurize(cfg.obs, self.keys), self.keys, rngs, random_steps=cfg.random_steps)
         while self.actor.version < 0:  # no snapshot before the learner's demos are in
             self._pull_params(learner)
             if self.actor.version < 0:
@@ -527,7 +525,7 @@ class Driver:
         return received, message
 
     def learner_died(self, e) -> Exception:
-        return train.TrainingStopped(f"the learner died ({last_line(e)}); its last "
+        return loop.TrainingStopped(f"the learner died ({last_line(e)}); its last "
                                      f"checkpoint is in {self.cfg.resume or self.cfg.out}: continue with --resume")
 
     def event(self, text: str) -> None:
@@ -616,7 +614,7 @@ class Driver:
         for ref in ready:
             self.actor_ended(ref)
         if "error" in result:
-            raise train.TrainingStopped(result["error"])
+            raise loop.TrainingStopped(result["error"])
         return result
 
     def close(self) -> None:
@@ -629,12 +627,12 @@ def train_on_ray(cfg, argv, address: str, n_actors: int, timeout: float = 60.0, 
                  exit_after=None) -> dict:
     """One training run with the learner and ``n_actors`` actors on Ray; eval.json's dict
     (``exit_after``: see ``connect``)."""
-    if cfg.human in train.PEOPLE:
+    if cfg.human in settings.PEOPLE:
         raise ValueError(f"--human {cfg.human}: a person drives the robot in the MuJoCo viewer of their own "
                          f"machine; run it with the one-process loop (without --ray)")
     if cfg.algo != "rlpd":
         raise ValueError(f"--algo {cfg.algo} learns from the demos alone, with no actors; run it without --ray")
-    cfg = train.resolve(cfg)  # bad settings are refused before Ray starts
+    cfg = settings.resolve(cfg)  # bad settings are refused before Ray starts
     ray = connect(address, cpus=n_actors + 1, exit_after=exit_after)
     driver = Driver(ray, cfg, argv, n_actors, timeout, restarts)
     try:
@@ -665,10 +663,10 @@ def parse(argv) -> tuple:
     if any(a in ("-h", "--help") for a in argv):
         ray_parser().print_help()
         print("\nand every flag of python -m minihil.train:\n")
-        train.build_parser().print_help()
+        settings.build_parser().print_help()
         sys.exit(0)
     opts, rest = ray_parser().parse_known_args(argv)
-    cfg, given = train.parse_args(rest)
+    cfg, given = settings.parse_args(rest)
     return opts, cfg, given
 
 
@@ -677,9 +675,9 @@ def main(argv=None) -> int:
     opts, cfg, given = parse(argv)
 
     def body():
-        c = train.config_for_resume(cfg.resume, cfg, given) if cfg.resume else cfg
+        c = settings.config_for_resume(cfg.resume, cfg, given) if cfg.resume else cfg
         train_on_ray(c, argv, opts.ray, opts.actors, opts.ray_timeout, opts.ray_restarts, exit_after=opts.ray_timeout)
-    return cli.run_command("minihil.train --ray", body, errors=(train.TrainingStopped, ValueError, ImportError))
+    return cli.run_command("minihil.train --ray", body, errors=(loop.TrainingStopped, ValueError, ImportError))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from minihil import ray_roles, runfolder, train
+from minihil import ray_roles, runfolder, settings, train, wiring
 from minihil.transport import FrameError, PROTOCOL, make_frame, read_frame
 
 # A tiny state config: two small critics, few updates, no evaluation episodes to speak of.
@@ -23,8 +23,8 @@ TINY = ["--task", "flip", "--obs", "state", "--demos", "2", "--hidden", "16", "-
 
 
 def tiny_cfg(out, *more):
-    cfg, _ = train.parse_args(TINY + ["--out", str(out), *more])
-    return train.resolve(cfg)
+    cfg, _ = settings.parse_args(TINY + ["--out", str(out), *more])
+    return settings.resolve(cfg)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -71,7 +71,7 @@ def test_actor_streams_differ_between_actors_and_restarts():
              for i in (0, 1) for start in (0, 100)}
     assert len({tuple(v) for v in draws.values()}) == 4
     assert ray_roles.actor_rngs(0, 1, 0)["env"].integers(0, 2**31, 4).tolist() == draws[(1, 0)]  # same seed, same streams
-    learner = train.make_rngs(0)["env"].integers(0, 2**31, 4).tolist()
+    learner = wiring.make_rngs(0)["env"].integers(0, 2**31, 4).tolist()
     assert learner not in draws.values()
 
 
@@ -120,8 +120,8 @@ def _batch(steps):
     from minihil.actor import Actor
     from minihil.hil import NoHuman
     cfg = tiny_cfg("/unused")
-    env = train.make_env(cfg)
-    keys = train.policy_keys(env.observation_space, cfg.obs)
+    env = wiring.make_env(cfg)
+    keys = wiring.policy_keys(env.observation_space, cfg.obs)
     actor = Actor(env, NoHuman(), None, None, keys, ray_roles.actor_rngs(0, 9, 0), random_steps=10**9)
     message = actor.collect(steps)
     env.close()
