@@ -162,7 +162,8 @@ class LearnerRole:
         self.accepted = 0         # transitions in the learner or its queue (the budget's count)
         self.steps = None         # the run's budget, once known
         self.received = 0         # transitions the loop has ingested
-        self.state = "starting"   # starting -> serving -> done | failed
+        self.state = "starting"   # starting -> serving -> evaluating -> done | failed
+        self.serving = [None, None]  # time.time() when serving began and ended (its throughput)
         self._params = make_frame("heartbeat", -1)  # the newest ParamSnapshot frame (none yet)
         self._version = -1
         self._abort = None
@@ -241,6 +242,7 @@ class LearnerRole:
             now = time.time()
             return make_frame("heartbeat", self.received, {
                 **frame_entries(state=self.state, accepted=self.accepted, steps=-1 if self.steps is None else self.steps,
+                                serve_seconds=((self.serving[1] or now) - self.serving[0]) if self.serving[0] else 0.0,
                                 duplicates=self.duplicates, refused=len(self.refused),
                                 last_refusal=self.refused[-1] if self.refused else ""),
                 "actors": np.array(ids, dtype=str).reshape(len(ids)),
@@ -300,11 +302,12 @@ class LearnerRole:
         cfg, learner, counters, total = run.cfg, run.learner, run.counters, run.actor
         ticker = Ticker("train", cfg.steps, "transitions", start=total.steps)
         next_row = (total.steps // cfg.log_every + 1) * cfg.log_every
-        stats = {}
+        stats, synced_at = {}, learner.updates
         self._publish(run.snapshot)
         with self._lock:
             self.accepted = self.received = total.steps
             self.steps, self.state = cfg.steps, "serving"
+            self.serving[0] = time.time()
         while total.steps < cfg.steps:
             message = self._next_message(cfg, total.steps)
             learner.ingest(message)  # routing: interventions to both buffers (Section 3.4)
@@ -323,8 +326,10 @@ class LearnerRole:
                     raise loop.TrainingStopped(f"training stopped at step {total.steps}: {err} Continue from "
                                                 f"the last good checkpoint with --resume {run.dir}") from err
             if total.steps - counters["last_sync"] >= cfg.sync_every:
-                run.snapshot = learner.snapshot()
-                self._publish(run.snapshot)  # learner -> actors: the only way weights travel
+                if learner.updates != synced_at:  # (no new snapshot while nothing was learnt)
+                    run.snapshot = learner.snapshot()
+                    self._publish(run.snapshot)  # learner -> actors: the only way weights travel
+                    synced_at = learner.updates
                 counters["last_sync"] = total.steps
             # ------------------------------------------------------------------------------------
             run.learner_log.add(stats if n_updates else {}, n_updates, n)
@@ -344,7 +349,7 @@ class LearnerRole:
         if counters.get("env_transitions") != total.steps or counters.get("episode_cut") is None:
             loop.checkpoint(run)
         with self._lock:
-            self.state = "evaluating"
+            self.state, self.serving[1] = "evaluating", time.time()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -370,31 +375,41 @@ class ActorRole:
         import ray
         return ray.get(ref, timeout=self.timeout)
 
-    def _pull_params(self, learner) -> None:
-        kind, version, _, message = receive(self._get(learner.params.remote()), ("params", "heartbeat"), "params")
+    def _pull_params(self, learner, ref=None) -> None:
+        """Load the learner's newest snapshot (``ref``: a ``params`` call already made)."""
+        ref = learner.params.remote() if ref is None else ref
+        kind, version, _, message = receive(self._get(ref), ("params", "heartbeat"), "params")
         if kind == "params":
             self.actor.load_params(message)
 
-    def _push(self, learner, frame: bytes, seq: int) -> dict:
+    def _push(self, learner, frame: bytes, seq: int, ref=None) -> dict:
+        """Send batch ``seq`` until the learner takes it (or says stop); the ack's message.
+        ``ref``: the push already sent, whose answer comes first."""
         import ray
-        for attempt in range(RESENDS + 1):
+        unanswered = 0
+        while True:
             try:
-                data = self._get(learner.push.remote(frame))
+                ref = learner.push.remote(frame) if ref is None else ref
+                data = self._get(ref)
+                ref = None
             except ray.exceptions.GetTimeoutError:
+                unanswered += 1
+                if unanswered > RESENDS:
+                    raise TimeoutError(f"{self.id}: the learner did not acknowledge batch {seq} in {unanswered} "
+                                       f"tries of {self.timeout} s (--ray-timeout)") from None
+                ref = None
                 self.counts["resent"] += 1
                 print(f"minihil.ray_roles: {self.id}: no ack for batch {seq} within {self.timeout} s; "
-                      f"sending it again ({attempt + 1} of {RESENDS})", file=sys.stderr, flush=True)
+                      f"sending it again ({unanswered} of {RESENDS})", file=sys.stderr, flush=True)
                 continue
             _, ack, _, message = receive(data, ("ack",), "ack")
             if ack != seq:
                 raise FrameError(f"ack for batch {ack}, expected {seq}")
-            if bool(message["busy"]) and not bool(message["stop"]):
-                self.counts["busy"] += 1
-                time.sleep(BUSY_WAIT_S)
-                return self._push(learner, frame, seq)
-            return message
-        raise TimeoutError(f"{self.id}: the learner did not acknowledge batch {seq} in {RESENDS + 1} tries of "
-                           f"{self.timeout} s (--ray-timeout)")
+            if not bool(message["busy"]) or bool(message["stop"]):
+                return message
+            self.counts["busy"] += 1  # the learner's queue is full: the same batch again, shortly
+            time.sleep(BUSY_WAIT_S)
+            ref = None
 
     def run(self, learner) -> bytes:
         """Collect and push until the learner's budget is reached; a heartbeat frame with this
@@ -409,19 +424,27 @@ class ActorRole:
             self._pull_params(learner)
             if self.actor.version < 0:
                 time.sleep(0.2)
-        seq = counted
+        # One push in flight: the next batch is collected while the learner answers the last one
+        # (and while a snapshot the ack announced comes), so the actor waits only for slow answers.
+        seq, pending, params_ref = counted, None, None
         while True:
             message = self.actor.collect(self.cfg.send_every)
+            if params_ref is not None:
+                self._pull_params(learner, params_ref)
+                params_ref = None
+            if pending is not None:
+                ack = self._push(learner, *pending[:3])
+                taken = int(ack["taken"])
+                self.counts["batches"] += 1
+                self.counts["taken"] += taken
+                self.counts["action_sum"] += float(np.asarray(pending[3][:taken], np.float64).sum())
+                if bool(ack["stop"]):
+                    break  # (the batch just collected is not sent: the budget is reached)
+                if int(ack["params_version"]) > self.actor.version:
+                    params_ref = learner.params.remote()
             seq += 1
-            ack = self._push(learner, make_frame("batch", seq, message, self.id), seq)
-            taken = int(ack["taken"])
-            self.counts["batches"] += 1
-            self.counts["taken"] += taken
-            self.counts["action_sum"] += float(np.asarray(message["action"][:taken], np.float64).sum())
-            if bool(ack["stop"]):
-                break
-            if int(ack["params_version"]) > self.actor.version:
-                self._pull_params(learner)
+            frame = make_frame("batch", seq, message, self.id)
+            pending = (frame, seq, learner.push.remote(frame), message["action"])
         return make_frame("heartbeat", self.counts["taken"], frame_entries(**self.counts, steps=self.actor.steps))
 
     def ping(self) -> bytes:
