@@ -51,7 +51,7 @@ import time
 
 import numpy as np
 
-from minihil import cli, loop, settings, train, wiring
+from minihil import cli, loop, runfolder, settings, wiring
 from minihil.transport import FrameError, make_frame, read_frame
 
 EXTRA = "pip install -e '.[ray]'"
@@ -59,6 +59,10 @@ QUEUE_MESSAGES = 256     # batches waiting for the learner; a push beyond this i
 BUSY_WAIT_S = 0.05       # an actor told "busy" sends the same batch again after this long
 RESENDS = 3              # an unanswered push is sent again this many times before the actor gives up
 CPUS_PER_ROLE = 1        # the Ray resources each role asks for (num_cpus)
+# The train command's one run, from its folder's checks to its evaluation, with the loop as an
+# argument: the learner's process imports it by this name (the command imports this module, and a
+# module below the commands never imports one; tests/test_train.py checks).
+RUN_TRAINING = "minihil.train:run_training"
 
 
 def import_ray():
@@ -156,6 +160,8 @@ class LearnerRole:
         self._queue = queue.Queue(QUEUE_MESSAGES)
         self.last = {}            # actor id -> (last counted seq, transitions taken from it)
         self.heard = {}           # actor id -> time.time() of its last frame
+        self.sessions = {}        # actor id -> the session its last hello opened
+        self.stale = 0            # batches of an older session, refused
         self.taken = {}           # actor id -> transitions taken (acknowledged) in all
         self.duplicates = 0       # resent batches acknowledged again, not counted
         self.refused = []         # reasons of every frame refused
@@ -174,7 +180,9 @@ class LearnerRole:
 
     def hello(self, data) -> bytes:
         """A hello frame -> a welcome frame: ``seq`` is the last batch counted from that actor,
-        the message holds ``received`` (transitions so far) and ``params_version``."""
+        the message holds ``received`` (transitions so far), ``params_version`` and ``session``:
+        the actor's batches name themselves ``<id>@<session>``, and a batch of an older session
+        (a push of a process that died before its restart said hello) is refused."""
         try:
             _, _, actor, _ = receive(data, ("hello",), "hello")
             check_actor_id(actor)
@@ -184,7 +192,8 @@ class LearnerRole:
         with self._lock:
             self.heard[actor] = time.time()
             counted = self.last.get(actor, (0, 0))[0]
-            return make_frame("welcome", counted, frame_entries(received=self.accepted,
+            self.sessions[actor] = session = self.sessions.get(actor, 0) + 1
+            return make_frame("welcome", counted, frame_entries(received=self.accepted, session=session,
                                                                 params_version=self._version))
 
     def push(self, data) -> bytes:
@@ -192,12 +201,19 @@ class LearnerRole:
         (transitions counted from it; 0 for the budget's surplus), ``busy`` (queue full: send it
         again later), ``stop`` (the budget is reached) and ``params_version``."""
         try:
-            _, seq, actor, message = receive(data, ("batch",), "push")
+            _, seq, sender, message = receive(data, ("batch",), "push")
+            actor, _, session = sender.rpartition("@")
             check_actor_id(actor)
+            if actor not in self.sessions or not session.isdigit():
+                raise FrameError(f"a batch from {sender!r}: expected <actor id>@<session> of an actor that said hello")
         except FrameError as e:
             self._refused(f"push: {e}")
             raise
         with self._lock:
+            if int(session) != self.sessions[actor]:
+                self.stale += 1
+                raise FrameError(f"a batch from session {session} of {actor!r}, which session "
+                                 f"{self.sessions[actor]} replaced (a restarted actor)")
             self.heard[actor] = time.time()
             last, last_taken = self.last.get(actor, (0, 0))
             busy = False
@@ -243,7 +259,7 @@ class LearnerRole:
             return make_frame("heartbeat", self.received, {
                 **frame_entries(state=self.state, accepted=self.accepted, steps=-1 if self.steps is None else self.steps,
                                 serve_seconds=((self.serving[1] or now) - self.serving[0]) if self.serving[0] else 0.0,
-                                duplicates=self.duplicates, refused=len(self.refused),
+                                duplicates=self.duplicates, refused=len(self.refused), stale=self.stale,
                                 last_refusal=self.refused[-1] if self.refused else ""),
                 "actors": np.array(ids, dtype=str).reshape(len(ids)),
                 "actors/taken": np.array([self.taken.get(i, 0) for i in ids], np.int64),
@@ -266,12 +282,18 @@ class LearnerRole:
 
     # ---- the command and its loop (one thread) ----
 
-    def run(self, cfg_json: str, argv_json: str) -> str:
-        """``train``'s command with ``serve`` as the loop; JSON of eval.json's dict (or of the
-        counters), or ``{"error": message}`` for a refusal or a stop (bad input, a damaged run
-        folder, every actor gone)."""
+    def run(self, cfg_json: str, argv_json: str, run_training: str = RUN_TRAINING) -> str:
+        """The train command's run (``run_training``: ``module:function``) with ``serve`` as the
+        loop; JSON of eval.json's dict (or of the counters), or ``{"error": message}`` for a
+        refusal or a stop (bad input, a damaged run folder, every actor gone)."""
+        import importlib
+        module, _, name = run_training.partition(":")
+        run_fn = getattr(importlib.import_module(module), name)
+        clock = time.time()  # wall time counts from here: demonstrations included
         try:
-            summary = train.train(config_from_json(cfg_json), json.loads(argv_json), loop=self.serve)
+            cfg = settings.resolve(config_from_json(cfg_json))
+            with runfolder.exclusive(cfg.resume or cfg.out):
+                summary = run_fn(cfg, json.loads(argv_json), clock, learn=self.serve)
         except (loop.TrainingStopped, ValueError, OSError) as e:
             self.state = "failed"
             return json.dumps({"error": str(e)})
@@ -426,7 +448,7 @@ class ActorRole:
                 time.sleep(0.2)
         # One push in flight: the next batch is collected while the learner answers the last one
         # (and while a snapshot the ack announced comes), so the actor waits only for slow answers.
-        seq, pending, params_ref = counted, None, None
+        seq, pending, params_ref, sender = counted, None, None, f"{self.id}@{int(welcome['session'])}"
         while True:
             message = self.actor.collect(self.cfg.send_every)
             if params_ref is not None:
@@ -443,7 +465,7 @@ class ActorRole:
                 if int(ack["params_version"]) > self.actor.version:
                     params_ref = learner.params.remote()
             seq += 1
-            frame = make_frame("batch", seq, message, self.id)
+            frame = make_frame("batch", seq, message, sender)
             pending = (frame, seq, learner.push.remote(frame), message["action"])
         return make_frame("heartbeat", self.counts["taken"], frame_entries(**self.counts, steps=self.actor.steps))
 

@@ -108,18 +108,20 @@ def write_config(run: Run, command: str, saved: dict | None = None) -> None:
     runfolder.write_json(os.path.join(run.dir, runfolder.CONFIG), config)
 
 
-def train(cfg: TrainConfig, argv=None, loop=None) -> dict:
+def train(cfg: TrainConfig, argv=None) -> dict:
     """Run one experiment into ``cfg.out`` (or continue ``cfg.resume``); returns eval.json's dict
     (the counters alone with ``eval_trials`` 0). The run folder has one writer: a second train on
-    it while this one runs is refused (``runfolder.exclusive``). ``loop(run)``: the training loop,
-    ``learn`` by default (``minihil.ray_roles`` gives the learner's side of a Ray run)."""
+    it while this one runs is refused (``runfolder.exclusive``)."""
     clock = time.time()  # wall time counts from here: demonstrations included
     cfg = resolve(cfg)
     with runfolder.exclusive(cfg.resume or cfg.out):
-        return _train(cfg, argv, clock, loop)
+        return run_training(cfg, argv, clock)
 
 
-def _train(cfg: TrainConfig, argv, clock: float, loop=None) -> dict:
+def run_training(cfg: TrainConfig, argv, clock: float, learn=learn) -> dict:
+    """One run of a resolved ``cfg``, from its folder's checks to its evaluation; the caller holds
+    the folder's lock. ``learn(run)`` is the loop (``minihil.ray_roles``: the learner serving Ray
+    actors, whose process calls this function by name)."""
     run_dir = cfg.resume or cfg.out
     command = " ".join(shlex.quote(a) for a in ["python", "-m", "minihil.train"] +
                        list(sys.argv[1:] if argv is None else argv))
@@ -159,7 +161,7 @@ def _train(cfg: TrainConfig, argv, clock: float, loop=None) -> dict:
     if point is not None and run.actor.steps < cfg.steps and os.path.exists(os.path.join(run_dir, POLICY)):
         os.remove(os.path.join(run_dir, POLICY))  # training goes on: the checkpoint is the newest policy
     start(run, point)
-    (loop or learn)(run)
+    learn(run)
     finish_curves(run)
     wall = elapsed(run)
     save_policy(run)

@@ -151,7 +151,7 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
     assert welcome[0] == "welcome" and welcome[1] == 0
     message = _batch(10)
     T = len(message["action"])
-    frame = make_frame("batch", 1, message, "hand")
+    frame = make_frame("batch", 1, message, "hand@1")
     for _ in range(2):  # a resend (after a lost ack, say) is acknowledged the same and counted once
         kind, seq, _, ack = read_frame(_get(ray, learner.push.remote(frame)))
         assert (kind, seq, int(ack["taken"]), bool(ack["busy"])) == ("ack", 1, T, False)
@@ -160,8 +160,10 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
 
     # ---- malformed frames: refused, each to its sender, and the learner keeps serving ----
     bad = {"garbage": b"\x00garbage", "truncated": frame[: len(frame) // 2], "not bytes": {"action": 1},
-           "a params frame": make_frame("params", 1, None, "hand"),
-           "skipped batches": make_frame("batch", 5, message, "hand")}
+           "a params frame": make_frame("params", 1, None, "hand@1"),
+           "skipped batches": make_frame("batch", 5, message, "hand@1"),
+           "no session": make_frame("batch", 2, message, "hand"),
+           "an old session": make_frame("batch", 2, message, "hand@0")}
     arrays = dict(np.load(io.BytesIO(frame), allow_pickle=False))
     arrays["frame/protocol"] = np.array(PROTOCOL + 1, np.int64)
     buf = io.BytesIO()
@@ -171,8 +173,8 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
         with pytest.raises(FrameError):
             _get(ray, learner.push.remote(data))
     status = _status(ray, learner)
-    assert status["refused"] == len(bad) and status["accepted"] == T
-    kind, seq, _, ack = read_frame(_get(ray, learner.push.remote(make_frame("batch", 2, message, "hand"))))
+    assert status["refused"] + status["stale"] == len(bad) and status["stale"] == 1 and status["accepted"] == T
+    kind, seq, _, ack = read_frame(_get(ray, learner.push.remote(make_frame("batch", 2, message, "hand@1"))))
     assert (seq, int(ack["taken"])) == (2, T)  # still serving
 
     # ---- two Ray actors feed it; one is killed (restarted by Ray, then for good); the learner goes on ----
@@ -204,7 +206,7 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
             assert time.monotonic() < deadline, "the killed actor was never restarted"
     refs[0] = actors[0].run.remote(learner)
     wait_for(lambda t: t["actor-0"] > first_life + 50, "the restarted actor did not feed the learner again")
-    assert _status(ray, learner)["refused"] == len(bad)  # it went on numbering its batches, nothing refused
+    assert _status(ray, learner)["refused"] == len(bad) - 1  # it went on numbering its batches, nothing refused
     ray.kill(actors[0], no_restart=True)
     with pytest.raises(ray.exceptions.RayActorError):
         _get(ray, refs[0])
