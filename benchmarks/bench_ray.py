@@ -1,5 +1,5 @@
 """Throughput on Ray: transitions/s at the learner with 1, 2, ... Ray actors, against the
-one-process loop on the same settings (minihil/ray_roles.py; needs pip install -e '.[ray]').
+one-process loop on the same settings (minihil/ray_roles.py, minihil/ray_cluster.py; needs pip install -e '.[ray]').
 
 For each N the learner and N actors run on a local Ray instance (one logical CPU each) and the
 rate is the budget over the learner's serving time (from its first snapshot to its last batch:
@@ -16,7 +16,7 @@ import sys
 import tempfile
 import time
 
-from minihil import ray_roles, settings, train
+from minihil import ray_cluster, ray_roles, settings, train
 
 TINY = ["--task", "flip", "--obs", "state", "--demos", "2", "--eval-trials", "0", "--no-gif"]
 UPDATES = {"off": ["--learning-starts", "1000000000"], "on": []}
@@ -30,7 +30,7 @@ def one_process(argv, out):
 
 def on_ray(ray, argv, out, n):
     cfg = settings.resolve(settings.parse_args(argv + ["--out", out])[0])
-    driver = ray_roles.Driver(ray, cfg, argv, n, timeout=120.0, restarts=0, log=lambda *a, **k: None)
+    driver = ray_cluster.Driver(ray, cfg, argv, n, timeout=120.0, restarts=0, log=lambda *a, **k: None)
     try:
         summary = driver.wait()
         _, message = driver.status()

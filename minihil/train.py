@@ -238,8 +238,8 @@ def train_bc(run: Run) -> dict:
 
 def main(argv=None) -> int:
     if any(a == "--ray" or a.startswith("--ray=") for a in (sys.argv[1:] if argv is None else argv)):
-        from minihil import ray_roles  # many machines, on Ray (optional extra: pip install -e '.[ray]')
-        return ray_roles.main(argv)
+        from minihil import ray_cluster  # many machines, on Ray (optional extra: pip install -e '.[ray]')
+        return ray_cluster.main(argv)
     cfg, given = parse_args(argv)
 
     def body():

@@ -1,4 +1,4 @@
-"""minihil.ray_roles: the learner and two actors as Ray actors on a local Ray instance.
+"""minihil.ray_roles and ray_cluster: the learner and two actors as Ray actors on a local Ray instance.
 
 The Ray tests share one local instance (started here, shut down at the end) and are skipped only
 where Ray is not installed (``pip install -e '.[ray]'``; ``.ci/run`` installs it). The first
@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from minihil import ray_roles, runfolder, settings, train, wiring
+from minihil import ray_cluster, ray_roles, runfolder, settings, train, wiring
 from minihil.transport import FrameError, PROTOCOL, make_frame, read_frame
 
 # A tiny state config: two small critics, few updates, no evaluation episodes to speak of.
@@ -43,12 +43,12 @@ def test_missing_ray_names_the_extra(monkeypatch, capsys):
 def test_bad_ray_addresses_are_refused_quickly():
     for bad in ("nonsense", "host:", ":6379", "host:99999", "host:port"):
         with pytest.raises(ValueError, match="expected auto"):
-            ray_roles.check_ray_address(bad)
+            ray_cluster.check_ray_address(bad)
     t = time.monotonic()
     with pytest.raises(ValueError, match="cannot reach a Ray head"):
-        ray_roles.check_ray_address("127.0.0.1:1")  # nothing listens on port 1
+        ray_cluster.check_ray_address("127.0.0.1:1")  # nothing listens on port 1
     assert time.monotonic() - t < 10
-    assert ray_roles.check_ray_address("auto") == "auto"
+    assert ray_cluster.check_ray_address("auto") == "auto"
 
 
 def test_cut_batch_keeps_the_first_transitions_and_drops_the_cut_episode():
@@ -90,7 +90,7 @@ def ray():
 def test_two_actors_feed_one_learner_and_write_a_run_folder(ray, tmp_path):
     out = tmp_path / "run"
     cfg = tiny_cfg(out, "--steps", "200", "--eval-trials", "1")
-    driver = ray_roles.Driver(ray, cfg, TINY + ["--steps", "200"], 2, timeout=60.0, restarts=0, log=lambda *a, **k: None)
+    driver = ray_cluster.Driver(ray, cfg, TINY + ["--steps", "200"], 2, timeout=60.0, restarts=0, log=lambda *a, **k: None)
     try:
         summary = driver.wait()
     finally:
@@ -139,7 +139,7 @@ def _status(ray, learner):
 
 def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_learner_going(ray, tmp_path):
     cfg = tiny_cfg(tmp_path / "run", "--steps", "100000", "--learning-starts", "100000", "--eval-trials", "0")
-    learner = ray.remote(ray_roles.LearnerRole).options(**ray_roles.learner_options(ray, 3)).remote()
+    learner = ray.remote(ray_roles.LearnerRole).options(**ray_cluster.learner_options(ray, 3)).remote()
     run_ref = learner.run.remote(ray_roles.config_to_json(cfg), json.dumps(TINY))
     deadline = time.monotonic() + 60
     while _status(ray, learner)["state"] != "serving":
