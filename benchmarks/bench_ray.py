@@ -6,7 +6,7 @@ rate is the budget over the learner's serving time (from its first snapshot to i
 demos, Ray's start-up and the evaluation are left out). The one-process rate is the budget over
 the run's training wall time minus the demos' (``loop.learn`` alone is not timed apart), so it
 is a slight underestimate. Two settings: ``--updates off`` (no update at all, the actors' rate:
-what N actors can feed) and ``on`` (the laptop preset's updates: the learner's rate).
+what N actors can feed) and ``on`` (small networks' updates: the learner's share).
 
     python benchmarks/bench_ray.py [--actors 1 2] [--steps 3000] [--updates off on] [--seed 0]
 """
@@ -19,7 +19,9 @@ import time
 from minihil import ray_cluster, ray_roles, settings, train
 
 TINY = ["--task", "flip", "--obs", "state", "--demos", "2", "--eval-trials", "0", "--no-gif"]
-UPDATES = {"off": ["--learning-starts", "1000000000"], "on": []}
+# on: small networks (two 32-wide layers, batches of 32, 0.5 updates per transition), so that the
+# learner's updates cost about as much as the actors' steps on this 2-core machine
+UPDATES = {"off": ["--learning-starts", "1000000000"], "on": ["--hidden", "32", "--batch-size", "32", "--utd", "0.5"]}
 
 
 def one_process(argv, out):

@@ -110,8 +110,7 @@ class Driver:
         self.last_kill = [0.0] * n_actors
         self.started_at = [0.0] * n_actors
         self.unplaced = set()  # actors reported as not running yet
-        self.died_at = [0.0] * n_actors
-        self.retry_at = {}     # actor index -> when to start its run again
+        self.pings = {}        # actor index -> a ping sent after its death (its run starts on the answer)
 
     def status(self) -> tuple:
         """``(transitions received, the status frame's message)``; TrainingStopped if the learner died."""
@@ -135,8 +134,8 @@ class Driver:
         self.started[i], self.started_at[i] = True, time.time()
 
     def actor_ended(self, ref) -> None:
-        """An actor's ``run`` returned: its counts, or a death to report (and its run to start
-        again once Ray has restarted it)."""
+        """An actor's ``run`` returned: its counts, or a death to report (its run is started
+        again once Ray has restarted it and it answers a ping: ``revive``)."""
         exc = self.ray.exceptions
         i = self.refs.pop(ref)
         try:
@@ -144,24 +143,43 @@ class Driver:
             self.results[i] = {k: v.item() for k, v in message.items()}
             return
         except exc.ActorDiedError as e:  # for good: killed without restart, or Ray's restarts used up
-            self.event(f"actor-{i}: gone ({last_line(e)}); the learner goes on with {len(self.refs)} actor(s)")
+            self.event(f"actor-{i}: gone ({last_line(e)}); {self.left()}")
             return
-        except exc.RayActorError as e:  # its process died; Ray is restarting it (ActorUnavailableError)
-            if time.time() - self.died_at[i] < self.timeout:
-                self.retry_at[i] = time.time() + 0.5  # still restarting: try again shortly, no new report
-                return
+        except exc.RayActorError as e:  # its process died; Ray restarts it (ActorUnavailableError)
             self.deaths[i] += 1
-            self.died_at[i] = time.time()
             why = f"its process died ({last_line(e)}); Ray restarts it ({self.deaths[i]} of --ray-restarts {self.restarts})"
         except Exception as e:  # an error raised inside its run (no ack in time, a refused frame)
             self.deaths[i] += 1
             if self.deaths[i] > self.restarts:
                 self.event(f"actor-{i}: stopped ({type(e).__name__}: {last_line(e)}) more than --ray-restarts "
-                           f"{self.restarts} times; the learner goes on with {len(self.refs)} actor(s)")
+                           f"{self.restarts} times; {self.left()}")
                 return
             why = f"stopped ({type(e).__name__}: {last_line(e)}); starting it again"
         self.event(f"actor-{i}: {why}; the learner goes on")
-        self.retry_at[i] = time.time() + 0.5
+        self.pings[i] = self.actors[i].ping.remote()
+
+    def left(self) -> str:
+        n = len(self.refs) + len(self.pings)
+        return f"the learner goes on with {n} actor(s)" if n else "no actor is left"
+
+    def revive(self) -> None:
+        """Start the run of each actor that answers its ping again; ping again one still restarting
+        (calls fail while Ray restarts an actor); drop one gone for good."""
+        exc = self.ray.exceptions
+        for i, ref in list(self.pings.items()):
+            ready, _ = self.ray.wait([ref], timeout=0)
+            if not ready:
+                continue
+            del self.pings[i]
+            try:
+                self.ray.get(ref, timeout=self.timeout)
+            except exc.ActorDiedError as e:
+                self.event(f"actor-{i}: gone ({last_line(e)}); {self.left()}")
+                continue
+            except exc.RayActorError:
+                self.pings[i] = self.actors[i].ping.remote()  # still restarting
+                continue
+            self.start_actor(i)
 
     def check_actors(self, message) -> None:
         """Report an actor not running ``timeout`` s after its start (no node had a CPU for it);
@@ -191,16 +209,13 @@ class Driver:
                 break
             for ref in ready:
                 self.actor_ended(ref)
-            for i, when in list(self.retry_at.items()):
-                if time.time() >= when:
-                    del self.retry_at[i]
-                    self.start_actor(i)
+            self.revive()
             received, message = self.status()
             if str(message["state"]) == "serving":
                 for i in range(self.n):
                     if not self.started[i]:
                         self.start_actor(i)
-                if not self.refs and not self.retry_at and int(message["accepted"]) < int(message["steps"]):
+                if not self.refs and not self.pings and int(message["accepted"]) < int(message["steps"]):
                     self.learner.stop.remote(f"every actor is gone ({'; '.join(self.events[-self.n:])})")
                 self.check_actors(message)
         try:

@@ -113,9 +113,13 @@ def config_from_json(text: str):
 
 
 def last_line(e) -> str:
-    """The last line of an exception's message (Ray's carry a traceback before it)."""
+    """The gist of an exception's message: its last line (Ray's carry a traceback before it),
+    cut to its first sentence when long."""
     lines = str(e).strip().splitlines()
-    return lines[-1] if lines else type(e).__name__
+    line = lines[-1] if lines else type(e).__name__
+    if len(line) > 160 and ". " in line[:200]:
+        line = line[:line.index(". ") + 1]
+    return line[:300]
 
 
 def frame_entries(**values) -> dict:
@@ -360,8 +364,9 @@ class LearnerRole:
                 run.log.write()
                 counters["next_checkpoint"] = total.steps + cfg.checkpoint_every
                 loop.checkpoint(run)
+            heard = sum(time.time() - t < 10 for t in list(self.heard.values()))
             ticker.update(total.steps, loop.progress_text(total, learner, run.log, stats) +
-                          f" | actors {len(self.heard)}", force=row_due)
+                          f" | actors heard in 10 s {heard}", force=row_due)
         if counters.get("env_transitions") != total.steps or counters.get("episode_cut") is None:
             loop.checkpoint(run)
         with self._lock:
