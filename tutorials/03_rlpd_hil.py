@@ -245,7 +245,7 @@ run_dir = os.path.abspath(os.path.join(OUT, "rlpd_insert_run"))
 if QUICK:  # seconds: tiny networks, a few hundred steps, 2 evaluation episodes
     args = ["--steps", "300", "--demos", "2", "--eval-trials", "2", "--num-qs", "2", "--hidden", "32",
             "--batch-size", "32", "--log-every", "100", "--no-gif"]
-else:      # about ten minutes on 2 cores with the paper's networks (10 critics, 256x256)
+else:      # 2-5 minutes on 2 cores with train's default (--preset laptop: 2 critics of 256x256, 0.5 updates per transition)
     args = ["--steps", "3000", "--eval-trials", "20", "--log-every", "500"]
 cmd = [sys.executable, "-m", "minihil.train", "--task", "insert", "--obs", "state", "--seed", "0",
        "--out", run_dir, *args]
@@ -267,13 +267,16 @@ print("learning curves:", os.path.join(run_dir, "learning_curves.png"))
 # %% [markdown]
 # Expected output: a progress line per `log-every` steps and a `learning_curves.png` with the
 # running success rate, cycle time and intervention rate. With MINIHIL_QUICK=1 the policy has had
-# a few hundred updates and will rarely succeed; 3,000 transitions (without MINIHIL_QUICK) are a
-# tenth of the paper's budget. The README lists what full-budget runs reach, with their commands.
+# a few hundred updates and will rarely succeed. Without MINIHIL_QUICK, 3,000 transitions (a
+# tenth of the paper's budget, half of train's default) take 2-5 minutes and evaluate at about 0.9
+# (0.90 over 20 trials on seed 0, measured 16 Dec 2026 at load 30; 257 s of training); the
+# default 6,000 reach 0.99-1.00 on seeds 0-2 (README "Defaults").
 #
 # Questions for the reader:
 #
-# 1. Set `num_min_qs = num_qs` (the min over all critics). What happens to `q/mean` early in
-#    training, and why does RLPD prefer a random pair?
+# 1. Run the same command with `--num-qs 10 --num-min-qs 10` (the min over all ten critics) and
+#    with `--num-qs 10` (a random pair, RLPD's). What happens to `q/mean` in the progress lines
+#    early in training, and why does RLPD prefer a random pair?
 # 2. Run the same budget with `--human none`. How do the intervention-rate and success curves
 #    change?
 # 3. `critic_actor_ratio` trades compute for sample efficiency. Time one `agent.update` at ratio
