@@ -111,11 +111,16 @@ class Driver:
         self.started_at = [0.0] * n_actors
         self.unplaced = set()  # actors reported as not running yet
         self.pings = {}        # actor index -> a ping sent after its death (its run starts on the answer)
+        self.stopping = False  # the learner was told to stop (no actor left)
 
     def status(self) -> tuple:
-        """``(transitions received, the status frame's message)``; TrainingStopped if the learner died."""
+        """``(transitions received, the status frame's message)``; TrainingStopped if the learner
+        died; ``(None, None)`` (reported) if it did not answer within ``timeout``."""
         try:
             data = self.ray.get(self.learner.status.remote(), timeout=self.timeout)
+        except self.ray.exceptions.GetTimeoutError:
+            self.event(f"the learner did not answer a status call within {self.timeout:g} s (--ray-timeout)")
+            return None, None
         except self.ray.exceptions.RayActorError as e:
             raise self.learner_died(e) from None
         _, received, _, message = receive(data, ("heartbeat",), "status")
@@ -211,12 +216,13 @@ class Driver:
                 self.actor_ended(ref)
             self.revive()
             received, message = self.status()
-            if str(message["state"]) == "serving":
+            if message is not None and str(message["state"]) == "serving":
                 for i in range(self.n):
                     if not self.started[i]:
                         self.start_actor(i)
-                if not self.refs and not self.pings and int(message["accepted"]) < int(message["steps"]):
-                    self.learner.stop.remote(f"every actor is gone ({'; '.join(self.events[-self.n:])})")
+                if not self.refs and not self.pings and not self.stopping and int(message["accepted"]) < int(message["steps"]):
+                    self.stopping = True
+                    self.learner.stop.remote("every actor is gone (the messages above say how)")
                 self.check_actors(message)
         try:
             result = json.loads(ray.get(self.run_ref, timeout=self.timeout))
@@ -272,7 +278,7 @@ def ray_parser() -> argparse.ArgumentParser:
 
 
 def parse(argv) -> tuple:
-    """``(ray options, TrainConfig, given, train's argv)`` from a ``--ray`` command line."""
+    """``(ray options, TrainConfig, the settings given)`` from a ``--ray`` command line."""
     if any(a in ("-h", "--help") for a in argv):
         ray_parser().print_help()
         print("\nand every flag of python -m minihil.train:\n")

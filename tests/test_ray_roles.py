@@ -75,6 +75,40 @@ def test_actor_streams_differ_between_actors_and_restarts():
     assert learner not in draws.values()
 
 
+def _tiny_message(T: int) -> dict:
+    return {"obs/x": np.zeros((T, 2), np.float32), "next_obs/x": np.zeros((T, 2), np.float32),
+            "action": np.arange(T * 3, dtype=np.float32).reshape(T, 3), "reward": np.zeros(T, np.float32),
+            "mask": np.ones(T, np.float32), "done": np.zeros(T, bool), "intervened": np.zeros(T, bool),
+            "episode/success": np.zeros(0, bool), "episode/length": np.zeros(0, np.int64),
+            "episode/intervened_steps": np.zeros(0, np.int64), "policy_version": np.array(1)}
+
+
+def test_learner_counts_each_batch_once_and_takes_exactly_the_budget_without_ray():
+    """The learner's bookkeeping, called in-process (Ray only carries these calls)."""
+    learner = ray_roles.LearnerRole()
+    ack = lambda data: read_frame(learner.push(data))  # noqa: E731
+    welcome = read_frame(learner.hello(make_frame("hello", 0, None, "a")))
+    assert welcome[1] == 0 and int(welcome[3]["session"]) == 1
+    batch = lambda seq, T=10, who="a@1": make_frame("batch", seq, _tiny_message(T), who)  # noqa: E731
+    _, seq, _, m = ack(batch(1))
+    assert (seq, int(m["taken"]), bool(m["busy"])) == (1, 0, True)  # not serving yet: send it again later
+    learner.steps, learner.state = 25, "serving"
+    assert [int(ack(batch(1))[3]["taken"]) for _ in range(3)] == [10, 10, 10]  # a resend: same answer
+    assert learner.accepted == 10 and learner.duplicates == 2 and learner._queue.qsize() == 1
+    with pytest.raises(FrameError, match="skipped"):
+        learner.push(batch(3))
+    assert int(ack(batch(2))[3]["taken"]) == 10
+    _, _, _, last = ack(batch(3))                   # the budget's last batch is cut to fit
+    assert int(last["taken"]) == 5 and bool(last["stop"]) and learner.accepted == 25
+    queued = [learner._queue.get_nowait() for _ in range(3)]
+    assert [len(q["action"]) for q in queued] == [10, 10, 5]
+    assert int(ack(batch(4))[3]["taken"]) == 0      # beyond the budget: nothing taken
+    read_frame(learner.hello(make_frame("hello", 0, None, "a")))  # a restarted "a": session 2
+    with pytest.raises(FrameError, match="replaced"):
+        learner.push(batch(5, who="a@1"))
+    assert learner.stale == 1 and learner.accepted == 25
+
+
 # ---------------------------------------------------------------------------------------------
 # On a local Ray instance
 
