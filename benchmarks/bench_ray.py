@@ -8,7 +8,7 @@ the run's training wall time minus the demos' (``loop.learn`` alone is not timed
 is a slight underestimate. Two settings: ``--updates off`` (no update at all, the actors' rate:
 what N actors can feed) and ``on`` (small networks' updates: the learner's share).
 
-    python benchmarks/bench_ray.py [--actors 1 2] [--steps 3000] [--updates off on] [--seed 0]
+    python benchmarks/bench_ray.py [--actors 1 2] [--steps 3000] [--updates off on] [--seed 0] [--send-every 10]
 """
 import argparse
 import os
@@ -47,14 +47,17 @@ def main():
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--updates", nargs="+", default=["off", "on"], choices=sorted(UPDATES))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--send-every", type=int, default=10, help="transitions per message (train's --send-every)")
     args = p.parse_args()
     ray = ray_roles.import_ray()
-    ray.init(num_cpus=max(args.actors) + 1, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=max(args.actors) + 1, include_dashboard=False, log_to_driver=False)
     print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load average {os.getloadavg()[0]:.1f}, "
-          f"{os.cpu_count()} cores; flip --obs state, {args.steps} transitions, seed {args.seed}")
+          f"{os.cpu_count()} cores; flip --obs state, {args.steps} transitions, seed {args.seed}, "
+          f"--send-every {args.send_every}")
     with tempfile.TemporaryDirectory() as tmp:
         for mode in args.updates:
-            argv = TINY + UPDATES[mode] + ["--steps", str(args.steps), "--seed", str(args.seed)]
+            argv = TINY + UPDATES[mode] + ["--steps", str(args.steps), "--seed", str(args.seed),
+                                           "--send-every", str(args.send_every)]
             summary, _ = one_process(argv, os.path.join(tmp, f"one-{mode}"))
             print(f"updates {mode:3s} | one process      | {args.steps / summary['wall_seconds']:7.1f} transitions/s "
                   f"| {summary['updates']} updates | load {os.getloadavg()[0]:.1f}", flush=True)

@@ -60,7 +60,7 @@ def connect(address: str, cpus: int = 1, exit_after=None):
     if ray.is_initialized():
         return ray
     check_ray_address(address)
-    kwargs = ({"include_dashboard": False, "num_cpus": max(os.cpu_count() or 1, cpus)} if address == "local"
+    kwargs = ({"address": "local", "include_dashboard": False, "num_cpus": max(os.cpu_count() or 1, cpus)} if address == "local"
               else {"address": address})
     advice = "start one with 'ray start --head', or give --ray local for a Ray instance on this machine"
 

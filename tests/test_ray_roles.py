@@ -115,8 +115,9 @@ def test_learner_counts_each_batch_once_and_takes_exactly_the_budget_without_ray
 @pytest.fixture(scope="module")
 def ray():
     ray = pytest.importorskip("ray")
-    # Three logical CPUs: the learner and two actors ask for one each (Ray counts, not measures).
-    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    # A new local instance (address="local": not a cluster this machine may have joined), with three
+    # logical CPUs: the learner and two actors ask for one each (Ray counts, not measures).
+    ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False, configure_logging=False)
     yield ray
     ray.shutdown()
 
