@@ -591,6 +591,7 @@ def _bmm_summed(a, b, out=None):
 def _matmul_backward(g, a, b, need_a, need_b):
     """Add the gradients of a @ b (a: (..., n, k), b: (..., k, m), g: (..., n, m)) into a and b
     (into those of them that needed a gradient when the graph was built)."""
+    # BEGIN ASSIGNMENT matmul-backward
     if need_a:
         if b.ndim == 2:  # one shared matrix: fold every leading axis of g into the rows (one GEMM)
             g2 = g.reshape(-1, g.shape[-1])
@@ -610,6 +611,7 @@ def _matmul_backward(g, a, b, need_a, need_b):
             _set_or_add(b, lambda out: _bmm(_swap(a.data), g, out=out))
         else:
             b._accum(_unbroadcast(np.matmul(_swap(a.data), g), b.shape))
+    # END ASSIGNMENT matmul-backward
 
 
 def matmul(a, b):
@@ -701,6 +703,7 @@ def _layer_norm_grad_rows_numpy(g, y, xhat, rstd, g3, activation, dx, lo, hi):
     """NumPy reference of the LayerNorm backward's dx (kernels.c's mh_layer_norm_backward) on
     rows lo:hi. g, y, xhat, dx: (E, R, D); rstd: (E, R, 1); g3: (E, 1, D). With gz = g * act'(z)
     and gh = gz * gamma:  dx = (gh - mean(gh) - xhat * mean(gh * xhat)) * rstd."""
+    # BEGIN ASSIGNMENT layernorm-backward
     D = xhat.shape[-1]
     xh, d = xhat[:, lo:hi], dx[:, lo:hi]
     gh = _activation_grad(g[:, lo:hi], y[:, lo:hi], activation)  # a fresh array (E, r, D)
@@ -711,6 +714,7 @@ def _layer_norm_grad_rows_numpy(g, y, xhat, rstd, g3, activation, dx, lo, hi):
     np.subtract(gh, d, out=d)
     d -= a
     d *= rstd[:, lo:hi]
+    # END ASSIGNMENT layernorm-backward
 
 
 def _activation_grad(g, y, activation):
@@ -796,8 +800,10 @@ def _layer_norm_backward(g, y, xhat, rstd, g3, activation, use_c, need_x, need_g
         split_work(members, E, y.size)
         return dx, dg, db, dbias
     gz = _activation_grad(g, y, activation) if activation is not None else g
+    # BEGIN ASSIGNMENT layernorm-backward
     dg = np.einsum("erd,erd->ed", gz, xhat) if need_gamma else None
     db = np.einsum("erd->ed", gz) if need_gamma else None
+    # END ASSIGNMENT layernorm-backward
     if need_x:
         split_work(lambda lo, hi: _layer_norm_grad_rows_numpy(g, y, xhat, rstd, g3, activation, dx, lo, hi),
                    R, y.size)

@@ -418,6 +418,7 @@ def sample_symmetric(demo, rl, batch_size, rng):
     for name, buf in (("demo", demo), ("rl", rl)):
         if len(buf) == 0:
             raise ValueError(f"sample_symmetric: the {name} buffer is empty")
+    # BEGIN ASSIGNMENT symmetric-sampling
     half = batch_size // 2
     a, b = demo.sample(half, rng), rl.sample(half, rng)
     batch = {}
@@ -427,3 +428,4 @@ def sample_symmetric(demo, rl, batch_size, rng):
         batch[field] = np.concatenate([a[field], b[field]])
     batch["from_demo"] = np.arange(batch_size) < half  # (B,)
     return batch
+    # END ASSIGNMENT symmetric-sampling

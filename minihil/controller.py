@@ -83,6 +83,7 @@ def impedance_wrench(e, de, kp, kd, delta, f_ctrl: float, wrench_ff=None) -> np.
     impacts.
     """
     # HIL-SERL appendix, Robot Controller: F = kp * e + kd * de + F_ff, with |e| <= delta.
+    # BEGIN ASSIGNMENT impedance
     kp, kd, delta = (np.asarray(x, np.float64) for x in (kp, kd, delta))
     e_limited = np.clip(e, -delta, delta)                                # |e| <= delta
     de_limited = np.clip(de, -2.0 * delta * f_ctrl, 2.0 * delta * f_ctrl)
@@ -90,6 +91,7 @@ def impedance_wrench(e, de, kp, kd, delta, f_ctrl: float, wrench_ff=None) -> np.
     if wrench_ff is not None:
         F = F + np.asarray(wrench_ff, np.float64)
     return F
+    # END ASSIGNMENT impedance
 
 
 def nullspace_projector(J, damping: float) -> np.ndarray:

@@ -116,12 +116,14 @@ def dqn_target(reward, mask, next_q_online, next_q_target, gamma, double=True):
             which picks and values with the same noisy estimates and so overestimates.
     Returns: y, (B,) float32.
     """
+    # BEGIN ASSIGNMENT double-dqn
     if double:
         a_star = np.argmax(next_q_online, axis=1)                           # (B,)
         q_next = np.take_along_axis(next_q_target, a_star[:, None], axis=1)[:, 0]  # (B,)
     else:
         q_next = np.max(next_q_target, axis=1)                               # (B,)
     return (np.asarray(reward) + gamma * np.asarray(mask) * q_next).astype(np.float32)
+    # END ASSIGNMENT double-dqn
 
 
 # HIL-SERL Eq. (3): L(theta) = E[(y - Q_theta(s, a))^2].

@@ -163,7 +163,9 @@ def route_transition(transition, intervened: bool) -> tuple:
     ``transition`` is not inspected: only who acted decides the route. It is an argument so that
     the call reads as the rule does.
     """
+    # BEGIN ASSIGNMENT intervention-routing
     return ("demo", "rl") if intervened else ("rl",)
+    # END ASSIGNMENT intervention-routing
 
 
 def route_batch(batch: dict, buffers: dict) -> dict:

@@ -88,8 +88,10 @@ class RewardClassifier(nn.Module):
 
     def reward(self, obs):
         """The learned sparse reward: 1.0 where predict_proba >= threshold, else 0.0."""
+        # BEGIN ASSIGNMENT reward-threshold
         p = self.predict_proba(obs)
         return float(p >= self.threshold) if np.isscalar(p) else (p >= self.threshold).astype(np.float32)
+        # END ASSIGNMENT reward-threshold
 
 
 def fingerprint(clf):

@@ -103,7 +103,9 @@ def sample_min_subset(num_qs, num_min_qs, rng):
     """Which target critics enter the minimum of Eq. (1): ``num_min_qs`` distinct members of
     ``range(num_qs)``, drawn uniformly with ``rng``, once per update (as RLPD does).
     Returns: (num_min_qs,) int64, sorted."""
+    # BEGIN ASSIGNMENT rlpd-target
     return np.sort(rng.choice(num_qs, size=num_min_qs, replace=False))
+    # END ASSIGNMENT rlpd-target
 
 
 # HIL-SERL Eq. (1): the target y = r + gamma * E_{a'~pi}[Q_target(s', a')], with RLPD's subset min.
@@ -121,10 +123,12 @@ def target_q(reward, mask, next_q, gamma, next_logp=None, alpha=0.0, backup_entr
         alpha: temperature, used only with ``backup_entropy``.
     Returns: y, (B,) float32.
     """
+    # BEGIN ASSIGNMENT rlpd-target
     q_next = np.min(next_q, axis=0)                                         # (B,)
     if backup_entropy:
         q_next = q_next - alpha * next_logp                                 # soft value of s'
     return (reward + gamma * mask * q_next).astype(np.float32)              # (B,)
+    # END ASSIGNMENT rlpd-target
 
 
 # HIL-SERL Eq. (1): L_Q = E[(Q(s, a) - y)^2], every ensemble member regressed on the same y.
@@ -145,7 +149,9 @@ def actor_loss(q, logp, alpha):
           logp: Tensor (B,) log pi(a|s); alpha: float temperature (a constant here).
     Returns: scalar Tensor.
     """
+    # BEGIN ASSIGNMENT rlpd-actor
     return (alpha * logp - q.mean(axis=0)).mean()                           # (B,) -> ()
+    # END ASSIGNMENT rlpd-actor
 
 
 # SAC (Haarnoja et al. 2018), used by HIL-SERL Eq. (2): alpha is tuned so that H(pi) -> target.
@@ -157,8 +163,10 @@ def temperature_loss(log_alpha, logp, target_entropy):
     Args: log_alpha: Tensor (1,) (the trained parameter); logp: (B,) array; target_entropy: float.
     Returns: scalar Tensor.
     """
+    # BEGIN ASSIGNMENT rlpd-actor
     entropy = -float(np.mean(logp))
     return (nn.exp(log_alpha) * (entropy - target_entropy)).sum()           # (1,) -> ()
+    # END ASSIGNMENT rlpd-actor
 
 
 # HIL-SERL Eq. (2) policy: a Gaussian squashed by tanh into the action box [-1, 1].
@@ -172,12 +180,14 @@ def tanh_gaussian(mean, log_std, eps):
           a differentiable function of mean and log_std: the reparameterisation trick).
     Returns: (a Tensor (B, A) in (-1, 1), logp Tensor (B,)).
     """
+    # BEGIN ASSIGNMENT tanh-gaussian
     u = mean + nn.exp(log_std) * eps                                        # (B, A)
     a = nn.tanh(u)
     # log N(u; mean, std) with (u - mean) / std = eps:
     log_normal = (-0.5 * eps * eps - 0.5 * math.log(2 * math.pi)) - log_std  # (B, A)
     log_det = 2.0 * (math.log(2.0) - u - nn.softplus(-2.0 * u))             # (B, A) log(1 - a^2)
     return a, (log_normal - log_det).sum(axis=-1)                           # (B, A), (B,)
+    # END ASSIGNMENT tanh-gaussian
 
 
 class NonFiniteLossError(FloatingPointError, ValueError):

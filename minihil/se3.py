@@ -233,6 +233,7 @@ def adjoint(T) -> np.ndarray:
     ``exp([V_s] dt) T == T exp([V_b] dt)`` (see :func:`twist_exp`).
     """
     # HIL-SERL appendix: V' = [Ad] V, [Ad] = [[R, 0], [[p]R, R]] for (w, v); here (v, w) order.
+    # BEGIN ASSIGNMENT se3-adjoint
     T = _as_matrix(T, 4, "T")
     R, p = T[:3, :3], T[:3, 3]
     Ad = np.zeros((6, 6))
@@ -240,6 +241,7 @@ def adjoint(T) -> np.ndarray:
     Ad[:3, 3:] = skew(p) @ R
     Ad[3:, 3:] = R
     return Ad
+    # END ASSIGNMENT se3-adjoint
 
 
 def twist_matrix(V) -> np.ndarray:
