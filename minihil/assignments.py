@@ -1,0 +1,307 @@
+"""Course assignments (issue 16): student copies with stubs, graders and handouts.
+
+The solutions are minihil's own code, marked in the source by comment lines::
+
+    # BEGIN ASSIGNMENT rlpd-target
+    q_next = np.min(next_q, axis=0)
+    ...
+    # END ASSIGNMENT rlpd-target
+
+so a solution cannot drift from what the tests and the training runs use. Commands::
+
+    python -m minihil.assignments list                      # the assignments, their regions, checks
+    python -m minihil.assignments make OUT [--only NAME...]   # a student copy of the repository
+    python -m minihil.assignments check [NAME...]             # grade (run inside a copy, or here)
+
+``make`` copies the repository (``git ls-files``; the package tree when it is not a git checkout),
+replaces each selected region by a ``raise NotImplementedError("assignment NAME: ...")`` at the
+region's indentation (the file still imports), plants the bug of a selected bug hunt (a text patch
+of the copy), writes an empty answer sheet for an experiment, a student README and a record of
+what was selected (``assignments/selected.json``). It leaves out the instructor guide
+(``assignments/README.md``, which holds the answers) and the filled answer sheets.
+
+``check`` grades the code that ``import minihil`` finds (run it from the copy's root, or after
+``pip install -e .`` of the copy): each assignment's checks (``minihil/graders.py``, with the
+case, expected and got, and the paper's equation in every message) and the repository's own tests
+that exercise the region, then a score. Exit code 0 only when everything selected passes.
+
+Layer 3 (a command): nothing in minihil imports this module.
+"""
+import argparse
+import base64
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+
+import minihil
+from minihil import graders
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(minihil.__file__)))
+BEGIN = re.compile(r"^(\s*)# BEGIN ASSIGNMENT ([a-z0-9][a-z0-9-]*)\s*$")
+END = re.compile(r"^(\s*)# END ASSIGNMENT ([a-z0-9][a-z0-9-]*)\s*$")
+SELECTED = os.path.join("assignments", "selected.json")   # written into a copy by make
+GUIDE = os.path.join("assignments", "README.md")           # the instructor guide: never copied
+ANSWERS = os.path.join("assignments", "answers")           # filled answer sheets: never copied
+SOURCE_EXTENSIONS = (".py", ".c", ".h")
+
+
+class AssignmentError(ValueError):
+    """A bad command-line request or a broken marker; the message says what and where."""
+
+
+# ===================================== regions in the source =====================================
+
+def find_regions(text, path="<text>"):
+    """The marked regions of one file: a list of (name, begin, end, indent) with begin/end the
+    0-based line numbers of the BEGIN and END marker lines. Raises AssignmentError for a nested,
+    unclosed, stray or mismatched marker, naming the file and line."""
+    regions, open_ = [], None
+    for i, line in enumerate(text.split("\n")):
+        b, e = BEGIN.match(line), END.match(line)
+        if b:
+            if open_:
+                raise AssignmentError(f"{path}:{i + 1}: BEGIN ASSIGNMENT {b.group(2)} inside the open region "
+                                      f"{open_[0]} (line {open_[1] + 1}); regions do not nest")
+            open_ = (b.group(2), i, b.group(1))
+        elif e:
+            if not open_ or e.group(2) != open_[0]:
+                raise AssignmentError(f"{path}:{i + 1}: END ASSIGNMENT {e.group(2)} without its BEGIN"
+                                      + (f" (the open region is {open_[0]})" if open_ else ""))
+            regions.append((open_[0], open_[1], i, open_[2]))
+            open_ = None
+    if open_:
+        raise AssignmentError(f"{path}:{open_[1] + 1}: BEGIN ASSIGNMENT {open_[0]} is never closed")
+    return regions
+
+
+def stub_regions(text, names, path="<text>"):
+    """``text`` with the body of every region named in ``names`` replaced by one raise line.
+    The markers stay, so the student writes between them."""
+    lines = text.split("\n")
+    for name, begin, end, indent in reversed(find_regions(text, path)):
+        if name in names:
+            a = graders.ASSIGNMENTS[name]
+            message = f"assignment {name}: {a.stub}, see assignments/{name}.md"
+            lines[begin + 1:end] = [f"{indent}raise NotImplementedError({message!r})"]
+    return "\n".join(lines)
+
+
+def apply_patch(text, patch, path):
+    """Plant a bug hunt's bug: each (old, new) pair (base64, so that the grader's source does not
+    spell the bug out) must occur exactly once in ``text``."""
+    for old64, new64 in patch:
+        old, new = base64.b64decode(old64).decode(), base64.b64decode(new64).decode()
+        if text.count(old) != 1:
+            raise AssignmentError(f"{path}: the bug hunt's patch does not apply (its text occurs {text.count(old)} "
+                                  f"times, expected once): the source changed or another selected assignment "
+                                  f"stubs those lines; make the bug hunt in a copy of its own (--only NAME)")
+        text = text.replace(old, new)
+    return text
+
+
+def source_files(root=ROOT):
+    """The files a copy holds: ``git ls-files`` of the repository, or (not a git checkout) every
+    file under the package and next to it except build outputs."""
+    if os.path.exists(os.path.join(root, ".git")) and shutil.which("git"):
+        done = subprocess.run(["git", "-C", root, "ls-files", "-z"], capture_output=True, text=True)
+        if done.returncode == 0:
+            return sorted(f for f in done.stdout.split("\0") if f and os.path.isfile(os.path.join(root, f)))
+    skip = re.compile(r"(__pycache__|\.egg-info|\.so$|\.pyc$|^runs/|^build/|^\.)")
+    out = []
+    for base, dirs, files in os.walk(root):
+        rel = os.path.relpath(base, root)
+        dirs[:] = [d for d in dirs if not skip.search(os.path.join(rel, d).lstrip("./"))]
+        out += [os.path.normpath(os.path.join(rel, f)) for f in files if not skip.search(f)]
+    return sorted(out)
+
+
+def all_regions(root=ROOT):
+    """{name: [(path, begin, end), ...]} over every source file of the repository."""
+    found = {}
+    for path in source_files(root):
+        if path.endswith(SOURCE_EXTENSIONS) and not path.startswith("tests/"):
+            with open(os.path.join(root, path), encoding="utf-8") as f:
+                for name, begin, end, _ in find_regions(f.read(), path):
+                    found.setdefault(name, []).append((path, begin + 1, end + 1))
+    unknown = sorted(set(found) - set(graders.ASSIGNMENTS))
+    if unknown:
+        where = ", ".join(f"{found[n][0][0]}:{found[n][0][1]}" for n in unknown)
+        raise AssignmentError(f"markers name unknown assignments {unknown} ({where}); "
+                              f"known: {sorted(graders.ASSIGNMENTS)}")
+    return found
+
+
+def resolve(names):
+    """Check command-line assignment names; None -> every assignment except the bug hunts."""
+    if not names:
+        return [n for n, a in graders.ASSIGNMENTS.items() if a.kind != "bughunt"]
+    unknown = [n for n in names if n not in graders.ASSIGNMENTS]
+    if unknown:
+        raise AssignmentError(f"unknown assignment(s) {unknown}; `python -m minihil.assignments list` "
+                              f"shows the {len(graders.ASSIGNMENTS)} known ones")
+    return list(dict.fromkeys(names))
+
+
+# ============================================ make ===============================================
+
+def student_readme(names):
+    rows = "\n".join(f"| `{n}` | {graders.ASSIGNMENTS[n].title} | `assignments/{n}.md` |" for n in names)
+    return f"""# Your minihil assignments
+
+Install this copy (a fresh virtual environment, Python 3.10+, a C compiler):
+
+    pip install -e '.[test]'
+
+Then, for each assignment below, read its handout, write your code between the
+`# BEGIN ASSIGNMENT name` and `# END ASSIGNMENT name` lines that hold the `NotImplementedError`
+(`grep -rn "BEGIN ASSIGNMENT" minihil` lists them), and grade it from this folder:
+
+    python -m minihil.assignments check NAME
+
+`python -m minihil.assignments check` grades them all and prints your score.
+
+| assignment | what | handout |
+|---|---|---|
+{rows}
+"""
+
+
+def make(out, only=None, root=ROOT, log=print):
+    """Write a student copy of the repository at ``out`` (a new or empty folder). Returns the
+    selected names. Refuses (AssignmentError) before writing anything when the request is bad."""
+    names = resolve(only)
+    if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
+        raise AssignmentError(f"make: {out} exists and is not an empty folder; give a new path")
+    if os.path.abspath(out).startswith(os.path.abspath(root) + os.sep):
+        raise AssignmentError(f"make: {out} is inside the repository {root}; give a path outside it")
+    regions = all_regions(root)
+    for n in names:
+        a = graders.ASSIGNMENTS[n]
+        if a.kind != "bughunt" and n not in regions and not a.answer_sheet:
+            raise AssignmentError(f"make: assignment {n} has no BEGIN/END ASSIGNMENT region in the source")
+        if not os.path.exists(os.path.join(root, "assignments", f"{n}.md")):
+            raise AssignmentError(f"make: the handout assignments/{n}.md of {n} is missing")
+    patches = {}
+    for n in names:
+        for path, pairs in graders.ASSIGNMENTS[n].patch.items():
+            patches.setdefault(path, []).extend(pairs)
+    # Build every stubbed and patched text first: a patch that does not apply writes nothing.
+    texts = {}
+    for path in source_files(root):
+        if path.startswith(ANSWERS + "/") or path == GUIDE:
+            continue
+        if path.endswith(SOURCE_EXTENSIONS) or path in patches:
+            with open(os.path.join(root, path), encoding="utf-8") as f:
+                text = f.read()
+            if path.endswith(SOURCE_EXTENSIONS) and not path.startswith("tests/"):
+                text = stub_regions(text, set(names), path)
+            if path in patches:
+                text = apply_patch(text, patches.pop(path), path)
+            texts[path] = text
+        else:
+            texts[path] = None  # copied as bytes
+    if patches:
+        raise AssignmentError(f"make: bug-hunt patches name files that the repository does not hold: {sorted(patches)}")
+    for n in names:
+        if graders.ASSIGNMENTS[n].answer_sheet:
+            texts[os.path.join(ANSWERS, f"{n}.md")] = graders.ASSIGNMENTS[n].answer_sheet
+    texts[GUIDE] = student_readme(names)
+    texts[SELECTED] = json.dumps({"assignments": names, "made_from": commit(root)}, indent=1) + "\n"
+    for path, text in texts.items():
+        dest = os.path.join(out, path)
+        os.makedirs(os.path.dirname(dest) or ".", exist_ok=True)
+        if text is None:
+            shutil.copy2(os.path.join(root, path), dest)
+        else:
+            with open(dest, "w", encoding="utf-8") as f:
+                f.write(text)
+    log(f"wrote a student copy of {root} to {out}: {len(texts)} files, assignments {', '.join(names)}")
+    log(f"next: cd {out} && pip install -e '.[test]' && python -m minihil.assignments check")
+    return names
+
+
+def commit(root):
+    done = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True) \
+        if shutil.which("git") else None
+    return done.stdout.strip() if done is not None and done.returncode == 0 else None
+
+
+# ============================================ check ==============================================
+
+def selected_here(root=ROOT):
+    """The assignments a copy was made with (assignments/selected.json), else every assignment."""
+    path = os.path.join(root, SELECTED)
+    if os.path.exists(path):
+        with open(path, encoding="utf-8") as f:
+            return list(json.load(f)["assignments"])
+    return list(graders.ASSIGNMENTS)
+
+
+def check(names=None, root=ROOT, log=print):
+    """Grade the assignments ``names`` (default: the copy's selection). Returns (passed, total,
+    {name: (passed, total, seconds)})."""
+    names = resolve(names) if names else selected_here(root)
+    log(f"grading the code of {root} ({minihil.__file__})")
+    results = {}
+    for n in names:
+        a = graders.ASSIGNMENTS[n]
+        log(f"\n== {n}: {a.title} ({a.paper}) ==")
+        t0 = time.perf_counter()
+        outcomes = graders.run_checks(a, root)
+        for ok, label, message in outcomes:
+            log(f"  {'PASS' if ok else 'FAIL'}  {label}" + ("" if ok else "\n        " + message.replace("\n", "\n        ")))
+        seconds = time.perf_counter() - t0
+        good = sum(ok for ok, _, _ in outcomes)
+        results[n] = (good, len(outcomes), seconds)
+        verdict = "done" if good == len(outcomes) else f"see assignments/{n}.md"
+        log(f"  {n}: {good}/{len(outcomes)} checks passed in {seconds:.1f} s ({verdict})")
+    passed = sum(r[0] for r in results.values())
+    total = sum(r[1] for r in results.values())
+    complete = sum(r[0] == r[1] for r in results.values())
+    log(f"\nscore: {complete}/{len(results)} assignments complete, {passed}/{total} checks passed "
+        f"({100.0 * passed / max(total, 1):.0f}%)")
+    return passed, total, results
+
+
+def list_assignments(root=ROOT, log=print):
+    regions = all_regions(root)
+    for n, a in graders.ASSIGNMENTS.items():
+        where = ", ".join(f"{p}:{b}-{e}" for p, b, e in regions.get(n, []))
+        if a.patch:
+            where = "a bug planted in " + ", ".join(sorted(a.patch))
+        if a.answer_sheet:
+            where += f"{', ' if where else ''}{ANSWERS}/{n}.md (answer sheet)"
+        log(f"{n:22s} {a.kind:10s} {a.paper:38s} {len(a.checks)} checks + {len(a.tests)} tests; {where}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m minihil.assignments", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="the assignments, their regions in the source and their checks")
+    p_make = sub.add_parser("make", help="write a student copy of the repository with the regions stubbed")
+    p_make.add_argument("out", help="a new (or empty) folder outside the repository")
+    p_make.add_argument("--only", nargs="+", metavar="NAME",
+                        help="these assignments (default: all but the bug hunts, which need a copy of their own)")
+    p_check = sub.add_parser("check", help="grade the assignments of this copy (or the named ones)")
+    p_check.add_argument("names", nargs="*", metavar="NAME", help="assignments to grade (default: the copy's)")
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "list":
+            list_assignments()
+        elif args.command == "make":
+            make(args.out, args.only)
+        else:
+            passed, total, _ = check(args.names)
+            return 0 if passed == total else 1
+    except AssignmentError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
