@@ -252,7 +252,13 @@ def check(names=None, root=ROOT, log=print):
         log(f"\n== {n}: {a.title} ({a.paper}) ==")
         t0 = time.perf_counter()
         outcomes = graders.run_checks(a, root)
+        said = set()
         for ok, label, message in outcomes:
+            stub = re.search(r"(NotImplementedError: |not implemented yet: |its stub raised: )(assignment [\w-]+)", message)
+            if stub and stub.group(2) in said:  # the stub's line once per assignment
+                message = f"{message[:stub.start(1)]}{stub.group(1)}{stub.group(2)}: (its stub, as above)"
+            elif stub:
+                said.add(stub.group(2))
             log(f"  {'PASS' if ok else 'FAIL'}  {label}" + ("" if ok else "\n        " + message.replace("\n", "\n        ")))
         seconds = time.perf_counter() - t0
         good = sum(ok for ok, _, _ in outcomes)

@@ -117,7 +117,7 @@ class _Collect:
             self.outcomes[base] = (ok, message)
 
 
-def run_tests(nodeids, root):
+def run_tests(nodeids, root, name=""):
     """Run repository tests in this process. -> [(ok, label, message)], one per test function."""
     if not nodeids:
         return []
@@ -134,12 +134,15 @@ def run_tests(nodeids, root):
     for n in nodeids:
         ok, message = collect.outcomes.get(n, (False, f"{n}: was not collected (renamed or deleted?)\n"
                                                       f"{out.getvalue()[-800:]}"))
+        other = re.search(r"NotImplementedError: assignment ([\w-]+):", message)
+        if other and other.group(1) != name:
+            message = f"needs assignment {other.group(1)} first (its stub raised): {message}"
         results.append((ok, f"repository test {n}", message))
     return results
 
 
 def run_checks(assignment, root):
-    return [run_check(fn, assignment.name) for fn in assignment.checks] + run_tests(assignment.tests, root)
+    return [run_check(fn, assignment.name) for fn in assignment.checks] + run_tests(assignment.tests, root, assignment.name)
 
 
 # ====================================== matmul-backward ==========================================
