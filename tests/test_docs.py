@@ -1,7 +1,7 @@
 """The docs name only things that exist.
 
-README.md, ARCHITECTURE.md and the tutorials name files (`minihil/dqn.py`), commands with flags
-(`python -m minihil.train --task flip --num-qs 2`), dotted names (`minihil.nn.Tensor`) and, in
+README.md, ARCHITECTURE.md, the tutorials and the assignments' handouts and guide name files
+(`minihil/dqn.py`), commands with flags (`python -m minihil.train --task flip --num-qs 2`), dotted names (`minihil.nn.Tensor`) and, in
 ARCHITECTURE.md's per-module sections, functions (`save_checkpoint(run_dir, ...)`). Each test
 below collects one kind of name from the text and checks it against the code, so a doc that
 names a renamed flag or a deleted file fails CI and says which name, where.
@@ -19,7 +19,8 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOCS = ["README.md", "ARCHITECTURE.md"] + sorted(
-    os.path.join("tutorials", f) for f in os.listdir(os.path.join(ROOT, "tutorials")) if f.endswith(".py"))
+    os.path.join("tutorials", f) for f in os.listdir(os.path.join(ROOT, "tutorials")) if f.endswith(".py")) + sorted(
+    os.path.join("assignments", f) for f in os.listdir(os.path.join(ROOT, "assignments")) if f.endswith(".md"))
 # Where a bare file name (`optim.py`) may live.
 SEARCH_DIRS = ["", "minihil", "tests", "benchmarks", "tutorials"]
 # Files a user or a run creates; the docs name them but the repository does not hold them.

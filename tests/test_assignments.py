@@ -1,0 +1,213 @@
+"""Course assignments (issue 16): student copies fail their grader with a clear message, the
+solution passes, a stub breaks only its own assignment, the bug hunts fail the behaviour they
+target, and make refuses what it cannot do.
+
+The copies are made in tmp_path and graded in subprocesses (a copy is another minihil package).
+They get the repository's compiled extensions copied in, instead of a build, to stay quick;
+`test_a_copy_installs_with_the_readme_commands` does the real `pip install -e` and runs only with
+MINIHIL_TEST_INSTALL=1 (it builds the extensions and fetches dependencies: minutes).
+"""
+import glob
+import os
+import re
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from minihil import assignments, graders
+
+ROOT = assignments.ROOT
+NAMES = list(graders.ASSIGNMENTS)
+CODE = [n for n in NAMES if graders.ASSIGNMENTS[n].kind != "bughunt"]
+BUGHUNTS = [n for n in NAMES if graders.ASSIGNMENTS[n].kind == "bughunt"]
+SLOW = {"reward-threshold"}  # its check reruns a 15 s experiment
+
+
+def make_copy(out, only=None):
+    assignments.make(str(out), only, log=lambda *a: None)
+    for so in glob.glob(os.path.join(ROOT, "minihil", "*.so")):
+        shutil.copy2(so, os.path.join(out, "minihil"))
+    return out
+
+
+def grade(where, *names):
+    env = dict(os.environ, PYTHONPATH=str(where))
+    env.pop("DISPLAY", None)
+    done = subprocess.run([sys.executable, "-m", "minihil.assignments", "check", *names], cwd=where, env=env,
+                          capture_output=True, text=True, timeout=300)
+    return done.returncode, done.stdout + done.stderr
+
+
+def sections(output):
+    """{assignment: (passed, total, its lines)} from check's output."""
+    out = {}
+    for block in re.split(r"\n== ", output)[1:]:
+        name = block.split(":", 1)[0]
+        m = re.search(rf"  {re.escape(name)}: (\d+)/(\d+) checks passed", block)
+        out[name] = (int(m.group(1)), int(m.group(2)), block) if m else (0, -1, block)
+    return out
+
+
+def other_for(name):
+    """A cheap assignment whose checks do not run `name`'s code: its check must still pass."""
+    i = NAMES.index(name)
+    for other in NAMES[i + 1:] + NAMES[:i]:
+        a = graders.ASSIGNMENTS[other]
+        if other not in SLOW and name not in a.needs and not a.patch and other != name:
+            return other
+
+
+@pytest.fixture(scope="module")
+def graded(tmp_path_factory):
+    """Every grading this module needs, two subprocesses at a time: the solution (the repository),
+    one copy per assignment (--only NAME: its own check and another's), and the default copy."""
+    jobs = {"solution": (ROOT, NAMES)}
+    for n in NAMES:
+        copy = make_copy(tmp_path_factory.mktemp(n) / "copy", [n])
+        jobs[n] = (copy, [n] + ([] if n in BUGHUNTS else [other_for(n)]))
+    jobs["all"] = (make_copy(tmp_path_factory.mktemp("all") / "copy"), [])
+    with ThreadPoolExecutor(2) as pool:
+        results = dict(zip(jobs, pool.map(lambda j: grade(j[0], *j[1]), jobs.values())))
+    return jobs, results
+
+
+def test_there_are_enough_assignments_over_enough_of_the_paper():
+    assert len(NAMES) >= 10 and len(BUGHUNTS) >= 2
+    papers = {graders.ASSIGNMENTS[n].paper for n in NAMES}
+    assert len(papers) >= 8, papers
+    regions = assignments.all_regions()
+    assert set(regions) == set(CODE), "every code assignment has a region in the source, and only they do"
+    for n in NAMES:
+        assert os.path.exists(os.path.join(ROOT, "assignments", f"{n}.md")), f"handout of {n} missing"
+
+
+def test_the_solution_passes_every_check(graded):
+    _, results = graded
+    code, output = results["solution"]
+    found = sections(output)
+    assert set(found) == set(NAMES), output[-2000:]
+    failed = {n: s[2] for n, s in found.items() if s[0] != s[1]}
+    assert not failed, "the repository's own code fails its graders:\n" + "\n".join(failed.values())
+    assert code == 0 and f"score: {len(NAMES)}/{len(NAMES)} assignments complete" in output
+
+
+@pytest.mark.parametrize("name", CODE)
+def test_a_stub_fails_its_grader_clearly_and_breaks_nothing_else(graded, name):
+    jobs, results = graded
+    code, output = results[name]
+    found = sections(output)
+    passed, total, block = found[name]
+    assert code == 1 and total > 0 and passed < total, output[-2000:]
+    assert f"not implemented yet: assignment {name}:" in block and f"assignments/{name}.md" in block, block
+    other = jobs[name][1][1]
+    assert found[other][0] == found[other][1], f"stubbing {name} broke {other}:\n{found[other][2]}"
+
+
+def test_every_stub_keeps_its_file_importable(graded):
+    """In the copy with every stub, each assignment fails by its own stub and every module imports."""
+    jobs, results = graded
+    code, output = results["all"]
+    found = sections(output)
+    assert set(found) == set(CODE), output[-1500:]
+    for n in CODE:
+        passed, total, block = found[n]
+        assert passed < total and f"assignment {n}:" in block, block
+    copy = jobs["all"][0]
+    modules = sorted(os.path.basename(p)[:-3] for p in glob.glob(os.path.join(copy, "minihil", "*.py")))
+    modules = [m for m in modules if m not in ("__init__", "gym_adapter", "spacemouse", "ray_roles", "__main__")
+               and not m.startswith("_build")]
+    done = subprocess.run([sys.executable, "-c", "import importlib, sys\nfor m in sys.argv[1:]: importlib.import_module('minihil.' + m)",
+                           *modules], cwd=copy, env=dict(os.environ, PYTHONPATH=str(copy)), capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("name,symptom", [("bughunt-ensemble", "critics 1-3 moved by"),
+                                          ("bughunt-adjoint", "the twist matrix of Ad_T V")])
+def test_a_bug_hunt_copy_fails_the_behaviour_it_targets(graded, name, symptom):
+    jobs, results = graded
+    code, output = results[name]
+    passed, total, block = sections(output)[name]
+    assert code == 1 and passed < total and symptom in block, block
+    assert "not implemented" not in block  # a bug, not a stub
+
+
+def test_the_copy_holds_no_answers(graded):
+    jobs, _ = graded
+    copy = jobs["all"][0]
+    with open(os.path.join(copy, "assignments", "README.md")) as f:
+        assert "Answers to the tutorials' questions" not in f.read()  # the instructor guide is left out
+    with open(os.path.join(copy, "assignments", "answers", "reward-threshold.md")) as f:
+        sheet = f.read()
+    assert "chosen_threshold = ?" in sheet and "## Explanation" in sheet
+    with open(os.path.join(copy, "minihil", "se3.py")) as f:
+        assert "Ad[:3, 3:] = skew(p) @ R" not in f.read()  # the solution lines are gone
+
+
+def test_make_refuses_what_it_cannot_do(tmp_path):
+    with pytest.raises(assignments.AssignmentError, match="unknown assignment"):
+        assignments.make(str(tmp_path / "a"), ["no-such-thing"], log=lambda *a: None)
+    with pytest.raises(assignments.AssignmentError, match="patch does not apply"):
+        assignments.make(str(tmp_path / "b"), ["se3-adjoint", "bughunt-adjoint"], log=lambda *a: None)
+    assert not os.path.exists(tmp_path / "b"), "a refused make must write nothing"
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "keep.txt").write_text("mine")
+    with pytest.raises(assignments.AssignmentError, match="not an empty folder"):
+        assignments.make(str(tmp_path / "c"), ["impedance"], log=lambda *a: None)
+    with pytest.raises(assignments.AssignmentError, match="inside the repository"):
+        assignments.make(os.path.join(ROOT, "student_copy_test"), ["impedance"], log=lambda *a: None)
+
+
+def test_markers_are_checked_and_stubs_compile():
+    with pytest.raises(assignments.AssignmentError, match="never closed"):
+        assignments.find_regions("x = 1\n# BEGIN ASSIGNMENT impedance\ny = 2\n", "f.py")
+    with pytest.raises(assignments.AssignmentError, match="do not nest"):
+        assignments.find_regions("# BEGIN ASSIGNMENT a\n# BEGIN ASSIGNMENT b\n", "f.py")
+    with pytest.raises(assignments.AssignmentError, match="without its BEGIN"):
+        assignments.find_regions("# END ASSIGNMENT a\n", "f.py")
+    for path in {p for spans in assignments.all_regions().values() for p, _, _ in spans}:
+        with open(os.path.join(ROOT, path)) as f:
+            text = f.read()
+        stubbed = assignments.stub_regions(text, set(NAMES), path)
+        compile(stubbed, path, "exec")  # still valid Python
+        kept = [l for l in text.split("\n") if l.strip().startswith("# ")]
+        assert all(l in stubbed.split("\n") for l in kept if "ASSIGNMENT" in l), "the markers stay in the copy"
+
+
+def test_a_wrong_answer_gets_expected_and_got(tmp_path):
+    """A student's wrong target (no mask) is told which case, what was expected and what it got."""
+    copy = make_copy(tmp_path / "copy", ["rlpd-target"])
+    path = os.path.join(copy, "minihil", "rlpd.py")
+    with open(path) as f:
+        text = f.read()
+    solution = ("    return np.sort(rng.choice(num_qs, size=num_min_qs, replace=False))\n",
+                "    return (reward + gamma * np.min(next_q, axis=0)).astype(np.float32)\n")
+    parts = re.split(r"(    raise NotImplementedError\(.*\)\n)", text)
+    stubs = [i for i, p in enumerate(parts) if p.startswith("    raise NotImplementedError")]
+    for i, line in zip(stubs, solution):
+        parts[i] = line
+    with open(path, "w") as f:
+        f.write("".join(parts))
+    code, output = grade(copy, "rlpd-target")
+    block = sections(output)["rlpd-target"][2]
+    assert code == 1 and "row 0 terminated (mask 0)" in block and "expected 1, got" in block and "Eq. (1)" in block, block
+
+
+@pytest.mark.skipif(os.environ.get("MINIHIL_TEST_INSTALL") != "1",
+                    reason="builds the extensions and fetches dependencies in a fresh venv (minutes); "
+                           "set MINIHIL_TEST_INSTALL=1 to run it")
+def test_a_copy_installs_with_the_readme_commands(tmp_path):
+    copy = tmp_path / "copy"
+    assignments.make(str(copy), ["se3-adjoint"], log=lambda *a: None)
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    py = str(venv / "bin" / "python")
+    done = subprocess.run([py, "-m", "pip", "install", "-q", "-e", ".[test]"], cwd=copy, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    done = subprocess.run([py, "-m", "minihil.assignments", "check", "se3-adjoint", "impedance"], cwd=tmp_path,
+                          capture_output=True, text=True)
+    assert "grading the code of " + str(copy) in done.stdout
+    found = sections(done.stdout)
+    assert found["impedance"][0] == found["impedance"][1] and found["se3-adjoint"][0] == 0, done.stdout[-2000:]
