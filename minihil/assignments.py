@@ -47,6 +47,12 @@ SELECTED = os.path.join("assignments", "selected.json")   # written into a copy 
 GUIDE = os.path.join("assignments", "README.md")           # the instructor guide: never copied
 ANSWERS = os.path.join("assignments", "answers")           # filled answer sheets: never copied
 SOURCE_EXTENSIONS = (".py", ".c", ".h")
+# Files whose text shows markers as examples, never regions: the command itself and its tests.
+NOT_REGIONS = ("minihil/assignments.py", "minihil/graders.py")
+
+
+def holds_regions(path):
+    return path.endswith(SOURCE_EXTENSIONS) and not path.startswith("tests/") and path not in NOT_REGIONS
 
 
 class AssignmentError(ValueError):
@@ -110,12 +116,12 @@ def source_files(root=ROOT):
         done = subprocess.run(["git", "-C", root, "ls-files", "-z"], capture_output=True, text=True)
         if done.returncode == 0:
             return sorted(f for f in done.stdout.split("\0") if f and os.path.isfile(os.path.join(root, f)))
-    skip = re.compile(r"(__pycache__|\.egg-info|\.so$|\.pyc$|^runs/|^build/|^\.)")
+    skip = re.compile(r"(^|/)(__pycache__|\.git|build|runs|[^/]*\.egg-info)(/|$)|\.(so|pyc)$")
     out = []
     for base, dirs, files in os.walk(root):
         rel = os.path.relpath(base, root)
-        dirs[:] = [d for d in dirs if not skip.search(os.path.join(rel, d).lstrip("./"))]
-        out += [os.path.normpath(os.path.join(rel, f)) for f in files if not skip.search(f)]
+        dirs[:] = [d for d in dirs if not skip.search(os.path.normpath(os.path.join(rel, d)))]
+        out += [p for p in (os.path.normpath(os.path.join(rel, f)) for f in files) if not skip.search(p)]
     return sorted(out)
 
 
@@ -123,7 +129,7 @@ def all_regions(root=ROOT):
     """{name: [(path, begin, end), ...]} over every source file of the repository."""
     found = {}
     for path in source_files(root):
-        if path.endswith(SOURCE_EXTENSIONS) and not path.startswith("tests/"):
+        if holds_regions(path):
             with open(os.path.join(root, path), encoding="utf-8") as f:
                 for name, begin, end, _ in find_regions(f.read(), path):
                     found.setdefault(name, []).append((path, begin + 1, end + 1))
@@ -197,7 +203,7 @@ def make(out, only=None, root=ROOT, log=print):
         if path.endswith(SOURCE_EXTENSIONS) or path in patches:
             with open(os.path.join(root, path), encoding="utf-8") as f:
                 text = f.read()
-            if path.endswith(SOURCE_EXTENSIONS) and not path.startswith("tests/"):
+            if holds_regions(path):
                 text = stub_regions(text, set(names), path)
             if path in patches:
                 text = apply_patch(text, patches.pop(path), path)

@@ -24,6 +24,10 @@ NAMES = list(graders.ASSIGNMENTS)
 CODE = [n for n in NAMES if graders.ASSIGNMENTS[n].kind != "bughunt"]
 BUGHUNTS = [n for n in NAMES if graders.ASSIGNMENTS[n].kind == "bughunt"]
 SLOW = {"reward-threshold"}  # its check reruns a 15 s experiment
+# In a student copy these tests would grade the stubs as "the solution": the copy is graded by
+# `python -m minihil.assignments check` instead.
+pytestmark = pytest.mark.skipif(os.path.exists(os.path.join(ROOT, assignments.SELECTED)),
+                                reason="a student copy (assignments/selected.json): grade it with the assignments command")
 
 
 def make_copy(out, only=None):
@@ -144,6 +148,9 @@ def test_the_copy_holds_no_answers(graded):
     assert "chosen_threshold = ?" in sheet and "## Explanation" in sheet
     with open(os.path.join(copy, "minihil", "se3.py")) as f:
         assert "Ad[:3, 3:] = skew(p) @ R" not in f.read()  # the solution lines are gone
+    for own in ("assignments.py", "graders.py"):  # their docstrings show markers; they are not regions
+        with open(os.path.join(copy, "minihil", own)) as f, open(os.path.join(ROOT, "minihil", own)) as g:
+            assert f.read() == g.read(), f"make changed minihil/{own}"
 
 
 def test_make_refuses_what_it_cannot_do(tmp_path):
@@ -210,4 +217,18 @@ def test_a_copy_installs_with_the_readme_commands(tmp_path):
                           capture_output=True, text=True)
     assert "grading the code of " + str(copy) in done.stdout
     found = sections(done.stdout)
-    assert found["impedance"][0] == found["impedance"][1] and found["se3-adjoint"][0] == 0, done.stdout[-2000:]
+    assert found["impedance"][0] == found["impedance"][1], done.stdout[-2000:]
+    assert found["se3-adjoint"][0] < found["se3-adjoint"][1] and "not implemented yet: assignment se3-adjoint" in done.stdout
+
+
+def test_nothing_in_minihil_imports_the_assignment_command():
+    """assignments.py and graders.py are layer 3 commands: the package must not depend on them."""
+    offenders = []
+    for path in glob.glob(os.path.join(ROOT, "minihil", "*.py")):
+        if os.path.basename(path) in ("assignments.py", "graders.py"):
+            continue
+        with open(path) as f:
+            if re.search(r"^\s*(from minihil(\.| import .*)(assignments|graders)|import minihil\.(assignments|graders))",
+                         f.read(), flags=re.M):
+                offenders.append(os.path.basename(path))
+    assert not offenders, f"modules importing the assignments command: {offenders}"
