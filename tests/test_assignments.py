@@ -23,7 +23,9 @@ ROOT = assignments.ROOT
 NAMES = list(graders.ASSIGNMENTS)
 CODE = [n for n in NAMES if graders.ASSIGNMENTS[n].kind != "bughunt"]
 BUGHUNTS = [n for n in NAMES if graders.ASSIGNMENTS[n].kind == "bughunt"]
-SLOW = {"reward-threshold"}  # its check reruns a 15 s experiment
+# Assignments whose whole grading takes about a second: the "another assignment still passes" check
+# of each stubbed copy picks one of these (the others' repository tests train small agents).
+CHEAP = ["tanh-gaussian", "symmetric-sampling", "intervention-routing", "se3-adjoint", "rlpd-target", "layernorm-backward"]
 # In a student copy these tests would grade the stubs as "the solution": the copy is graded by
 # `python -m minihil.assignments check` instead.
 pytestmark = pytest.mark.skipif(os.path.exists(os.path.join(ROOT, assignments.SELECTED)),
@@ -57,11 +59,8 @@ def sections(output):
 
 def other_for(name):
     """A cheap assignment whose checks do not run `name`'s code: its check must still pass."""
-    i = NAMES.index(name)
-    for other in NAMES[i + 1:] + NAMES[:i]:
-        a = graders.ASSIGNMENTS[other]
-        if other not in SLOW and name not in a.needs and not a.patch and other != name:
-            return other
+    pool = [o for o in CHEAP if o != name and name not in graders.ASSIGNMENTS[o].needs]
+    return pool[NAMES.index(name) % len(pool)]
 
 
 @pytest.fixture(scope="module")
