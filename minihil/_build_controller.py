@@ -47,6 +47,9 @@ int mh_wrench_to_torque(int n, const double* J, const double F[6], const double*
 int mh_run(const mjModel* m, mjData* d, int site, int n_arm, int mode, int n_substeps,
            const double* gains, const double* posture, const double* target,
            const double* wrench_ff, double* out_wrench, double* out_tau);
+int mh_run_arms(const mjModel* m, mjData* d, int K, const int* arms, int n_substeps,
+                const double* gains, const double* posture, const double* target,
+                const double* wrench_ff, double* out_wrench, double* out_tau);
 """
 
 

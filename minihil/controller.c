@@ -160,6 +160,38 @@ int mh_wrench_to_torque(int n, const double* J, const double F[6], const double*
 
 /* ---- the 1 kHz loop ----------------------------------------------------------------------- */
 
+/* One arm's law at one tick, after mj_step1: the arm is dofs dof0..dof0+n-1 (qpos addresses the
+ * same, checked in controller.py), driven by actuators act0..act0+n-1 (gear-1 motors). Reads the
+ * Jacobian of `site` (its arm's columns), the site pose and the arm's q, dq, qfrc_bias; writes
+ * d->ctrl[act0 .. act0+n-1], out_wrench (6) and out_tau (n). Scratch `jac` (6 x nv) is the
+ * caller's (on the mjData stack). Returns 0 or a negative code of mh_wrench_to_torque. */
+static int arm_tick(const mjModel* m, mjData* d, mjtNum* jac, int site, int dof0, int act0, int n,
+                    int mode, const double* gains, const double* posture, const double* target,
+                    const double* wrench_ff, double* out_wrench, double* out_tau) {
+  const int nv = m->nv;
+  double J[6 * MH_MAX_ARM], de[6], e[6], F[6];
+  mj_jacSite(m, d, jac, jac + 3 * nv, site); /* rows 0-2: jacp (3 x nv), rows 3-5: jacr */
+  for (int r = 0; r < 6; r++)                /* J (6 x n): the arm's columns */
+    for (int c = 0; c < n; c++) J[r * n + c] = jac[r * nv + dof0 + c];
+  const double *qpos = d->qpos + dof0, *qvel = d->qvel + dof0;
+  if (mode == 0) {
+    for (int r = 0; r < 6; r++) {            /* de = J dq, the site twist */
+      de[r] = 0.0;
+      for (int c = 0; c < n; c++) de[r] += J[r * n + c] * qvel[c];
+    }
+    mh_pose_error(d->site_xpos + 3 * site, d->site_xmat + 9 * site, target, e);
+    mh_impedance_wrench(e, de, gains, wrench_ff, F);
+  } else {
+    for (int r = 0; r < 6; r++) F[r] = wrench_ff[r];
+  }
+  int rc = mh_wrench_to_torque(n, J, F, d->qfrc_bias + dof0, qpos, qvel, posture, gains[19],
+                               out_tau);
+  if (rc) return rc;
+  for (int i = 0; i < n; i++) d->ctrl[act0 + i] = out_tau[i];
+  for (int r = 0; r < 6; r++) out_wrench[r] = F[r];
+  return 0;
+}
+
 /* One tick = mj_step1 (positions, velocities, qfrc_bias of the current state), the law, the
  * torques into d->ctrl, then mj_step2 (actuation, constraints, integration): together the same
  * physics as mj_step, with the control computed from the state it acts on. The arm is dofs
@@ -170,31 +202,52 @@ int mh_run(const mjModel* m, mjData* d, int site, int n_arm, int mode, int n_sub
   if (n_arm < 1 || n_arm > MH_MAX_ARM || n_arm > m->nv || n_arm > m->nu) return -1;
   if (site < 0 || site >= m->nsite) return -3;
   if (mode != 0 && mode != 1) return -4;
-  const int nv = m->nv, n = n_arm;
-  double J[6 * MH_MAX_ARM], de[6], e[6], F[6];
   for (int k = 0; k < n_substeps; k++) {
     mj_step1(m, d);
     mj_markStack(d);
-    mjtNum* jac = mj_stackAllocNum(d, 6 * nv); /* rows 0-2: jacp (3 x nv), rows 3-5: jacr */
-    mj_jacSite(m, d, jac, jac + 3 * nv, site);
-    for (int r = 0; r < 6; r++)              /* J (6 x n): the arm's columns */
-      for (int c = 0; c < n; c++) J[r * n + c] = jac[r * nv + c];
+    mjtNum* jac = mj_stackAllocNum(d, 6 * m->nv);
+    int rc = arm_tick(m, d, jac, site, 0, 0, n_arm, mode, gains, posture, target, wrench_ff,
+                      out_wrench, out_tau);
     mj_freeStack(d);
-    const double *qpos = d->qpos, *qvel = d->qvel;
-    if (mode == 0) {
-      for (int r = 0; r < 6; r++) {          /* de = J dq, the site twist */
-        de[r] = 0.0;
-        for (int c = 0; c < n; c++) de[r] += J[r * n + c] * qvel[c];
-      }
-      mh_pose_error(d->site_xpos + 3 * site, d->site_xmat + 9 * site, target, e);
-      mh_impedance_wrench(e, de, gains, wrench_ff, F);
-    } else {
-      for (int r = 0; r < 6; r++) F[r] = wrench_ff[r];
-    }
-    int rc = mh_wrench_to_torque(n, J, F, d->qfrc_bias, qpos, qvel, posture, gains[19], out_tau);
     if (rc) return rc;
-    for (int i = 0; i < n; i++) d->ctrl[i] = out_tau[i];
-    for (int r = 0; r < 6; r++) out_wrench[r] = F[r];
+    mj_step2(m, d);
+  }
+  return 0;
+}
+
+/* K arms on one mjData, one loop: each tick is mj_step1, every arm's law (arm_tick, in the order
+ * given; the laws only read the state and each writes its own actuators, so the order does not
+ * change the result), then mj_step2. Buffers hold the arms one after the other:
+ *   arms[5 K]     per arm: site id, first dof (= first qpos address), first actuator, n, mode
+ *   gains[20 K], target[7 K], wrench_ff[6 K], out_wrench[6 K]: arm k at k * 20, k * 7, k * 6
+ *   posture[4 sum(n)], out_tau[sum(n)]: arm k at 4 (n_0 + ... + n_{k-1}), (n_0 + ... + n_{k-1})
+ * Returns 0, -1/-3/-4 (a bad n, site or mode in arms; -6: K out of 1..MH_MAX_ARMS, or an arm's
+ * dofs or actuators outside the model) before stepping, or a tick's code as soon as it fails. */
+int mh_run_arms(const mjModel* m, mjData* d, int K, const int* arms, int n_substeps,
+                const double* gains, const double* posture, const double* target,
+                const double* wrench_ff, double* out_wrench, double* out_tau) {
+  if (K < 1 || K > MH_MAX_ARMS) return -6;
+  for (int a = 0; a < K; a++) {
+    const int *arm = arms + 5 * a, site = arm[0], dof0 = arm[1], act0 = arm[2], n = arm[3];
+    if (n < 1 || n > MH_MAX_ARM) return -1;
+    if (site < 0 || site >= m->nsite) return -3;
+    if (arm[4] != 0 && arm[4] != 1) return -4;
+    if (dof0 < 0 || dof0 + n > m->nv || dof0 + n > m->nq || act0 < 0 || act0 + n > m->nu) return -6;
+  }
+  for (int k = 0; k < n_substeps; k++) {
+    mj_step1(m, d);
+    mj_markStack(d);
+    mjtNum* jac = mj_stackAllocNum(d, 6 * m->nv);
+    int rc = 0, off = 0;                     /* off: the arm's first joint in posture / out_tau */
+    for (int a = 0; a < K && !rc; a++) {
+      const int* arm = arms + 5 * a;
+      rc = arm_tick(m, d, jac, arm[0], arm[1], arm[2], arm[3], arm[4], gains + 20 * a,
+                    posture + 4 * off, target + 7 * a, wrench_ff + 6 * a, out_wrench + 6 * a,
+                    out_tau + off);
+      off += arm[3];
+    }
+    mj_freeStack(d);
+    if (rc) return rc;
     mj_step2(m, d);
   }
   return 0;

@@ -15,6 +15,7 @@
 
 #define MH_MAX_ARM 16 /* most arm dofs; per-joint scratch lives on the C stack */
 #define MH_N_GAINS 20 /* length of the gains buffer */
+#define MH_MAX_ARMS 8 /* most arms in one mh_run_arms loop */
 
 /* gains[MH_N_GAINS], offsets:
  *   [0:6]   kp    stiffness: N/m (x, y, z), then N m/rad (x, y, z)
@@ -54,5 +55,15 @@ int mh_wrench_to_torque(int n, const double* J, const double F[6], const double*
 int mh_run(const mjModel* m, mjData* d, int site, int n_arm, int mode, int n_substeps,
            const double* gains, const double* posture, const double* target,
            const double* wrench_ff, double* out_wrench, double* out_tau);
+
+/* K arms in one loop: n_substeps times { mj_step1; each arm's law, writing its own actuators;
+ * mj_step2 }. arms[5 K] = per arm (site, first dof, first actuator, n, mode); the other buffers
+ * hold the arms one after the other (gains 20, target 7, wrench_ff 6, out_wrench 6 per arm;
+ * posture 4 n and out_tau n per arm). An arm's qpos addresses must equal its dof addresses.
+ * Returns 0, or a negative code (as mh_run; -6 for K outside 1..MH_MAX_ARMS or an arm's dofs or
+ * actuators outside the model) before stepping, or as soon as a tick fails. */
+int mh_run_arms(const mjModel* m, mjData* d, int K, const int* arms, int n_substeps,
+                const double* gains, const double* posture, const double* target,
+                const double* wrench_ff, double* out_wrench, double* out_tau);
 
 #endif

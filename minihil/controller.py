@@ -235,7 +235,8 @@ MH_RUN_ERRORS = {-1: f"n_arm must be in 1..min(nv, nu, {MAX_ARM_DOF})",
                  -2: "J J^T + damping^2 I is not positive definite (a NaN in the state or Jacobian?)",
                  -3: "the site id is out of range", -4: "mode must be 0 (impedance) or 1 (wrench)",
                  -5: "a torque came out NaN or inf (the state of the simulation is not finite?); "
-                     "nothing was written to data.ctrl at that tick"}
+                     "nothing was written to data.ctrl at that tick",
+                 -6: "mh_run_arms: K must be in 1..8 and every arm's dofs and actuators inside the model"}
 REBUILD_HINT = ("rebuild it with `pip install -e .` from the minihil repository (or "
                 "`pip install -e . --no-build-isolation` when cffi, setuptools and mujoco are "
                 "already installed), or use Controller(..., backend=\"numpy\")")
@@ -333,7 +334,7 @@ class Controller:
     """
 
     def __init__(self, model, data, site: str, n_arm: int, params: Optional[ControllerParams] = None,
-                 backend: str = "c"):
+                 backend: str = "c", first_dof: int = 0, first_actuator: int = 0):
         import mujoco
 
         if not isinstance(model, mujoco.MjModel):
@@ -359,8 +360,12 @@ class Controller:
         if self.site_id < 0:
             names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(model.nsite)]
             raise ValueError(f"Controller: no site named {site!r}; the model has sites {names}")
-        _check_arm(model, int(n_arm))
+        for name, v in (("first_dof", first_dof), ("first_actuator", first_actuator)):
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise TypeError(f"Controller: {name} must be an int >= 0, got {v!r}")
+        _check_arm(model, int(n_arm), int(first_dof), int(first_actuator))
         self.n_arm = int(n_arm)
+        self.first_dof, self.first_actuator = int(first_dof), int(first_actuator)
         self.backend = backend
         self._lib = load_extension().lib if backend == "c" else None
         n = self.n_arm
@@ -379,6 +384,12 @@ class Controller:
             ffi = load_extension().ffi
             self._m_ptr = ffi.cast("const mjModel *", model._address)
             self._d_ptr = ffi.cast("mjData *", data._address)
+            self._wrap_buffers()
+
+    def _wrap_buffers(self) -> None:
+        """The C views of the buffers shared with C (again after ControllerGroup rebinds them)."""
+        if self._lib is not None:
+            ffi = load_extension().ffi
             self._c_bufs = tuple(ffi.from_buffer("double[]", a) for a in (
                 self._gains, self._posture, self._target, self._wrench_ff, self._out_wrench,
                 self._out_tau))
@@ -392,7 +403,8 @@ class Controller:
         if not isinstance(params.mode, str) or params.mode not in MODES:
             raise ValueError(f"ControllerParams.mode must be one of {MODES}, got {params.mode!r}")
         n = self.n_arm
-        q_null = self.data.qpos[:n].copy() if params.q_null is None else _axes(params.q_null, n, "q_null")
+        q0 = self.first_dof
+        q_null = self.data.qpos[q0:q0 + n].copy() if params.q_null is None else _axes(params.q_null, n, "q_null")
         tau_max = _axes(params.tau_max, n, "tau_max")
         gains = pack_gains(params, 1.0 / self.model.opt.timestep)
         self._posture[:] = np.concatenate([q_null, _axes(params.kp_null, n, "kp_null"),
@@ -502,8 +514,12 @@ class Controller:
                                "model, data and Controller, or serialise the calls")
         try:
             if self._lib is not None:
-                rc = self._lib.mh_run(self._m_ptr, self._d_ptr, self.site_id, self.n_arm, self._mode,
-                                      int(n_substeps), *self._c_bufs)
+                if self.first_dof == 0 and self.first_actuator == 0:
+                    rc = self._lib.mh_run(self._m_ptr, self._d_ptr, self.site_id, self.n_arm, self._mode,
+                                          int(n_substeps), *self._c_bufs)
+                else:   # an arm elsewhere in the model: the K-arm loop with K = 1 (same buffer order)
+                    arm = load_extension().ffi.new("int[5]", self._arm_row())
+                    rc = self._lib.mh_run_arms(self._m_ptr, self._d_ptr, 1, arm, int(n_substeps), *self._c_bufs)
                 if rc != 0:
                     raise RuntimeError(f"mh_run failed with code {rc}: {MH_RUN_ERRORS.get(rc, 'unknown code')}")
                 return
@@ -512,28 +528,124 @@ class Controller:
         finally:
             self._lock.release()
 
+    def _arm_row(self) -> list:
+        """This arm's row of mh_run_arms's ``arms`` table: site, first dof, first actuator, n, mode."""
+        return [self.site_id, self.first_dof, self.first_actuator, self.n_arm, self._mode]
+
     def _tick_numpy(self) -> None:
         import mujoco
 
+        mujoco.mj_step1(self.model, self.data)  # position and velocity stages: site pose, cdof, qfrc_bias at (q, dq)
+        self._law_numpy()
+        mujoco.mj_step2(self.model, self.data)  # actuation, constraints, integration
+
+    def _law_numpy(self) -> None:
+        """One tick's law after mj_step1 (NumPy): the arm's torques into data.ctrl."""
+        import mujoco
+
         m, d, n, s = self.model, self.data, self.n_arm, self.site_id
-        mujoco.mj_step1(m, d)  # position and velocity stages: site pose, cdof, qfrc_bias at (q, dq)
+        a, u = self.first_dof, self.first_actuator     # the arm: dofs a..a+n-1, actuators u..u+n-1
         mujoco.mj_jacSite(m, d, self._jacp, self._jacr, s)
-        J = np.concatenate([self._jacp[:, :n], self._jacr[:, :n]])  # (6, n)
-        q, dq = d.qpos[:n], d.qvel[:n]
+        J = np.concatenate([self._jacp[:, a:a + n], self._jacr[:, a:a + n]])  # (6, n)
+        q, dq = d.qpos[a:a + n], d.qvel[a:a + n]
         g, post = self._gains, self._posture
         if self._mode == 0:
             e = pose_error(d.site_xpos[s], d.site_xmat[s].reshape(3, 3), self._target[:3], self._target[3:])
             F = impedance_wrench(e, J @ dq, g[0:6], g[6:12], g[12:18], g[18], self._wrench_ff)
         else:
             F = self._wrench_ff.copy()
-        tau = wrench_to_torque(J, F, d.qfrc_bias[:n], q, dq, post[0:n], post[n:2 * n],
+        tau = wrench_to_torque(J, F, d.qfrc_bias[a:a + n], q, dq, post[0:n], post[n:2 * n],
                                post[2 * n:3 * n], post[3 * n:4 * n], g[19])
         if not np.all(np.isfinite(tau)):   # as mh_run's -5: never hand MuJoCo a NaN torque
             raise RuntimeError(f"mh_run failed with code -5: {MH_RUN_ERRORS[-5]}")
-        d.ctrl[:n] = tau
+        d.ctrl[u:u + n] = tau
         self._out_wrench[:] = F
         self._out_tau[:] = tau
-        mujoco.mj_step2(m, d)  # actuation, constraints, integration
+
+
+class ControllerGroup:
+    """Several arms on one MjData, stepped by one 1 kHz loop (two arms: the handover task).
+
+    ``ControllerGroup([left, right]).run(100)``: each tick is ``mj_step1``, then every arm's law
+    (each Controller's own gains, mode, target and wrench), each writing its own actuators, then
+    ``mj_step2`` -- one ``mj_step`` per tick for all arms, as one Controller does for one. Calling
+    ``left.run(100)`` then ``right.run(100)`` instead would be wrong physics (each arm's 100 ms
+    would see the other one frozen), not merely slower.
+
+    The group keeps the arms' buffers one after the other (the layout ``mh_run_arms`` reads, see
+    controller.h); each Controller's own buffers become views into them, so its setters
+    (``set_impedance_target``, ``set_wrench``, ``set_params``) keep working and a Controller's
+    own ``run`` still steps that arm alone. Every Controller must be built on the same model and
+    data, with the same backend, on disjoint dofs and actuators (ValueError otherwise).
+    """
+
+    def __init__(self, controllers):
+        controllers = list(controllers)
+        if not controllers or not all(isinstance(c, Controller) for c in controllers):
+            raise TypeError(f"ControllerGroup: expected a non-empty list of Controllers, got {controllers!r}")
+        if len(controllers) > 8:
+            raise ValueError(f"ControllerGroup: at most 8 arms (MH_MAX_ARMS), got {len(controllers)}")
+        first = controllers[0]
+        if any(c.data is not first.data or c.model is not first.model for c in controllers):
+            raise ValueError("ControllerGroup: every Controller must be built on the same model and data")
+        if len({c.backend for c in controllers}) != 1:
+            raise ValueError(f"ControllerGroup: mixed backends {[c.backend for c in controllers]}")
+        dofs = [d for c in controllers for d in range(c.first_dof, c.first_dof + c.n_arm)]
+        acts = [u for c in controllers for u in range(c.first_actuator, c.first_actuator + c.n_arm)]
+        if len(set(dofs)) != len(dofs) or len(set(acts)) != len(acts):
+            raise ValueError("ControllerGroup: two Controllers share a dof or an actuator")
+        self.controllers, self.model, self.data = controllers, first.model, first.data
+        self.backend, self._lib = first.backend, first._lib
+        self._lock = threading.Lock()
+        K, N = len(controllers), sum(c.n_arm for c in controllers)
+        # Flat buffers shared with C (float64, owned here), arm k's rows/segments in order:
+        self._gains, self._target = np.zeros((K, N_GAINS)), np.zeros((K, 7))
+        self._wrench_ff, self._out_wrench = np.zeros((K, 6)), np.zeros((K, 6))
+        self._posture, self._out_tau = np.zeros(4 * N), np.zeros(N)
+        off = 0
+        for k, c in enumerate(controllers):   # copy each arm's values in, then point it at them
+            n = c.n_arm
+            for name, view in (("_gains", self._gains[k]), ("_target", self._target[k]),
+                               ("_wrench_ff", self._wrench_ff[k]), ("_out_wrench", self._out_wrench[k]),
+                               ("_posture", self._posture[4 * off:4 * (off + n)]),
+                               ("_out_tau", self._out_tau[off:off + n])):
+                view[:] = getattr(c, name)
+                setattr(c, name, view)
+            c._wrap_buffers()
+            off += n
+        if self._lib is not None:
+            ffi = load_extension().ffi
+            self._arms = np.zeros(5 * K, np.intc)
+            self._c_bufs = tuple(ffi.from_buffer("double[]", a) for a in (
+                self._gains, self._posture, self._target, self._wrench_ff, self._out_wrench,
+                self._out_tau))
+            self._c_arms = ffi.from_buffer("int[]", self._arms)
+
+    def run(self, n_substeps: int) -> None:
+        """n_substeps ticks of (every arm's law + one physics step); errors as ``Controller.run``."""
+        if isinstance(n_substeps, (bool, np.bool_)) or not isinstance(n_substeps, (int, np.integer)):
+            raise TypeError(f"run: n_substeps must be an int, got {type(n_substeps).__name__} {n_substeps!r}")
+        if not 0 <= n_substeps <= MAX_SUBSTEPS:
+            raise ValueError(f"run: n_substeps must be in 0..{MAX_SUBSTEPS}, got {n_substeps}")
+        if not self._lock.acquire(blocking=False):
+            raise RuntimeError("ControllerGroup.run: already running in another thread (not thread-safe)")
+        try:
+            if self._lib is not None:
+                self._arms[:] = [v for c in self.controllers for v in c._arm_row()]   # modes may change
+                c0 = self.controllers[0]
+                rc = self._lib.mh_run_arms(c0._m_ptr, c0._d_ptr, len(self.controllers), self._c_arms,
+                                           int(n_substeps), *self._c_bufs)
+                if rc != 0:
+                    raise RuntimeError(f"mh_run_arms failed with code {rc}: {MH_RUN_ERRORS.get(rc, 'unknown code')}")
+                return
+            import mujoco
+            for _ in range(n_substeps):
+                mujoco.mj_step1(self.model, self.data)
+                for c in self.controllers:
+                    c._law_numpy()
+                mujoco.mj_step2(self.model, self.data)
+        finally:
+            self._lock.release()
 
 
 def _sizes(model) -> tuple:
@@ -542,26 +654,29 @@ def _sizes(model) -> tuple:
                                                   "nsite", "ncam", "nsensordata", "nbuffer", "narena"))
 
 
-def _check_arm(model, n_arm: int) -> None:
-    """ValueError unless the first n_arm dofs are 1-dof joints driven by gear-1 torque motors, in order."""
+def _check_arm(model, n_arm: int, first_dof: int = 0, first_actuator: int = 0) -> None:
+    """ValueError unless dofs first_dof.. first_dof+n_arm-1 are 1-dof joints (qpos address = dof
+    address) driven, in order, by gear-1 torque motors first_actuator.. first_actuator+n_arm-1."""
     import mujoco
 
-    if not 1 <= n_arm <= min(model.nv, model.nu, MAX_ARM_DOF):
-        raise ValueError(f"Controller: n_arm must be in 1..min(nv={model.nv}, nu={model.nu}, "
-                         f"{MAX_ARM_DOF}), got {n_arm}")
-    for i in range(n_arm):
+    if not 1 <= n_arm <= MAX_ARM_DOF or first_dof + n_arm > model.nv or first_actuator + n_arm > model.nu:
+        raise ValueError(f"Controller: n_arm must be in 1..{MAX_ARM_DOF} with first_dof + n_arm <= nv "
+                         f"({model.nv}) and first_actuator + n_arm <= nu ({model.nu}), got n_arm {n_arm}, "
+                         f"first_dof {first_dof}, first_actuator {first_actuator}")
+    for k in range(n_arm):
+        i, dof = first_actuator + k, first_dof + k
         j = model.actuator_trnid[i, 0]
         problems = []
         if int(model.actuator_trntype[i]) != int(mujoco.mjtTrn.mjTRN_JOINT):
             problems.append("it does not act on a joint")
         elif int(model.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
             problems.append("its joint is not a hinge or slide")
-        elif model.jnt_dofadr[j] != i or model.jnt_qposadr[j] != i:
-            problems.append(f"its joint has dof {model.jnt_dofadr[j]}, expected {i}")
+        elif model.jnt_dofadr[j] != dof or model.jnt_qposadr[j] != dof:
+            problems.append(f"its joint has dof {model.jnt_dofadr[j]} (qpos {model.jnt_qposadr[j]}), expected {dof}")
         if model.actuator_gear[i, 0] != 1.0 or model.actuator_gainprm[i, 0] != 1.0:
             problems.append("gear and gain must be 1")
         if int(model.actuator_biastype[i]) != int(mujoco.mjtBias.mjBIAS_NONE) or int(model.actuator_dyntype[i]) != int(mujoco.mjtDyn.mjDYN_NONE):
             problems.append("it must be a plain motor (no bias, no dynamics)")
         if problems:
-            raise ValueError(f"Controller: actuator {i} must be a torque motor (gear 1) on arm dof {i}, "
+            raise ValueError(f"Controller: actuator {i} must be a torque motor (gear 1) on arm dof {dof}, "
                              f"but {'; '.join(problems)}")

@@ -30,6 +30,9 @@ from minihil import nn
 STATE_SCALES = {
     "target_pose": (100.0, 100.0, 100.0, 1.0, 10.0, 10.0, 10.0),  # m -> cm; quaternion x, y, z x10
     "part_pose": (100.0, 100.0, 100.0, 1.0, 10.0, 10.0, 10.0),    # pick_insert's part, likewise
+    "left_object_pose": (100.0,) * 3 + (1.0,) * 6,   # handover's bar per arm: cm, then two axes
+    "right_object_pose": (100.0,) * 3 + (1.0,) * 6,
+    "left_basket_pos": (10.0,) * 3,                  # m -> dm
 }
 
 

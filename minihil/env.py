@@ -58,7 +58,8 @@ from minihil import se3
 from minihil.controller import Controller, ControllerParams
 from minihil.spaces import Box
 
-TASKS = ("flip", "insert", "pick_insert")   # pick_insert: minihil/pick_insert.py (the gripper)
+TASKS = ("flip", "insert", "pick_insert", "handover")   # pick_insert: minihil/pick_insert.py (the
+# gripper); handover: minihil/handover.py (two arms)
 
 # Home postures (rad). Both keep the elbow well bent and the wrist away from its limits, so the
 # arm is far from singular there. insert: the flange points straight down over the slot.
@@ -355,7 +356,7 @@ class _TaskDefault:
 
 
 TASK_DEFAULT = _TaskDefault()
-TASK_MAX_STEPS = {"flip": MAX_STEPS, "insert": MAX_STEPS, "pick_insert": 120}   # paper tables
+TASK_MAX_STEPS = {"flip": MAX_STEPS, "insert": MAX_STEPS, "pick_insert": 120, "handover": 200}   # paper tables
 
 
 def make(task: str, obs: str = "state", image_size: int = 64, cameras=None, backend: str = "c",
@@ -384,6 +385,10 @@ def make(task: str, obs: str = "state", image_size: int = 64, cameras=None, back
         from minihil.pick_insert import PickInsertEnv
         return PickInsertEnv(task, obs=obs, image_size=image_size, cameras=cameras, backend=backend,
                              max_steps=max_steps, seed=seed)
+    if task == "handover":      # the two-arm task lives in its own module (it imports this one)
+        from minihil.handover import HandoverEnv
+        return HandoverEnv(obs=obs, image_size=image_size, cameras=cameras, backend=backend,
+                           max_steps=max_steps, seed=seed)
     return Env(task, obs=obs, image_size=image_size, cameras=cameras, backend=backend,
                max_steps=max_steps, seed=seed)
 
@@ -531,19 +536,7 @@ class Env:
         other than ``action_space.shape`` or a NaN/inf. Finite actions outside [-1, 1] are clipped.
         The checks are driven by ``action_space``, so every task gets them.
         """
-        if self._t is None:
-            raise RuntimeError(self._closed_message() if self._closed else "call reset() before step()")
-        a = action if isinstance(action, np.ndarray) else np.asarray(action)
-        if a.dtype.kind not in "fiu":
-            raise TypeError(f"{self.task} action must be real numbers (float or int), got dtype "
-                            f"{a.dtype} ({type(action).__name__})")
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"{self.task} action must have shape {self.action_space.shape}, "
-                             f"got {a.shape}")
-        a = a.astype(np.float64)   # a copy: the caller's array is never changed
-        if not np.isfinite(a).all():
-            raise ValueError(f"{self.task} action must be finite, got {a}")
-        a = a.clip(-1.0, 1.0)
+        a = self._checked_action(action)
         if self.task == "flip":
             self._apply_flip(a)
         else:
@@ -561,6 +554,23 @@ class Env:
         if self.task == "flip":
             info["dropped"] = dropped
         return self._observe(), float(success), bool(success or dropped), bool(truncated), info
+
+    def _checked_action(self, action):
+        """The action as a float64 copy clipped to [-1, 1], or TypeError/ValueError (see step);
+        RuntimeError before reset or after close."""
+        if self._t is None:
+            raise RuntimeError(self._closed_message() if self._closed else "call reset() before step()")
+        a = action if isinstance(action, np.ndarray) else np.asarray(action)
+        if a.dtype.kind not in "fiu":
+            raise TypeError(f"{self.task} action must be real numbers (float or int), got dtype "
+                            f"{a.dtype} ({type(action).__name__})")
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"{self.task} action must have shape {self.action_space.shape}, "
+                             f"got {a.shape}")
+        a = a.astype(np.float64)   # a copy: the caller's array is never changed
+        if not np.isfinite(a).all():
+            raise ValueError(f"{self.task} action must be finite, got {a}")
+        return a.clip(-1.0, 1.0)
 
     def render(self, width=320, height=240, camera="side"):
         """An RGB frame (height, width, 3) uint8 of the scene, for GIFs (not a policy input).

@@ -41,7 +41,8 @@ def make_expert(task: str, skill: float = DEFAULT_SKILL, rng=None):
         rng = np.random.default_rng(0)
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be an np.random.Generator, got {type(rng).__name__}")
-    experts = {"flip": FlipExpert, "insert": InsertExpert, "pick_insert": PickInsertExpert}
+    experts = {"flip": FlipExpert, "insert": InsertExpert, "pick_insert": PickInsertExpert,
+               "handover": HandoverExpert}
     if task not in experts:
         raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(experts)}")
     return experts[task](float(skill), rng)
@@ -275,6 +276,141 @@ class PickInsertExpert:
         a[:6] += self.noise * self.rng.standard_normal(6) * (np.abs(a[:6]) > 0)
         a[6] = grip
         return np.clip(a, -1, 1).astype(np.float32)
+
+
+class HandoverExpert:
+    """Two arms, decided afresh every step from privileged state (so it takes over from any state
+    a policy leaves): right picks the bar's -y end, carries it to the handover point; left grips
+    the +y end there; only once left PINCHES it (closed, both pads on the bar) does right open --
+    the bar is never free in the air; left lowers it into its basket and opens; both back off.
+    A bar dropped anywhere is picked up again by the arm whose side it lies on. A gripper closed
+    on nothing opens again.
+
+    Imperfect like a person: each arm moves at a fraction of top speed with noise, misjudges grip
+    points by a millimetre or so, and with probability ``p_high`` left's first handover grasp is
+    too high (its pads close above the bar: it opens, and grips again lower).
+    """
+
+    HOVER = 0.03          # m above a grip point before descending
+    GRIP_BELOW = 0.008    # m: the fingertips (tcp) this far below the bar's centre when gripping
+    RELEASE = 0.004       # m: left opens when the bar's bottom is this close to the basket floor
+
+    def __init__(self, skill, rng):
+        self.skill, self.rng = skill, rng
+        self.speed = 0.35 + 0.5 * skill
+        self.noise = 0.15 * (1.0 - skill)
+        self.bias_std = 0.002 * (1.0 - skill) + 0.0003
+        self.p_high = 0.5 * (1.0 - skill)
+        self.reset()
+
+    def reset(self):
+        self._bias = {side: self.rng.normal(0.0, self.bias_std, size=3) for side in ("left", "right")}
+        self._high = 0.02 if self.rng.random() < self.p_high else 0.0   # left's first grasp too high
+        self._wait = {"left": 0, "right": 0}
+
+    @staticmethod
+    def _fold(yaw):
+        return (yaw + np.pi / 2) % np.pi - np.pi / 2       # the bar is symmetric under 180 deg
+
+    def act(self, env, obs):
+        from minihil import handover as H
+        s = env.expert_state()
+        bar, bar_R = s["bar_pos"], s["bar_R"]
+        axis = bar_R[:, 1] * np.sign(bar_R[1, 1] or 1.0)      # the long axis, pointing to +y
+        ends = {"right": bar - H.GRIP_OFFSET * axis, "left": bar + H.GRIP_OFFSET * axis}
+        pinch = {k: s[k]["closed"] and s[k]["pads"] == 2 for k in ("left", "right")}
+        e = s["bar_in_basket"]
+        placed = abs(e[0]) < H.BASKET_INNER[0] and abs(e[1]) < H.BASKET_INNER[1] and e[2] < H.BAR_HALF[2] + 0.006
+        plan = {}
+        if placed and not (pinch["left"] or pinch["right"]) or placed and e[2] < H.BAR_HALF[2] + 0.003:
+            for k in ("left", "right"):                      # in the basket: let go, back off up
+                plan[k] = self._away(s, k, grip=-1.0 if s[k]["closed"] else 0.0)
+        elif pinch["left"] and pinch["right"]:               # handing over: left holds, right lets go
+            plan["left"] = self._hold(s, "left")
+            plan["right"] = self._hold(s, "right", grip=-1.0)
+        elif pinch["left"]:                                  # left carries it to its basket
+            goal = s["basket"] + np.array([0.0, 0.0, H.BAR_HALF[2]])
+            off = goal - bar
+            if np.linalg.norm(off[:2]) > 0.01:
+                off[2] = max(off[2], 0.08 - bar[2])          # carry high, then lower
+            grip = -1.0 if np.linalg.norm(off[:2]) < 0.01 and bar[2] - goal[2] < self.RELEASE else 0.0
+            plan["left"] = self._servo(s, "left", s["left"]["tcp_pos"] + off, self._yaw_err(s, "left", axis), grip)
+            plan["right"] = self._away(s, "right", grip=-1.0 if s["right"]["closed"] else 0.0)
+        elif pinch["right"]:                                 # right carries it to the handover point
+            goal = np.array(H.HANDOVER_POS)
+            off = goal - bar
+            if np.linalg.norm(off[:2]) > 0.02 and bar[2] < 0.06:
+                off[:2] = 0.0                                # lift out of the basket first
+            plan["right"] = self._servo(s, "right", s["right"]["tcp_pos"] + off, self._yaw_err(s, "right", axis), 0.0)
+            if np.linalg.norm(goal - bar) < 0.015:           # there: left comes and grips
+                plan["left"] = self._grasp(s, "left", ends["left"] + [0.0, 0.0, self._high], axis)
+            else:
+                plan["left"] = self._away(s, "left", grip=-1.0 if s["left"]["closed"] else 0.0)
+        else:                                                # nobody holds it: pick it up
+            who = "right" if bar[1] < 0.03 else "left"
+            other = "left" if who == "right" else "right"
+            plan[who] = self._grasp(s, who, ends[who], axis)
+            plan[other] = self._away(s, other, grip=-1.0 if s[other]["closed"] else 0.0)
+        a = np.zeros(14, np.float32)
+        for k, side in enumerate(("left", "right")):
+            twist, grip = plan[side]
+            if self._wait[side] > 0:                         # the fingers are still moving
+                self._wait[side] -= 1
+                twist, grip = np.zeros(6), 0.0
+            elif grip != 0.0:
+                self._wait[side] = 2
+                if side == "left" and grip > 0:
+                    self._high = 0.0                         # a second try grips at the right height
+            a[6 * k:6 * k + 6], a[12 + k] = twist, grip
+        return a
+
+    # -- the pieces ------------------------------------------------------------------------------
+    def _yaw_err(self, s, side, axis):
+        """Yaw (rad, about the tcp z) that turns the tool's x axis onto the bar's long axis."""
+        v = s[side]["tcp_R"].T @ axis
+        return self._fold(np.arctan2(v[1], v[0]))
+
+    def _grasp(self, s, side, point, axis):
+        """Hover over ``point`` (a grip point on the bar, world), align, descend, close."""
+        from minihil import handover as H
+        p = s[side]["tcp_pos"]
+        if s[side]["closed"]:                                # closed on nothing: open first
+            return self._hold(s, side, grip=-1.0)
+        target = point + self._bias[side] * [1.0, 1.0, 0.0] + [0.0, 0.0, -self.GRIP_BELOW]
+        rot = self._yaw_err(s, side, axis)
+        lateral = np.linalg.norm(target[:2] - p[:2])
+        grip = 0.0
+        if lateral > 0.003 or abs(rot) > np.deg2rad(3.0):
+            target = target.copy()
+            target[2] = max(target[2] + self.HOVER, p[2] if lateral > 0.01 else 0.0)
+        elif abs(target[2] - p[2]) < 0.002:
+            grip = 1.0
+        del H
+        return self._servo(s, side, target, rot, grip)
+
+    def _hold(self, s, side, grip=0.0):
+        return np.zeros(6), grip
+
+    def _away(self, s, side, grip=0.0):
+        """Back to a stand-by pose above its own side (first straight up when low)."""
+        from minihil import handover as H
+        p = s[side]["tcp_pos"]
+        x, y, z = H.START_TCP[side]
+        target = np.array([x, 0.12 if side == "left" else -0.16, 0.16])
+        if p[2] < 0.08:
+            target[:2] = p[:2]
+        return self._servo(s, side, target, 0.0, grip)
+
+    def _servo(self, s, side, target, rot, grip):
+        """A world-frame goal of the tcp and a yaw error -> (normalised twist (6,), grip)."""
+        R = s[side]["tcp_R"]
+        v_max, w_max = E.INSERT_V_MAX * 0.1, E.INSERT_W_MAX * 0.1   # per step, m and rad
+        a = np.zeros(6)
+        a[:3] = 0.8 * (R.T @ (np.asarray(target) - s[side]["tcp_pos"])) / v_max
+        a[5] = 0.8 * rot / w_max
+        a = np.clip(a, -1, 1) * self.speed
+        a += self.noise * self.rng.standard_normal(6) * (np.abs(a) > 0)
+        return np.clip(a, -1, 1), grip
 
 
 def evaluate(task, episodes=50, skill=DEFAULT_SKILL, seed=0):
