@@ -30,7 +30,7 @@ from minihil import cli, nn, vision
 
 # The learned reward itself (model, files, env wrapper) lives in minihil.reward (layer 1); its names
 # are re-exported here so that ``classifier.load_classifier`` etc. keep working.
-from minihil.reward import (CLASSIFIER_FORMAT, DEFAULT_THRESHOLD, DEFAULT_VIEWS, POLICY_CAMERAS,  # noqa: F401
+from minihil.reward import (CLASSIFIER_FORMAT, DEFAULT_THRESHOLD, DEFAULT_VIEWS, POLICY_CAMERAS, TASK_POLICY_CAMERAS,  # noqa: F401
                             ClassifierRewardEnv, RewardClassifier, default_path, load_classifier,
                             load_or_train, make_pixel_env, save_classifier)
 
@@ -216,7 +216,7 @@ def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
     act, run_cfg = train.load_policy(run_dir)
     as_codes = run_cfg.augment != "pixels"  # the observations the policy was trained on
     env = make_pixel_env(run_cfg.task, reward="env", codes=as_codes,
-                         cameras=tuple(dict.fromkeys(POLICY_CAMERAS + tuple(views))))
+                         cameras=tuple(dict.fromkeys(TASK_POLICY_CAMERAS.get(run_cfg.task, POLICY_CAMERAS) + tuple(views))))
     frames = {v: [] for v in views}
     labels, eps = [], []
     for ep in range(episodes):

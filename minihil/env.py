@@ -58,8 +58,8 @@ from minihil import se3
 from minihil.controller import Controller, ControllerParams
 from minihil.spaces import Box
 
-TASKS = ("flip", "insert", "pick_insert", "handover")   # pick_insert: minihil/pick_insert.py (the
-# gripper); handover: minihil/handover.py (two arms)
+TASKS = ("flip", "insert", "pick_insert")   # the one-arm tasks; pick_insert: minihil/pick_insert.py (the gripper)
+ALL_TASKS = TASKS + ("handover",)           # handover: two arms, minihil/handover.py
 
 # Home postures (rad). Both keep the elbow well bent and the wrist away from its limits, so the
 # arm is far from singular there. insert: the flange points straight down over the slot.
@@ -119,7 +119,7 @@ def _tool_xml(task):
             <camera name="wrist" pos="-0.2 0 0.12" xyaxes="0 -1 0 0.643 0 0.766" fovy="70"/>
           </body>
         """
-    raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
+    raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(ALL_TASKS)}")
 
 
 def _scene_xml(task):
@@ -156,7 +156,7 @@ def _scene_xml(task):
           </body>
           <camera name="side" pos="0.55 -0.42 0.45" xyaxes="1 0 0 0 0.21 0.978" fovy="50"/>
         """
-    raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
+    raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(ALL_TASKS)}")
 
 
 def arm_xml(task: str = "insert", parts: dict = None) -> str:
@@ -176,7 +176,7 @@ def arm_xml(task: str = "insert", parts: dict = None) -> str:
         from minihil.pick_insert import parts as pick_parts
         parts = pick_parts()
     if parts is None and task not in ("flip", "insert"):
-        raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
+        raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(ALL_TASKS)}")
     arm = 'rgba="0.85 0.85 0.88 1" contype="0" conaffinity="0"'
     sensors = """
       <sensor>
@@ -404,9 +404,9 @@ class Env:
     def __init__(self, task, obs="state", image_size=64, cameras=None, backend="c",
                  max_steps=MAX_STEPS, seed=None):
         if not isinstance(task, str):
-            raise TypeError(f"task must be a str, one of {', '.join(TASKS)}; got {type(task).__name__}")
+            raise TypeError(f"task must be a str, one of {', '.join(ALL_TASKS)}; got {type(task).__name__}")
         if task not in TASKS:
-            raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
+            raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(ALL_TASKS)}")
         if not isinstance(obs, str) or obs not in ("state", "pixels"):
             raise ValueError(f"obs must be 'state' or 'pixels', got {obs!r}")
         # 480: the offscreen buffer's height in the MJCF (<global offheight>)

@@ -62,8 +62,8 @@ MOUNT_Y = {"left": 0.3, "right": -0.3}     # arm bases (x = 0), m
 BAR_HALF = (0.012, 0.07, 0.012)     # m: 24 mm (x), 140 mm long (y), 24 mm tall
 GRIP_OFFSET = 0.045                 # m: each arm grips this far from the bar's centre along it
 BASKET = {"left": (0.5, 0.22), "right": (0.5, -0.22)}   # basket centres (x, y) on the floor, m
-BASKET_INNER = (0.05, 0.11)         # inner half sizes (x, y), m
-BASKET_WALL = (0.005, 0.03)         # wall half thickness and height, m
+BASKET_INNER = (0.065, 0.11)        # inner half sizes (x, y), m: room for open fingers across x
+BASKET_WALL = (0.005, 0.015)        # wall half thickness and half height, m
 HANDOVER_POS = (0.5, 0.0, 0.14)     # where the expert hands over: bar centre, m
 START_TCP = {"left": (0.5, 0.10, 0.16), "right": (0.5, -0.22 - GRIP_OFFSET, 0.10)}   # m
 START_XY, START_YAW = 0.01, np.deg2rad(5.0)   # bar start randomisation (+-)

@@ -377,11 +377,13 @@ def plot_curves(path, rows, panels=(("avg20/success", "success rate", ""),
 def follow_camera(env):
     """A free camera on the midpoint of the end effector and the part (flip: the object on the
     pan; insert: the slot), far enough back to hold both: the GIF keeps the action in frame.
-    ``"side"`` (the fixed camera) for an env without ``expert_state``."""
+    ``"side"`` (the fixed camera) for an env without ``expert_state`` or with two arms."""
     import mujoco
     try:
         st = env.expert_state()
     except AttributeError:
+        return "side"
+    if "tcp_pos" not in st:   # two arms (handover): the fixed side camera frames both
         return "side"
     p = np.asarray(st["tcp_pos"], float)
     other = p + st["tcp_R"] @ st["object_pos"] if "object_pos" in st else np.asarray(st["slot_bottom"], float)

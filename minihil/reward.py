@@ -32,8 +32,10 @@ from minihil.spaces import Box
 # wrist_2"). Measured here, on rollouts of an insert policy that parks the peg part-way down the
 # slot: a wrist-only classifier called 541 of 823 frames a success, a wrist + wrist2 one 60 of
 # 1,002 (other rollouts of the same policy): the second view resolves the depth.
-DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("side",)}  # pick_insert: "USB Grasp-Insertion" table, side_1
+DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("side",),  # pick_insert: "USB Grasp-Insertion" table, side_1
+                 "handover": ("side",)}                                                  # "Object Handover" table: side
 POLICY_CAMERAS = ("wrist", "side")  # what the policy sees with pixels (the env's default cameras)
+TASK_POLICY_CAMERAS = {"handover": ("left_wrist", "right_wrist", "side")}   # two wrists (wrist_1, wrist_2)
 DEFAULT_THRESHOLD = 0.75
 CLASSIFIER_FORMAT = "minihil-reward-classifier"
 
@@ -213,15 +215,18 @@ class ClassifierRewardEnv:
         return getattr(self.env, name)
 
 
-def make_pixel_env(task, reward="classifier", log=print, codes=True, cameras=POLICY_CAMERAS, **env_options):
+def make_pixel_env(task, reward="classifier", log=print, codes=True, cameras=None, **env_options):
     """The paper's pixel setup for one task: the policy's ``cameras`` (wrist and side) at the
     backbone's image size, images cached as backbone codes (``vision.CachedFeaturesEnv``;
     codes=False keeps the raw images, for the pixel crop) and, with reward="classifier", the
     task's reward classifier as the reward (``load_or_train``: trains one first if none exists);
     cameras only the classifier sees are rendered too and hidden from the observations.
     reward="env" keeps the simulator's reward (use it for evaluation).
-    env_options go to ``minihil.env.make`` (max_steps, seed, ...)."""
+    env_options go to ``minihil.env.make`` (max_steps, seed, ...). cameras None: the task's
+    (``TASK_POLICY_CAMERAS``, else ``POLICY_CAMERAS``)."""
     from minihil import env as envs
+    if cameras is None:
+        cameras = TASK_POLICY_CAMERAS.get(task, POLICY_CAMERAS)
     if reward not in ("classifier", "env"):
         raise ValueError(f"reward must be 'classifier' or 'env', got {reward!r}")
     backbone = vision.load_backbone()

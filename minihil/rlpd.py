@@ -33,7 +33,8 @@ from minihil import nn
 
 # Discount per task, from the HIL-SERL appendix tables: object flipping 0.985 (Table "Policy
 # training details for the object flipping task"), RAM insertion 0.97 (Table "... RAM insertion").
-TASK_DISCOUNTS = {"flip": 0.985, "insert": 0.97, "pick_insert": 0.98}  # pick_insert: "USB Grasp-Insertion" table
+TASK_DISCOUNTS = {"flip": 0.985, "insert": 0.97, "pick_insert": 0.98,  # pick_insert: "USB Grasp-Insertion" table
+                  "handover": 0.97}                                    # "Object Handover" table
 
 
 @dataclasses.dataclass

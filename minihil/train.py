@@ -43,10 +43,11 @@ from minihil.actor import EVAL_SEED_BASE  # noqa: E402  (evaluation seeds are EV
 
 # "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
 # the object flipping task" / "... for the RAM insertion task"): the online budget per task.
-PAPER_STEPS = {"flip": 25_000, "insert": 32_000, "pick_insert": 50_000}  # pick_insert: "USB Grasp-Insertion"
+PAPER_STEPS = {"flip": 25_000, "insert": 32_000, "pick_insert": 50_000,  # pick_insert: "USB Grasp-Insertion"
+               "handover": 43_000}                                       # handover: "Object Handover"
 # Section 3.4 and the task descriptions: the toss cannot be corrected mid-air, so flip learns
 # from the 20 demonstrations alone; insert gets scripted interventions as well.
-PAPER_HUMAN = {"flip": "none", "insert": "scripted", "pick_insert": "scripted"}
+PAPER_HUMAN = {"flip": "none", "insert": "scripted", "pick_insert": "scripted", "handover": "scripted"}
 PEOPLE = ("keyboard", "spacemouse")  # --human values that are a person at a device (minihil.teleop)
 # Defaults that depend on the observations: (state, pixels). See the TrainConfig fields.
 OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (None, 2)}
@@ -56,7 +57,7 @@ OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (N
 class TrainConfig:
     """Settings of one training run (``None`` means: the paper's value for the task)."""
     task: str = "flip"
-    """task to learn: flip, insert or pick_insert (grasp a free part, insert it, release: the gripper task)"""
+    """task to learn: flip, insert, pick_insert (grasp a free part, insert it, release: the gripper task) or handover (two arms hand a bar over: 12-D twist + 9 grasp actions)"""
     obs: str = "pixels"
     """observations: pixels (wrist and side cameras + proprioception, the paper's) or state (proprioception + object pose)"""
     reward: typing.Optional[str] = None
@@ -135,7 +136,7 @@ class TrainConfig:
 
 field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
 
-CHOICES = {"task": ("flip", "insert", "pick_insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
+CHOICES = {"task": ("flip", "insert", "pick_insert", "handover"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"),
            "human": ("scripted", "keyboard", "spacemouse", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
 
 
