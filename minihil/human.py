@@ -294,10 +294,11 @@ class HandoverExpert:
     HOVER = 0.03          # m above a grip point before descending
     GRIP_BELOW = 0.008    # m: the fingertips (tcp) this far below the bar's centre when gripping
     RELEASE = 0.004       # m: left opens when the bar's bottom is this close to the basket floor
+    YAW_REACH = 0.18      # rad: the tool turns at most this far from its nominal yaw (box: 0.2)
 
     def __init__(self, skill, rng):
         self.skill, self.rng = skill, rng
-        self.speed = 0.35 + 0.5 * skill
+        self.speed = 0.5 + 0.5 * skill
         self.noise = 0.15 * (1.0 - skill)
         self.bias_std = 0.002 * (1.0 - skill) + 0.0003
         self.p_high = 0.5 * (1.0 - skill)
@@ -325,9 +326,13 @@ class HandoverExpert:
         if placed and not (pinch["left"] or pinch["right"]) or placed and e[2] < H.BAR_HALF[2] + 0.003:
             for k in ("left", "right"):                      # in the basket: let go, back off up
                 plan[k] = self._away(s, k, grip=-1.0 if s[k]["closed"] else 0.0)
-        elif pinch["left"] and pinch["right"]:               # handing over: left holds, right lets go
-            plan["left"] = self._hold(s, "left")
-            plan["right"] = self._hold(s, "right", grip=-1.0)
+        elif pinch["left"] and pinch["right"]:               # handing over
+            if s["left"]["tcp_pos"][2] < bar[2]:             # left's fingertips below the centre: secure
+                plan["left"] = self._hold(s, "left")
+                plan["right"] = self._hold(s, "right", grip=-1.0)   # only now does right let go
+            else:                                            # left caught only the top edge: again
+                plan["left"] = self._hold(s, "left", grip=-1.0)
+                plan["right"] = self._hold(s, "right")
         elif pinch["left"]:                                  # left carries it to its basket
             goal = s["basket"] + np.array([0.0, 0.0, H.BAR_HALF[2]])
             off = goal - bar
@@ -344,8 +349,11 @@ class HandoverExpert:
             plan["right"] = self._servo(s, "right", s["right"]["tcp_pos"] + off, self._yaw_err(s, "right", axis), 0.0)
             if np.linalg.norm(goal - bar) < 0.015:           # there: left comes and grips
                 plan["left"] = self._grasp(s, "left", ends["left"] + [0.0, 0.0, self._high], axis)
-            else:
-                plan["left"] = self._away(s, "left", grip=-1.0 if s["left"]["closed"] else 0.0)
+            elif s["left"]["closed"]:
+                plan["left"] = self._hold(s, "left", grip=-1.0)
+            else:                                            # waits 4 cm above where it will grip
+                wait = goal + [0.0, H.GRIP_OFFSET, 0.04 - self.GRIP_BELOW]
+                plan["left"] = self._servo(s, "left", wait, self._yaw_err(s, "left", axis), 0.0)
         else:                                                # nobody holds it: pick it up
             who = "right" if bar[1] < 0.03 else "left"
             other = "left" if who == "right" else "right"
@@ -366,9 +374,14 @@ class HandoverExpert:
 
     # -- the pieces ------------------------------------------------------------------------------
     def _yaw_err(self, s, side, axis):
-        """Yaw (rad, about the tcp z) that turns the tool's x axis onto the bar's long axis."""
-        v = s[side]["tcp_R"].T @ axis
-        return self._fold(np.arctan2(v[1], v[0]))
+        """Yaw (rad, about the tcp z) that turns the tool's x axis onto the bar's long axis, as
+        far as the safety box lets the tool turn (YAW_REACH from its nominal yaw; a bar lying
+        further round is gripped as square as it can be: closing pads turn it the rest)."""
+        R = s[side]["tcp_R"]
+        v = R.T @ axis
+        rot = self._fold(np.arctan2(v[1], v[0]))
+        now = self._fold(np.arctan2(R[1, 0], R[0, 0]) + np.pi / 2)   # nominal: tool x along -y
+        return float(np.clip(now - rot, -self.YAW_REACH, self.YAW_REACH) - now) * -1.0
 
     def _grasp(self, s, side, point, axis):
         """Hover over ``point`` (a grip point on the bar, world), align, descend, close."""

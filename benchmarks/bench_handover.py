@@ -1,0 +1,118 @@
+"""Robustness probe for the two-arm task (after the paper's Fig. "Robustness", panel B: the
+handover policy retrying after its grippers are forced open): success with and without both
+grippers forced open once, after the handover began.
+
+    python benchmarks/bench_handover.py --run runs/<a handover training run>    # its final policy
+    python benchmarks/bench_handover.py --expert                                 # the scripted expert
+    python benchmarks/bench_handover.py --run RUN --episodes 100 --out probe.json
+
+Each episode is played twice on the same start (evaluation seeds, never used in training): once
+undisturbed, once disturbed. "The handover began" is the first step at which both grippers
+pinch the bar (closed, both pads on it); 1-3 steps later (random, the probe's own generator,
+``--seed``) both grippers are forced open (``HandoverEnv.set_gripper(side, False)``), once per
+episode: the bar falls between the arms. Success is the simulator's (bar flat in the left
+basket, both grippers open). ``regrasped``: disturbed episodes in which some gripper pinched the
+bar again afterwards. The policy acts deterministically (``train.load_policy``). Prints and
+saves (``--out``, JSON): ``success_undisturbed``, ``success_disturbed`` (fractions),
+``disturbed_episodes`` (the handover began at all), ``regrasped`` (count), ``mean_cycle_time_s``
+(undisturbed successes), the command, date and load.
+"""
+import argparse
+import datetime
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import minihil.env as E  # noqa: E402  (sets MUJOCO_GL before mujoco)
+from minihil.actor import EVAL_SEED_BASE  # noqa: E402
+
+
+def _pinched(s, side):
+    return s[side]["closed"] and s[side]["pads"] == 2
+
+
+def episode(env, act, seed, disturb_rng=None, reset_expert=None):
+    """One episode; with ``disturb_rng`` both grippers are forced open 1-3 steps after both first
+    pinch the bar. Returns (success, steps, disturbed, regrasped)."""
+    obs, _ = env.reset(seed=int(seed))
+    if reset_expert is not None:
+        reset_expert()
+    at, disturbed, regrasped = None, False, False
+    for t in range(env.max_steps):
+        if disturb_rng is not None:
+            s = env.expert_state()
+            if not disturbed:
+                if at is None and _pinched(s, "left") and _pinched(s, "right"):
+                    at = t + int(disturb_rng.integers(1, 4))
+                if at is not None and t >= at:
+                    for side in ("left", "right"):
+                        env.set_gripper(side, False)   # forced open: the bar falls
+                    disturbed = True
+            elif not regrasped and t > at + 2:
+                regrasped = _pinched(s, "left") or _pinched(s, "right")
+        obs, _, terminated, truncated, info = env.step(act(obs))
+        if terminated or truncated:
+            return bool(info["success"]), t + 1, disturbed, regrasped
+    return False, env.max_steps, disturbed, regrasped
+
+
+def probe(env, act, episodes, seed=0, reset_expert=None):
+    """The probe's figures (dict), over ``episodes`` evaluation seeds."""
+    rng = np.random.default_rng(seed)
+    plain, hit, lengths, n_disturbed, n_regrasped = [], [], [], 0, 0
+    for i in range(episodes):
+        ok, steps, _, _ = episode(env, act, EVAL_SEED_BASE + i, reset_expert=reset_expert)
+        plain.append(ok)
+        if ok:
+            lengths.append(steps)
+        ok2, _, disturbed, regrasped = episode(env, act, EVAL_SEED_BASE + i, rng, reset_expert=reset_expert)
+        hit.append(ok2)
+        n_disturbed += int(disturbed)
+        n_regrasped += int(regrasped)
+    return {"episodes": episodes, "success_undisturbed": float(np.mean(plain)),
+            "success_disturbed": float(np.mean(hit)), "disturbed_episodes": n_disturbed,
+            "regrasped": n_regrasped,
+            "mean_cycle_time_s": float(np.mean(lengths) * env.dt) if lengths else None}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    who = parser.add_mutually_exclusive_group(required=True)
+    who.add_argument("--run", help="a handover training run folder (minihil.train --out)")
+    who.add_argument("--expert", action="store_true", help="probe the scripted expert instead")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance times (and the expert)")
+    parser.add_argument("--out", default="", help="also write the figures to this JSON file")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    reset_expert = None
+    if args.expert:
+        from minihil import human
+        env = E.make("handover")
+        expert = human.make_expert("handover", rng=np.random.default_rng(args.seed))
+        act, reset_expert = (lambda obs: expert.act(env, obs)), expert.reset
+        who_ = "scripted expert (default skill)"
+    else:
+        from minihil import train
+        act, cfg = train.load_policy(args.run)
+        if cfg.task != "handover":
+            parser.error(f"--run {args.run} is a {cfg.task} run; the probe needs handover")
+        env = train.make_env(cfg, evaluation=True)
+        who_ = f"policy of {args.run}"
+    result = probe(env, act, args.episodes, args.seed, reset_expert)
+    result.update(who=who_, command=" ".join(["python", "benchmarks/bench_handover.py", *(argv or sys.argv[1:])]),
+                  date_utc=f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M}",
+                  load_average=os.getloadavg()[0])
+    print(json.dumps(result, indent=1))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
