@@ -17,7 +17,11 @@ drifts from the env's; it still makes as many contacts and solver iterations per
 env (measured over 300 random steps: insert 0.06 vs 0.05 contacts, flip 1.95 vs 1.83), so it
 is not cheaper for that reason.
 
-    python benchmarks/bench_env.py [--steps 300] [--image-size 64] [--seed 0]
+    python benchmarks/bench_env.py [--steps 300] [--image-size 64] [--seed 0] [--tasks handover]
+
+The two-arm task (handover) runs both arms' controllers in one C loop (``ControllerGroup``) and
+renders three cameras (left_wrist, right_wrist, side); its bare physics is the same 100
+``mj_step`` calls of the whole two-arm model plus those three renders.
 """
 import minihil.env as E  # first: sets MUJOCO_GL=egl before mujoco is imported
 
@@ -38,6 +42,8 @@ class Settings:
     """camera image side in pixel mode (the paper crops to 128)"""
     seed: int = 0
     """seed of the env resets and the random actions"""
+    tasks: str = "all"
+    """comma-separated tasks to time (all: every task, the two-arm handover included)"""
 
 
 def parse_settings() -> Settings:
@@ -81,10 +87,14 @@ def bench(task: str, mode: str, s: Settings):
 
 def main():
     s = parse_settings()
+    tasks = E.ALL_TASKS if s.tasks == "all" else tuple(t for t in s.tasks.split(",") if t)
+    unknown = [t for t in tasks if t not in E.ALL_TASKS]
+    if unknown:
+        raise SystemExit(f"--tasks: unknown {unknown}; known: {', '.join(E.ALL_TASKS)} or all")
     print(f"# {s.steps} random-action steps per line; pixels = cameras wrist + side at "
-          f"{s.image_size}x{s.image_size}; seed {s.seed}")
+          f"{s.image_size}x{s.image_size} (handover: left_wrist, right_wrist, side); seed {s.seed}")
     ratios, medians = {}, {}
-    for task in E.TASKS:
+    for task in tasks:
         for mode in ("state", "pixels"):
             rate, ratios[task, mode], medians[task, mode] = bench(task, mode, s)
             print(f"steps/s {task} {mode}: {rate:.0f}")

@@ -115,7 +115,7 @@ def scene_xml():
             <geom name="bar" type="box" size="{bx} {by} {bz}" mass="0.05" rgba="0.9 0.55 0.1 1"
                   condim="4" friction="1.0 0.02 0.0002"/>
           </body>{baskets}
-          <camera name="side" pos="1.15 0 0.45" xyaxes="0 1 0 -0.569 0 0.822" fovy="50"/>
+          <camera name="side" pos="1.2 0 0.45" xyaxes="0 1 0 -0.427 0 0.905" fovy="55"/>
         """
 
 
@@ -414,9 +414,10 @@ class HandoverEnv(E.Env):
         long_axis = self.data.xmat[self._bar].reshape(3, 3)[:, 1]
         placed = (abs(e[0]) < BASKET_INNER[0] and abs(e[1]) < BASKET_INNER[1]
                   and e[2] < BAR_HALF[2] + 0.004 and abs(long_axis[2]) < FLAT_SIN)
-        released = all(not arm.closed and self.gripper_opening(arm.side) > 2 * BAR_HALF[0] + 0.004
-                       and self.pads_on_bar(arm.side) == 0 for arm in self.arms)
-        return bool(placed and released)
+        if not placed:            # (the contact scan below is the costly part: only when placed)
+            return False
+        return all(not arm.closed and self.gripper_opening(arm.side) > 2 * BAR_HALF[0] + 0.004
+                   and self.pads_on_bar(arm.side) == 0 for arm in self.arms)
 
     def expert_state(self):
         """Privileged state for the scripted expert only: per arm its tcp pose (world), gripper,

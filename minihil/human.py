@@ -1,4 +1,4 @@
-"""Scripted "humans": hand-written experts for the flip, insert and pick_insert tasks (HIL-SERL Section 3.4).
+"""Scripted "humans": hand-written experts for the flip, insert, pick_insert and handover tasks (HIL-SERL Section 3.4).
 
 In the paper a person gives 20-30 demonstrations and then corrects the policy now and then. Here a
 feedback controller on privileged simulator state (``env.expert_state()``, which policies never
@@ -32,7 +32,7 @@ DEFAULT_SKILL = 0.5
 def make_expert(task: str, skill: float = DEFAULT_SKILL, rng=None):
     """A scripted expert for one task, with ``.reset()`` and ``.act(env, obs) -> action``.
 
-    task: "flip", "insert" or "pick_insert"; skill: in (0, 1], 1 = steady and fast, lower = noisier and slower;
+    task: "flip", "insert", "pick_insert" or "handover"; skill: in (0, 1], 1 = steady and fast, lower = noisier and slower;
     rng: np.random.Generator for the expert's own mistakes (None: np.random.default_rng(0)).
     """
     if not 0.0 < float(skill) <= 1.0:
@@ -453,8 +453,10 @@ if __name__ == "__main__":
                         help="first reset seed and expert seed, >= 0 (default 0)")
     parser.add_argument("--skill", type=cli.ranged(float, 0, 1, low_open=True), nargs="+",
                         default=[DEFAULT_SKILL, 1.0], help="skills to measure, each in (0, 1] (default 0.5 1.0)")
+    parser.add_argument("--tasks", nargs="+", default=list(E.ALL_TASKS), choices=list(E.ALL_TASKS),
+                        help="tasks to measure (default: all)")
     args = parser.parse_args()
-    for task in ("flip", "insert", "pick_insert"):
+    for task in args.tasks:
         for skill in args.skill:
             rate, cycle = evaluate(task, args.episodes, skill, args.seed)
             print(f"{task} skill {skill}: success {rate:.2f}, mean cycle time {cycle:.2f} s "
