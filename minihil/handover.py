@@ -366,7 +366,7 @@ class HandoverEnv(E.Env):
             if per[k] != 1:
                 self.set_gripper(arm.side, per[k] == 2)
             arm.changed = arm.closed != was      # a "close" on a closed gripper changes nothing
-        self._command = int(dqn.gripper_actions_to_index(np.array(per)))
+        self._command = 3 * per[0] + per[1]       # dqn.gripper_actions_to_index(per), left first
         self.controllers.run(E.N_SUBSTEPS)
         mujoco.mj_forward(self.model, self.data)
         self._t += 1
