@@ -18,9 +18,12 @@ rng default_rng(0); December 2026)::
     insert  1.0    1.00     0.96 s
     pick_insert 0.5 1.00    4.17 s   (2026-12-16; a quarter of its first grasps are too low and
     pick_insert 1.0 1.00    2.96 s    are recovered by releasing over the slot)
+    handover 0.5   1.00    10.72 s  (2026-12-16; a quarter of its first handover grasps are too
+    handover 1.0   1.00     8.90 s   high and taken again; skill 1.0 over 20 episodes)
 
 ``tests/test_human.py`` checks that the default expert's success over 50 episodes stays in the
-band flip 0.55-0.90, insert 0.60-0.95, pick_insert 0.75-1.00.
+band flip 0.55-0.90, insert 0.60-0.95, pick_insert 0.75-1.00; ``tests/test_handover.py`` that the
+handover expert succeeds in at least 3 of 4 seeded episodes, never leaving the bar free in the air.
 """
 import numpy as np
 
