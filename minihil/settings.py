@@ -19,10 +19,11 @@ DESCRIPTION = "``python -m minihil.train``: HIL-SERL's training loop (Sections 3
 
 # "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
 # the object flipping task" / "... for the RAM insertion task"): the online budget per task.
-PAPER_STEPS = {"flip": 25_000, "insert": 32_000, "pick_insert": 50_000}  # pick_insert: "USB Grasp-Insertion"
+PAPER_STEPS = {"flip": 25_000, "insert": 32_000, "pick_insert": 50_000,  # pick_insert: "USB Grasp-Insertion"
+               "handover": 43_000}                                       # handover: "Object Handover"
 # Section 3.4 and the task descriptions: the toss cannot be corrected mid-air, so flip learns
 # from the 20 demonstrations alone; insert gets scripted interventions as well.
-PAPER_HUMAN = {"flip": "none", "insert": "scripted", "pick_insert": "scripted"}
+PAPER_HUMAN = {"flip": "none", "insert": "scripted", "pick_insert": "scripted", "handover": "scripted"}
 PEOPLE = ("keyboard", "spacemouse")  # --human values that are a person at a device (minihil.teleop)
 # Defaults that depend on the observations: (state, pixels). See the TrainConfig fields.
 OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (None, 2)}
@@ -56,7 +57,7 @@ def preset_defaults(preset: str, task: str, pixels: bool) -> dict:
 class TrainConfig:
     """Settings of one training run (``None`` means: the paper's value for the task)."""
     task: str = "flip"
-    """task to learn: flip, insert or pick_insert (grasp a free part, insert it, release: the gripper task)"""
+    """task to learn: flip, insert, pick_insert (grasp a free part, insert it, release: the gripper task) or handover (two arms hand a bar over: 12-D twist + 9 grasp actions)"""
     obs: str = "pixels"
     """observations: pixels (wrist and side cameras + proprioception, the paper's) or state (proprioception + object pose)"""
     reward: typing.Optional[str] = None
@@ -66,7 +67,7 @@ class TrainConfig:
     seed: int = cli.field(0, low=0)
     """seed of every random stream (env, demos, human, agent, actor sampling, batch sampling)"""
     steps: typing.Optional[int] = cli.field(None, low=0)
-    """online env transitions (interventions included); default --preset's: laptop flip 6000, insert 6000 (state) or 10000 (pixels), pick_insert 50000; paper flip 25000, insert 32000, pick_insert 50000"""
+    """online env transitions (interventions included); default --preset's: laptop flip 6000, insert 6000 (state) or 10000 (pixels), pick_insert 50000, handover 43000; paper flip 25000, insert 32000, pick_insert 50000, handover 43000"""
     preset: str = "laptop"
     """what fills --steps, --utd and --num-qs when they are not given: laptop (2 critics, 0.5 updates per transition and short budgets, measured to learn in minutes on a 2-core CPU, README Defaults) or paper (the paper's budgets, and RLPD's 10 critics at 1 update per transition with state)"""
     demos: int = cli.field(20, low=0, high=10_000)
@@ -126,7 +127,7 @@ class TrainConfig:
     overwrite: bool = False
     """start a new run in an --out folder that already holds one (its run files are deleted first)"""
     grasp_critic: bool = True
-    """tasks with a gripper (pick_insert): learn the gripper action with the grasp critic (DQN, Eq. 3, minihil/dqn.py); --no-grasp-critic makes it one more continuous RLPD dimension, thresholded at +-0.5 by the env"""
+    """tasks with grippers (pick_insert, handover): learn the gripper action with the grasp critic (DQN, Eq. 3, minihil/dqn.py); --no-grasp-critic makes it one more continuous RLPD dimension, thresholded at +-0.5 by the env"""
     grasp_epsilon: float = 0.0
     """grasp critic: epsilon-greedy rate of the gripper action at the first step, decaying linearly to min(0.01, this) over 10000 actor steps. Default 0: the plain argmax, as the official HIL-SERL code acts (exploration of the gripper comes from demos and interventions); a random "open" during a carry drops the part (at 0.1, two carries in three of 30 steps would)"""
     grasp_penalty: float = -0.02
@@ -139,7 +140,7 @@ class TrainConfig:
 
 field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
 
-CHOICES = {"task": ("flip", "insert", "pick_insert"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"), "preset": PRESETS,
+CHOICES = {"task": ("flip", "insert", "pick_insert", "handover"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"), "preset": PRESETS,
            "human": ("scripted", "keyboard", "spacemouse", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
 
 
