@@ -36,8 +36,9 @@ CONFIG, METRICS, LEARNER, EVAL = "config.json", "metrics.csv", "learner.csv", "e
 CURVES, GIF, POLICY, CHECKPOINT, STATE = "learning_curves.png", "rollout.gif", "policy.npz", "checkpoint", "state.json"
 CHECKPOINT_FILES = ("learner.npz", "actor.npz", "demo_buffer.npz", "rl_buffer.npz", STATE)
 # Every name a run writes; a folder holding any of them holds a run.
+KEPT = "checkpoints"  # --keep-checkpoints: learner-<step>.npz of every checkpoint (keep_checkpoint)
 RUN_FILES = (CONFIG, METRICS, LEARNER, EVAL, CURVES, GIF, POLICY, "bc_policy.npz", CHECKPOINT,
-             CHECKPOINT + ".old", CHECKPOINT + ".tmp")
+             CHECKPOINT + ".old", CHECKPOINT + ".tmp", KEPT)
 COUNTERS = ("env_transitions", "episodes", "demo_transitions", "intervention_transitions", "updates",
             "last_sync", "next_checkpoint")  # whole numbers >= 0 in state.json
 
@@ -266,6 +267,31 @@ def save_checkpoint(run_dir, learner, actor, snapshot, state: dict) -> None:
     os.replace(tmp, final)
     _fsync_dir(run_dir)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def keep_checkpoint(run_dir, step: int) -> str:
+    """Copy the checkpoint's learner.npz (the agent: actor, critics, temperature) to
+    ``checkpoints/learner-<step>.npz`` (``train --keep-checkpoints``), so that the critics of
+    earlier points in training stay readable after the checkpoint is replaced. Returns the path."""
+    folder = os.path.join(run_dir, KEPT)
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, f"learner-{int(step):08d}.npz")
+    with open(os.path.join(checkpoint_path(run_dir), "learner.npz"), "rb") as src:
+        atomic_write(path, lambda f: shutil.copyfileobj(src, f), binary=True)
+    return path
+
+
+def kept_checkpoints(run_dir) -> list:
+    """``[(step, path)]`` of the learner files ``keep_checkpoint`` kept, by step."""
+    folder = os.path.join(run_dir, KEPT)
+    if not os.path.isdir(folder):
+        return []
+    found = []
+    for name in os.listdir(folder):
+        stem = name[len("learner-"):-len(".npz")] if name.startswith("learner-") and name.endswith(".npz") else ""
+        if stem.isdigit():
+            found.append((int(stem), os.path.join(folder, name)))
+    return sorted(found)
 
 
 def _fsync_file(path) -> None:

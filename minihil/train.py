@@ -115,6 +115,8 @@ class TrainConfig:
     """--algo bc: gradient steps on the demos"""
     checkpoint_every: int = cli.field(5000, low=1)
     """online transitions between checkpoints (taken at the next episode end); one more at the end of the budget"""
+    keep_checkpoints: bool = False
+    """keep a copy of every checkpoint's agent as checkpoints/learner-<step>.npz (the critics at several points in training, for python -m minihil.analysis); by default only the newest checkpoint is kept"""
     log_every: int = cli.field(1000, low=1)
     """online transitions between learner.csv rows and progress lines (a progress line also comes at least every 10 s)"""
     gif: bool = True
@@ -529,6 +531,8 @@ def checkpoint(run: Run) -> None:
              "learner_rows": len(run.learner_log.rows),
              "buffer_capacity": run.capacity}
     runfolder.save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, state)
+    if run.cfg.keep_checkpoints:  # (minihil.analysis reads the critics of every kept step)
+        runfolder.keep_checkpoint(run.dir, run.actor.steps)
 
 
 def demonstrations(run: Run) -> tuple:
