@@ -27,7 +27,6 @@ band, ``minihil.plot``).
 """
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -66,6 +65,8 @@ class TableConfig:
     """online transitions of each HIL-SERL cell (the README's Learning figures used 6000)"""
     eval_trials: int = cli.field(100, low=1, high=100_000)
     """evaluation episodes per run (the paper: 100 trials)"""
+    demos: int = cli.field(20, low=1, high=10_000)
+    """demonstrations of the hgdagger, no_itv and hilserl cells (the paper: 20-30)"""
     bc_demos: int = cli.field(200, low=1, high=10_000)
     """demonstrations of the flat BC cell (the paper: 200)"""
     num_qs: int = cli.field(2, low=2, high=100)
@@ -105,17 +106,17 @@ def cell_dir(cfg: TableConfig, cell: str, seed: int) -> str:
 def cell_train_config(cfg: TableConfig, cell: str, seed: int):
     """The ``train.TrainConfig`` of an RLPD or BC cell (HG-DAgger's is ``cell_hgdagger_config``)."""
     from minihil.train import TrainConfig
-    common = dict(task=cfg.task, obs=cfg.obs, seed=seed, steps=cfg.steps, eval_trials=cfg.eval_trials,
+    common = dict(task=cfg.task, obs=cfg.obs, seed=seed, steps=cfg.steps, eval_trials=cfg.eval_trials, demos=cfg.demos,
                   num_qs=cfg.num_qs, utd=cfg.utd, hidden=cfg.hidden, batch_size=cfg.batch_size, gif=False,
                   bc_steps=cfg.bc_steps, out=cell_dir(cfg, cell, seed),
                   checkpoint_every=max(1, cfg.steps // cfg.checkpoints))
     # ---------------- the cells: small differences of one config ----------------
     cells = {"hilserl": dict(human="scripted", keep_checkpoints=True),
              "no_itv": dict(human="none"),
-             "no_demo_no_itv": dict(human="none", demos=0),
+             "no_demo_no_itv": dict(human="none", demos=0),  # (overrides common's demos)
              "bc": dict(algo="bc", demos=cfg.bc_demos, human="none")}
     # -----------------------------------------------------------------------------
-    return TrainConfig(**common, **cells[cell])
+    return TrainConfig(**{**common, **cells[cell]})
 
 
 def cell_hgdagger_config(cfg: TableConfig, seed: int):

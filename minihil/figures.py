@@ -42,7 +42,7 @@ class Figure:
         measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
         self.notes = _wrap(note, lambda t: measure.textlength(t, font=self.f_tick), width - 24) if note else []
         self.titles = _wrap(title, lambda t: measure.textlength(t, font=self.f_title), width - 24) if title else []
-        self.top = 8 + 24 * len(self.titles)
+        self.top = 8 + 24 * len(self.titles) + 24   # (the last 24 px: the legend's row)
         self.area = (0, self.top, width, self.top + height)   # the plotting area, in pixels
         self.img = Image.new("RGBA", (width, self.top + height + 8 + 18 * len(self.notes)), "white")
         self.draw = ImageDraw.Draw(self.img)
@@ -62,7 +62,7 @@ class Figure:
         """``items``: (label, colour) or (label, colour, "line"|"point"|"dash"|"diamond"), in a row at the top right."""
         widths = [40 + self.draw.textlength(it[0], font=self.f_tick) for it in items]
         x = self.img.width - 16 - sum(widths) if x is None else x
-        y = max(self.top - 20, 4) if y is None else y
+        y = self.top - 22 if y is None else y
         for it, wd in zip(items, widths):
             label, color, kind = (it + ("line",))[:3]
             if kind == "point":
@@ -101,7 +101,7 @@ class Panel:
         self.xlim = (float(xlim[0]), float(xlim[1]) if xlim[1] > xlim[0] else float(xlim[0]) + 1.0)
         self.ylim = (float(ylim[0]), float(ylim[1]) if ylim[1] > ylim[0] else float(ylim[0]) + 1.0)
         d, ft = self.draw, fig.f_tick
-        xt = nice_ticks(*self.xlim, 4) if xticks is None else xticks
+        xt = nice_ticks(*self.xlim, 6) if xticks is None else xticks
         yt = nice_ticks(*self.ylim, 5) if yticks is None else yticks
         for v in yt:
             if self.ylim[0] - 1e-9 <= v <= self.ylim[1] + 1e-9:

@@ -13,9 +13,9 @@ level. ``python -m minihil.experiments table`` draws its figure with ``plot_runs
 next to the PNG (``<out>.json``).
 """
 import argparse
-import json
 import os
 import sys
+import warnings
 
 import numpy as np
 
@@ -68,7 +68,8 @@ def seed_band(curves: list) -> tuple:
     """(mean, min, max) over seeds, each (G,); NaN where any seed has no value yet."""
     c = np.stack(curves)                                                        # (S, G)
     bad = np.isnan(c).any(axis=0)
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():  # (columns where every seed is NaN: set to NaN below anyway)
+        warnings.simplefilter("ignore", RuntimeWarning)
         mean, lo, hi = np.nanmean(c, axis=0), np.nanmin(c, axis=0), np.nanmax(c, axis=0)
     for a in (mean, lo, hi):
         a[bad] = np.nan
