@@ -49,7 +49,7 @@ import numpy as np  # noqa: E402
 from minihil import cli, runfolder  # noqa: E402
 from minihil.hil import is_off_course  # noqa: E402
 
-VISITED = "visited.npz"  # obs/<key> (T, ...), intervened (T,), episode (T,), step (T,)
+VISITED = "visited.npz"  # obs/<key> (T, ...), action (T, A) executed, intervened (T,), episode (T,), step (T,)
 HGDAGGER_FILES = (VISITED,)
 
 
@@ -207,7 +207,7 @@ def _train(hcfg: HGDAggerConfig, ref: dict, clock: float, argv) -> dict:
     policy = _retrain(cfg, data, keys, env, rngs, cfg.bc_steps) if n_demo else None
     watched = WatchedEnv(env, Ticker("hgdagger", ref["episodes"], "episodes"))
     target = np.cumsum(ref["intervened"])                                        # (E,)
-    visited = {"obs": {k: [] for k in keys}, "intervened": [], "episode": []}
+    visited = {"obs": {k: [] for k in keys}, "action": [], "intervened": [], "episode": []}
     used = steps = corrections_since = 0
     for e in range(ref["episodes"]):
         human.budget = episode_budget(int(target[e]), used, cfg.itv_max_per_episode)
@@ -229,6 +229,7 @@ def _train(hcfg: HGDAggerConfig, ref: dict, clock: float, argv) -> dict:
             # ------------------------------------------------------------------------------
             for k in keys:
                 visited["obs"][k].append(np.asarray(obs[k]))
+            visited["action"].append(np.asarray(action, np.float32))
             visited["intervened"].append(a_human is not None)
             visited["episode"].append(e + 1)
             obs, _, terminated, truncated, info = watched.step(action)
@@ -246,7 +247,7 @@ def _train(hcfg: HGDAggerConfig, ref: dict, clock: float, argv) -> dict:
     watched.ticker.done(f"{used} intervened steps (reference {int(ref['intervened'].sum())})")
     runfolder.save_npz(os.path.join(hcfg.out, VISITED), {
         **{f"obs/{k}": np.stack(v) for k, v in visited["obs"].items()},
-        "intervened": np.array(visited["intervened"], bool), "episode": np.array(visited["episode"], np.int64),
+        "action": np.stack(visited["action"]), "intervened": np.array(visited["intervened"], bool), "episode": np.array(visited["episode"], np.int64),
         "step": np.arange(1, steps + 1, dtype=np.int64)})
     if policy is None:
         raise ValueError(f"--reference {hcfg.reference}: no demos and no correction was made; nothing to learn")

@@ -83,6 +83,7 @@ def test_same_episodes_and_interventions_as_the_reference_and_retrains_on_exactl
         expected = np.concatenate([ep["obs"][k] for ep in demos] + [visited[f"obs/{k}"][itv]])
         np.testing.assert_array_equal(obs[k], expected)
     np.testing.assert_array_equal(actions[:n_demo], np.concatenate([ep["action"] for ep in demos]))
+    np.testing.assert_array_equal(actions[n_demo:], visited["action"][itv])  # the human's executed actions
     assert len(calls) == 1 + ref["episodes"]  # the first BC, then once per episode (retrain_every 1)
     assert (out / "eval.json").exists() and (out / "bc_policy.npz").exists()
 
