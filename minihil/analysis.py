@@ -305,14 +305,13 @@ def critical_figure(path, crit: list, task: str, labels, extent) -> dict:
     numbers = []
     for j, c in enumerate(crit):
         top = fig.panel((j / (n + 0.35), 0.0, (j + 1) / (n + 0.35), 0.5), extent[0], extent[1], xlabel=labels[0],
-                        ylabel=labels[1] if j == 0 else "")
+                        ylabel=("-" if c is None else f"critics at step {c['step']}") + (f"; y: {labels[1]}" if j == 0 else ""))
         if c is None:
             top.text(extent[0][0], extent[1][1], " no kept checkpoint here (train --keep-checkpoints)")
             numbers.append(None)
             continue
         order = np.argsort(c["var"])  # the critical states drawn last, on top
         top.points(c["coords"][order, 0], c["coords"][order, 1], colormap(c["var"][order] / vmax), r=3)
-        top.text(extent[0][0], extent[1][1], f" checkpoint at step {c['step']}")
         bottom = fig.panel((j / (n + 0.35), 0.5, (j + 1) / (n + 0.35), 1.0), (float(qs.min()), float(qs.max())),
                            (0.0, vmax * 1.05), xlabel="Q (mean over critics)", ylabel="Var[Q]" if j == 0 else "")
         bottom.points(c["q"], np.minimum(c["var"], vmax * 1.05), COLORS[0], r=2)
