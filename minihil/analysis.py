@@ -176,19 +176,19 @@ def stage_ends(kept: list, last_step: int, points: int) -> list:
 def load_agent(run_dir: str, learner_file: str):
     """``(agent, cfg, featurize)``: the RLPD agent (critics and actor) saved in a kept checkpoint's
     learner.npz, for the run's settings (the motion part when the task has a gripper)."""
-    from minihil import train as T
+    from minihil import wiring as W
     from minihil.actor import unpack_obs
-    cfg = T.load_run_config(run_dir)
-    env = T.make_env(cfg, evaluation=True)
-    keys = T.policy_keys(env.observation_space, cfg.obs)
-    agent = T.make_agent(env, keys, cfg.obs, T.agent_config(cfg), np.random.default_rng(0),
-                         grasp=T.grasp_config(cfg, env))
+    cfg = W.load_run_config(run_dir)
+    env = W.make_env(cfg, evaluation=True)
+    keys = W.policy_keys(env.observation_space, cfg.obs)
+    agent = W.make_agent(env, keys, cfg.obs, W.agent_config(cfg), np.random.default_rng(0),
+                         grasp=W.grasp_config(cfg, env))
     env.close()
     try:
         agent.load_state_dict(unpack_obs("agent", runfolder.load_npz(learner_file)))
     except (KeyError, ValueError) as e:
         raise ValueError(f"{learner_file}: does not fit the run's settings ({e})") from None
-    return getattr(agent, "motion", agent), cfg, T.make_featurize(cfg.obs, keys)
+    return getattr(agent, "motion", agent), cfg, W.make_featurize(cfg.obs, keys)
 
 
 def critical_states(run_dir: str, ends: list, visited: dict, rng, states: int = 400) -> list:
@@ -220,16 +220,15 @@ def policy_std(run_dir: str, episodes: int = 3, tries: int = 20) -> list:
     Gaussian's std (before the tanh) and its action, for the first ``episodes`` successful
     episodes (failed ones when fewer succeed in ``tries``). Returns
     ``[{"seed", "success", "std" (T, A), "mean" (T, A)}]``."""
-    from minihil import train as T
+    from minihil import nn, wiring as W
     from minihil.actor import EVAL_SEED_BASE, unpack_params
-    from minihil import nn
-    cfg = T.load_run_config(run_dir)
-    env = T.make_env(cfg, evaluation=True)
-    keys = T.policy_keys(env.observation_space, cfg.obs)
-    policy = T.make_agent(env, keys, cfg.obs, T.agent_config(cfg), np.random.default_rng(0), policy_only=True,
-                          grasp=T.grasp_config(cfg, env))
+    cfg = W.load_run_config(run_dir)
+    env = W.make_env(cfg, evaluation=True)
+    keys = W.policy_keys(env.observation_space, cfg.obs)
+    policy = W.make_agent(env, keys, cfg.obs, W.agent_config(cfg), np.random.default_rng(0), policy_only=True,
+                          grasp=W.grasp_config(cfg, env))
     policy.load_actor_params(unpack_params(runfolder.load_npz(os.path.join(run_dir, runfolder.POLICY)))[1])
-    motion, featurize = getattr(policy, "motion", policy), T.make_featurize(cfg.obs, keys)
+    motion, featurize = getattr(policy, "motion", policy), W.make_featurize(cfg.obs, keys)
     found, failed = [], []
     for i in range(tries):
         obs, _ = env.reset(seed=EVAL_SEED_BASE + i)
@@ -368,9 +367,9 @@ def find_hgdagger(run_dir: str) -> str | None:
 def analyse(run_dir: str, out: str | None = None, compare: str | None = None, points: int = 3,
             states: int = 400, seed: int = 0, tries: int = 20) -> dict:
     """All three figures and analysis.json for ``run_dir``; returns analysis.json's dict."""
-    from minihil import train as T
     from minihil.progress import Ticker
-    cfg = T.load_run_config(run_dir)
+    from minihil.settings import load_run_config
+    cfg = load_run_config(run_dir)
     if cfg.algo != "rlpd":
         raise ValueError(f"{run_dir}: a {cfg.algo} run; give a HIL-SERL run (its HG-DAgger run goes to --compare)")
     if cfg.obs != "state":

@@ -105,7 +105,7 @@ def cell_dir(cfg: TableConfig, cell: str, seed: int) -> str:
 
 def cell_train_config(cfg: TableConfig, cell: str, seed: int):
     """The ``train.TrainConfig`` of an RLPD or BC cell (HG-DAgger's is ``cell_hgdagger_config``)."""
-    from minihil.train import TrainConfig
+    from minihil.settings import TrainConfig
     common = dict(task=cfg.task, obs=cfg.obs, seed=seed, steps=cfg.steps, eval_trials=cfg.eval_trials, demos=cfg.demos,
                   num_qs=cfg.num_qs, utd=cfg.utd, hidden=cfg.hidden, batch_size=cfg.batch_size, gif=False,
                   bc_steps=cfg.bc_steps, out=cell_dir(cfg, cell, seed),
@@ -155,7 +155,8 @@ def cell_status(run_dir: str, eval_trials: int) -> str:
 
 def run_cell(cfg: TableConfig, cell: str, seed: int) -> str:
     """Run, continue or skip one cell; returns what was done: ``skipped``, ``resumed``, ``ran``."""
-    from minihil import hgdagger, train as T
+    from minihil import hgdagger, settings
+    from minihil import train as T  # (the one module above the train command: it runs it)
     path = cell_dir(cfg, cell, seed)
     status = cell_status(path, cfg.eval_trials)
     saved = _settings(path) if status != "new" else None
@@ -170,12 +171,12 @@ def run_cell(cfg: TableConfig, cell: str, seed: int) -> str:
         return "ran"
     tcfg = cell_train_config(cfg, cell, seed)
     if saved is not None:
-        _same(saved.get("train", {}), dataclasses.asdict(T.resolve(tcfg)), path)
+        _same(saved.get("train", {}), dataclasses.asdict(settings.resolve(tcfg)), path)
     if status == "done":
         return "skipped"
     argv = ["--task", cfg.task, "--obs", cfg.obs, "--seed", str(seed), "--out", path]  # (config.json's record)
     if status == "partial" and tcfg.algo == "rlpd" and os.path.isdir(runfolder.checkpoint_path(path)):
-        T.train(T.config_for_resume(path, tcfg, {"resume"}), argv=["--resume", path])
+        T.train(settings.config_for_resume(path, tcfg, {"resume"}), argv=["--resume", path])
         return "resumed"
     T.train(dataclasses.replace(tcfg, overwrite=status == "partial"), argv=argv)
     return "ran"
@@ -286,7 +287,7 @@ def main(argv=None) -> int:
     args = vars(build_parser().parse_args(argv))
     args.pop("command")
     seeds = args.pop("seeds")
-    from minihil.train import TrainingStopped
+    from minihil.loop import TrainingStopped
     return cli.run_command("minihil.experiments", lambda: run_table(TableConfig(**args), seeds),
                            errors=(ValueError, TrainingStopped))
 

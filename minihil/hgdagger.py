@@ -81,7 +81,7 @@ def reference_budget(run_dir: str) -> dict:
     (intervention rate x episode length, the length being the step difference). ValueError naming
     the folder when it is not a finished RLPD run."""
     from minihil.metrics import EPISODE_COLUMNS
-    from minihil.train import load_run_config
+    from minihil.settings import load_run_config
     cfg = load_run_config(run_dir)
     if cfg.algo != "rlpd":
         raise ValueError(f"--reference {run_dir}: a {cfg.algo} run; HG-DAgger is matched to a HIL-SERL (rlpd) run")
@@ -164,7 +164,7 @@ def _retrain(cfg, data: dict, keys: list, env, rngs: dict, steps: int):
     """BC (``minihil.bc``) on every (obs, action) pair in ``data`` so far: the supervised step of
     HG-DAgger. From pixels, a fresh image encoder trained with the policy (as ``train --algo bc``)."""
     from minihil import bc
-    from minihil.train import make_pixel_encoder
+    from minihil.wiring import make_pixel_encoder
     obs = {k: np.concatenate(data["obs"][k]) for k in keys}                     # (N, ...)
     actions = np.concatenate(data["action"])                                   # (N, A)
     encoder = make_pixel_encoder(env, rngs["bc"]) if cfg.obs == "pixels" else None
@@ -177,7 +177,7 @@ def _retrain(cfg, data: dict, keys: list, env, rngs: dict, steps: int):
 
 
 def _train(hcfg: HGDAggerConfig, ref: dict, clock: float, argv) -> dict:
-    from minihil import train as T
+    from minihil import loop, wiring as W
     from minihil.actor import EVAL_SEED_BASE
     from minihil.metrics import EpisodeLog
     from minihil.progress import Ticker, WatchedEnv
@@ -191,10 +191,10 @@ def _train(hcfg: HGDAggerConfig, ref: dict, clock: float, argv) -> dict:
         "algo": "hgdagger", "train": dataclasses.asdict(cfg), "hgdagger": dataclasses.asdict(hcfg),
         "reference": {"run": hcfg.reference, "episodes": ref["episodes"],
                       "intervened_steps": int(ref["intervened"].sum())}, "command": command})
-    env = T.make_env(cfg)
-    keys = T.policy_keys(env.observation_space, cfg.obs)
-    rngs = T.make_rngs(cfg.seed)  # the same streams as the reference run: the same demos
-    demos = T.collect_demos(env, T.make_expert(cfg, rngs["demo"]), cfg.demos, rngs["demo"], keys)[0] \
+    env = W.make_env(cfg)
+    keys = W.policy_keys(env.observation_space, cfg.obs)
+    rngs = W.make_rngs(cfg.seed)  # the same streams as the reference run: the same demos
+    demos = loop.collect_demos(env, W.make_expert(cfg, rngs["demo"]), cfg.demos, rngs["demo"], keys)[0] \
         if cfg.demos else []
     data = {"obs": {k: [ep["obs"][k] for ep in demos] for k in keys}, "action": [ep["action"] for ep in demos]}
     n_demo = int(sum(len(ep["action"]) for ep in demos))
@@ -202,7 +202,7 @@ def _train(hcfg: HGDAggerConfig, ref: dict, clock: float, argv) -> dict:
           f"{int(ref['intervened'].sum())} intervened steps of {hcfg.reference}", flush=True)
     if not n_demo and not ref["intervened"].sum():
         raise ValueError(f"--reference {hcfg.reference}: no demos and no interventions to learn from")
-    human = GatedHuman(T.make_expert(cfg, rngs["human"]), cfg.itv_off_course, cfg.itv_max_steps)
+    human = GatedHuman(W.make_expert(cfg, rngs["human"]), cfg.itv_off_course, cfg.itv_max_steps)
     log = EpisodeLog(os.path.join(hcfg.out, runfolder.METRICS), dt=env.dt)
     policy = _retrain(cfg, data, keys, env, rngs, cfg.bc_steps) if n_demo else None
     watched = WatchedEnv(env, Ticker("hgdagger", ref["episodes"], "episodes"))
@@ -266,13 +266,30 @@ def _train(hcfg: HGDAggerConfig, ref: dict, clock: float, argv) -> dict:
     def act(o):
         return np.asarray(policy.act({k: np.asarray(o[k])[None] for k in keys}), np.float32)[0]
 
-    summary = T.run_eval(dataclasses.replace(cfg, gif=False), act, hcfg.out, counters)
-    summary["algo"] = "hgdagger"
+    summary = evaluate_policy(cfg, act, counters)
     runfolder.write_json(os.path.join(hcfg.out, runfolder.EVAL), summary)
     plot_curves(os.path.join(hcfg.out, runfolder.CURVES), log.rows, evaluation=summary,
                 title=f"{cfg.task} {cfg.obs} HG-DAgger seed {cfg.seed}: running averages over 20 training episodes")
     print(f"eval: success {summary['success_rate']:.2f} over {summary['eval_trials']} trials -> {hcfg.out}", flush=True)
     return summary
+
+
+def evaluate_policy(cfg, act, counters: dict) -> dict:
+    """eval.json's dict for ``act`` (the final policy alone) on ``cfg.eval_trials`` evaluation seeds,
+    judged by the simulator: the same episodes and fields as ``train``'s evaluation
+    (``actor.evaluate``, ``metrics.eval_summary``), with ``algo: hgdagger``."""
+    from minihil.actor import EVAL_SEED_BASE, evaluate
+    from minihil.metrics import eval_summary
+    from minihil.progress import Ticker, WatchedEnv
+    from minihil.wiring import make_env
+    env = make_env(cfg, evaluation=True)
+    seeds = [EVAL_SEED_BASE + i for i in range(cfg.eval_trials)]
+    watched = WatchedEnv(env, Ticker("eval", cfg.eval_trials, "episodes"))
+    result = evaluate(watched, act, seeds)
+    watched.ticker.done()
+    watched.close()
+    return {"algo": "hgdagger", "task": cfg.task, "obs": cfg.obs, "seed": cfg.seed,
+            **eval_summary(seeds, result["success"], result["length"], env.dt), **counters}
 
 
 def main(argv=None) -> int:

@@ -51,10 +51,10 @@ def test_finished_cells_are_skipped_and_left_as_they_were(table):
 
 
 def test_a_half_finished_cell_is_resumed_to_the_uninterrupted_result(table, tmp_path, monkeypatch):
-    from minihil import train as T
+    from minihil import loop
     out, _ = table
     cfg = X.resolve(tiny(tmp_path / "t"))
-    real, calls = T.checkpoint, []
+    real, calls = loop.checkpoint, []
 
     class Killed(Exception):
         pass
@@ -64,10 +64,10 @@ def test_a_half_finished_cell_is_resumed_to_the_uninterrupted_result(table, tmp_
         calls.append(run.actor.steps)
         if len(calls) == 2:
             raise Killed
-    monkeypatch.setattr(T, "checkpoint", dies_after_the_second_checkpoint)
+    monkeypatch.setattr(loop, "checkpoint", dies_after_the_second_checkpoint)
     with pytest.raises(Killed):
         X.run_cell(cfg, "hilserl", 0)
-    monkeypatch.setattr(T, "checkpoint", real)
+    monkeypatch.setattr(loop, "checkpoint", real)
     assert X.cell_status(X.cell_dir(cfg, "hilserl", 0), cfg.eval_trials) == "partial"
     assert X.run_cell(cfg, "hilserl", 0) == "resumed"
     cell = tmp_path / "t" / "hilserl" / "seed0"
