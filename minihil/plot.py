@@ -54,12 +54,13 @@ def read_run(run_dir: str) -> dict:
 
 def step_curve(rows: list, column: str, grid: np.ndarray) -> np.ndarray:
     """A metrics column as a step function of the online step, on ``grid`` (G,): the value of
-    the last episode finished at or before each point; NaN before the first (or where empty)."""
+    the last episode finished at or before each point; NaN before the first episode, after the
+    last one, and where the value is empty."""
     steps = np.array([r["step"] for r in rows], np.float64)                     # (E,)
     vals = np.array([np.nan if r.get(column) is None else r[column] for r in rows], np.float64)
     idx = np.searchsorted(steps, grid, side="right") - 1                        # (G,)
     out = np.full(len(grid), np.nan)
-    ok = idx >= 0
+    ok = (idx >= 0) & (grid <= steps[-1])  # (nothing after the run's last episode)
     out[ok] = vals[idx[ok]]
     return out
 
@@ -94,6 +95,7 @@ def plot_runs(groups: dict, path: str, title: str = "", width: int = 1350, heigh
         evs = [r["eval"] for r in runs if r["eval"]]
         g["eval_success"] = [e["success_rate"] for e in evs]
         g["eval_cycle_time_s"] = [e["mean_cycle_time_s"] for e in evs]
+        g["last_step"] = max([r["rows"][-1]["step"] for r in runs if r["rows"]], default=None)
         if all(r["rows"] for r in runs):
             for column, _, _ in PANELS:
                 mean, lo, hi = seed_band([step_curve(r["rows"], column, grid) for r in runs])
@@ -125,7 +127,7 @@ def plot_runs(groups: dict, path: str, title: str = "", width: int = 1350, heigh
             if curve is None:
                 p.line([0, last], [np.mean(vals)] * 2, color, dash=True)
             else:
-                p.diamond(last, float(np.mean(vals)), color)
+                p.diamond(g["last_step"], float(np.mean(vals)), color)  # at the group's end of training
     fig.legend([(label, COLORS[j % len(COLORS)]) for j, label in enumerate(drawn["groups"])])
     fig.save(path)
     runfolder.write_json(path + ".json", drawn)

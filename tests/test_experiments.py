@@ -93,4 +93,6 @@ def test_the_command_line_and_the_seed_band(tmp_path, capsys):
     mean, lo, hi = plot.seed_band([plot.step_curve([{"step": 10, "c": 0.2}, {"step": 20, "c": 0.6}], "c", [5, 10, 25]),
                                    plot.step_curve([{"step": 10, "c": 0.4}], "c", [5, 10, 25])])
     assert mean[0] != mean[0]  # NaN before the first episode
-    assert mean[1:].tolist() == pytest.approx([0.3, 0.5]) and lo[2] == 0.4 and hi[2] == 0.6
+    assert mean[1] == pytest.approx(0.3) and mean[2] != mean[2]  # NaN after a seed's last episode (10)
+    tail = plot.step_curve([{"step": 10, "c": 0.2}, {"step": 20, "c": 0.6}], "c", [15, 20, 25])
+    assert tail[:2].tolist() == [0.2, 0.6] and tail[2] != tail[2]
