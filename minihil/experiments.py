@@ -136,7 +136,11 @@ def _settings(run_dir: str) -> dict | None:
 
 
 def _same(saved: dict, wanted: dict, path: str) -> None:
-    keys = sorted(k for k in wanted if k not in ("out", "resume", "overwrite") and saved.get(k) != wanted[k])
+    """Refuse a folder whose saved settings differ from the cell's. Compared: the resolved values
+    (``preset`` only picks defaults, which are compared themselves), and only the settings the
+    saved run knew (a setting added to minihil later is not a difference)."""
+    skip = ("out", "resume", "overwrite", "preset")
+    keys = sorted(k for k in wanted if k not in skip and k in saved and saved[k] != wanted[k])
     if keys:
         raise ValueError(f"{path} holds a run with other settings ({', '.join(f'{k}: {saved.get(k)!r} there, {wanted[k]!r} here' for k in keys)}); "
                          f"give another --out, or delete that folder")
