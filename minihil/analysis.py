@@ -92,9 +92,9 @@ def workspace(task: str, obs: dict) -> tuple:
     """``(coords (N, 2) in cm, (x label, y label))`` of visited states for the heatmaps.
 
     insert: the tcp relative to the slot bottom in world axes, from ``target_pose`` (the slot in
-    the tcp frame, t, and its rotation Q = R_tcp^T R_slot): tcp - slot = R_slot (-Q^T t); y across
-    the slot's long side... plotted: world y and z (the paper's Fig. 6 axes). flip: the object in
-    the pan's frame (``object_pose[:3]``): x and z."""
+    the tcp frame, t, and its rotation Q = R_tcp^T R_slot): tcp - slot = R_slot (-Q^T t), of which
+    world y and z are plotted (the paper's Fig. 6 axes: the end effector's Y and Z). flip: the
+    object in the pan's frame (``object_pose[:3]``): x and z."""
     if task == "insert":
         if "target_pose" not in obs:
             raise ValueError("analysis of insert needs target_pose in the observations (an --obs state run)")
