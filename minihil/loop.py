@@ -115,6 +115,8 @@ def checkpoint(run: Run) -> None:
              "learner_rows": len(run.learner_log.rows),
              "buffer_capacity": run.capacity}
     runfolder.save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, state)
+    if run.cfg.keep_checkpoints:  # (minihil.analysis reads the critics of every kept step)
+        runfolder.keep_checkpoint(run.dir, run.actor.steps)
 
 
 def demonstrations(run: Run) -> tuple:

@@ -350,14 +350,15 @@ def test_pixel_crop_option_keeps_images_in_the_buffers_and_crops_them(tmp_path, 
 
 
 def test_imports_run_one_way_nothing_imports_the_train_command():
-    """The train command sits on top: no module of minihil imports it, not even inside a function
+    """The train command sits on top: no module of minihil imports it (but experiments.py, the layer
+    above it, which runs it), not even inside a function
     (``classifier --hard-policy`` reads a run through ``minihil.wiring``), so there is no cycle
     train -> reward -> classifier -> train."""
     import ast
     folder = os.path.dirname(train.__file__)
     importers = []
     for name in sorted(os.listdir(folder)):
-        if not name.endswith(".py") or name == "train.py":
+        if not name.endswith(".py") or name in ("train.py", "experiments.py"):  # (experiments runs the command: above it)
             continue
         tree = ast.parse(open(os.path.join(folder, name)).read())
         for node in ast.walk(tree):
