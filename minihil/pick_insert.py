@@ -24,7 +24,7 @@ insert's); pixel mode: ``wrist`` and ``side`` cameras.
 
 The task: a 30 x 16 x 40 mm part stands on the table at a random pose (+-2 cm in x and y,
 +-10 deg in yaw: the paper's table), 10 cm from a slot 15 mm deep with 1.5 mm clearance per
-side. Grasp, carry, insert, release. Success: the part's bottom within 3 mm of the slot bottom,
+side and a 2 mm 45-deg lead-in chamfer round its top edge (``SLOT_CHAMFER``). Grasp, carry, insert, release. Success: the part's bottom within 3 mm of the slot bottom,
 inside the opening, AND the gripper open (and off the part). A poor grasp is a real failure
 mode here, and it is recoverable: the fingertips (the tcp) cannot go below the slot block's top,
 so a part gripped with less than 15 mm of it below the fingertips stops short of the bottom (the
@@ -43,6 +43,17 @@ SLOT_XY = (0.5, 0.05)                # slot centre, m (10 cm from the part)
 SLOT_TOP = 0.03                      # height of the slot block's top face, m
 SLOT_DEPTH = 0.015                   # m
 SLOT_CLEARANCE = 0.0015              # m per side
+# The lead-in chamfer, as on a real USB receptacle. Why: the clearance (1.5 mm per side) is 0.15
+# of one full-scale action step (1 cm at 10 Hz), and the trained seed-0 policy's mean action
+# brought the part to the hole 2.2-2.8 mm off its axis and stalled there, its bottom on the wall's
+# top edge (7 of 20 evaluation failures, all this way). A 2 mm chamfer funnels a part up to 3.5 mm
+# off into the 1.5 mm clearance while it is pressed down; the clearance itself is unchanged.
+# Measured (2026-12-16 07:00 UTC, the seed-0 policy trained without it, 40 unseen seeds):
+# success 0.65 without the chamfer, 0.975 with it, 0.85 with it but the part's friction (1.0).
+SLOT_CHAMFER = 0.002                 # m: 45-deg lead-in at the hole's top edge (0: plain walls)
+# The slot block's friction, used for every contact with it (priority 1; MuJoCo would otherwise
+# take the larger, the part's 1.0): a 45-deg chamfer cannot slide a part in at friction >= 1.
+SLOT_FRICTION = 0.5
 PART_START_XY = 0.02                 # +-2 cm (paper: "2 cm in x and y")
 PART_START_YAW = np.deg2rad(10.0)    # +-10 deg (paper: "10 deg in rz")
 START_HEIGHT = 0.07                  # tcp (fingertips) above the table at the start, m
@@ -82,13 +93,41 @@ def tool_xml():
 
 
 def scene_xml():
-    """The part (a free body) and the slot block with its hole; the side camera."""
+    """The part (a free body) and the slot block with its hole; the side camera.
+
+    Each of the four walls is a lower box (full thickness, up to SLOT_CHAMFER below the top), an
+    upper box set back by SLOT_CHAMFER, and a box turned 45 deg whose face is the lead-in chamfer
+    between them (SLOT_CHAMFER = 0 leaves plain walls)."""
     px, py, pz = PART_HALF
     sx, sy = SLOT_XY
     gx, gy = px + SLOT_CLEARANCE, py + SLOT_CLEARANCE   # half gaps of the hole
-    wt, d = 0.012, SLOT_DEPTH
-    block = 'type="box" rgba="0.15 0.3 0.6 1" friction="0.5 0.005 0.0001"'
+    wt, d, c = 0.012, SLOT_DEPTH, SLOT_CHAMFER
+    block = f'type="box" rgba="0.15 0.3 0.6 1" friction="{SLOT_FRICTION} 0.005 0.0001" priority="1"'
     base_h = (SLOT_TOP - d) / 2
+    walls = []
+    for axis, g, other in (("x", gx, gy), ("y", gy, gx)):
+        for sign, name in ((1, "p"), (-1, "n")):
+            # the wall's extent along the other axis: the x walls span the whole block, the y walls
+            # fit between the x walls (their upper part reaches into the x walls' set-back)
+            span = other + wt if axis == "x" else other
+            span_up = other + wt if axis == "x" else other + c
+            def geom(part, half_n, half_span, n_centre, z_centre, half_z, quat=""):
+                size = (half_n, half_span, half_z) if axis == "x" else (half_span, half_n, half_z)
+                pos = (sign * n_centre, 0, z_centre) if axis == "x" else (0, sign * n_centre, z_centre)
+                q = f' quat="{quat}"' if quat else ""
+                walls.append(f'<geom name="slot_{name}{axis}{part}" {block} size="{size[0]} {size[1]} {size[2]}" '
+                             f'pos="{pos[0]} {pos[1]} {pos[2]}"{q}/>')
+            if c <= 0:
+                geom("", wt / 2, span, g + wt / 2, -d / 2, d / 2)
+                continue
+            geom("", wt / 2, span, g + wt / 2, -(d + c) / 2, (d - c) / 2)              # below the chamfer
+            geom("_top", (wt - c) / 2, span_up, g + c + (wt - c) / 2, -c / 2, c / 2)  # set back
+            # A square bar turned 45 deg about the wall's length, centred c out and c down from the
+            # hole's top edge: its upper inner face runs from (g, -c) to (g + c, 0), the chamfer.
+            h, t = c / np.sqrt(2), np.pi / 8
+            rot = (f"{np.cos(t)} 0 {sign * np.sin(t)} 0" if axis == "x" else f"{np.cos(t)} {-sign * np.sin(t)} 0 0")
+            geom("_chamfer", h, span_up, g + c, -c, h, rot)
+    walls = "\n            ".join(walls)
     return f"""
           <body name="part" pos="{PART_POS[0]} {PART_POS[1]} {pz}">
             <freejoint name="part"/>
@@ -98,10 +137,7 @@ def scene_xml():
           </body>
           <body name="slot" pos="{sx} {sy} {SLOT_TOP}">
             <geom name="slot_base" {block} size="{gx + wt} {gy + wt} {base_h}" pos="0 0 {-d - base_h}"/>
-            <geom name="slot_px" {block} size="{wt / 2} {gy + wt} {d / 2}" pos="{gx + wt / 2} 0 {-d / 2}"/>
-            <geom name="slot_nx" {block} size="{wt / 2} {gy + wt} {d / 2}" pos="{-gx - wt / 2} 0 {-d / 2}"/>
-            <geom name="slot_py" {block} size="{gx} {wt / 2} {d / 2}" pos="0 {gy + wt / 2} {-d / 2}"/>
-            <geom name="slot_ny" {block} size="{gx} {wt / 2} {d / 2}" pos="0 {-gy - wt / 2} {-d / 2}"/>
+            {walls}
             <site name="slot_bottom" pos="0 0 {-d}" quat="0 0 1 0" size="0.003" group="3"/>
           </body>
           <camera name="side" pos="0.78 0.0 0.22" xyaxes="0 1 0 -0.55 0 0.835" fovy="45"/>
