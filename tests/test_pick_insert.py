@@ -124,3 +124,35 @@ def test_poor_grasp_stops_short_and_is_recovered():
         if term or trunc:
             break
     assert stopped_short and info["success"] and toggles >= 2
+
+
+def _press_off_axis(env, offset_y):
+    """Grasp, hold the part's bottom 4 mm above the hole, turned to the slot's yaw and
+    ``offset_y`` off its axis, then press straight down with no sideways command (what the
+    stalled policy did). -> the part bottom's offsets from the slot bottom (3,) m: before
+    pressing, and after."""
+    _grasp(env, seed=4)
+    for _ in range(40):
+        s = env.expert_state()
+        bottom = s["part_pos"] - s["part_R"][:, 2] * P.PART_HALF[2]
+        goal = s["slot_bottom"] + np.array([0.0, offset_y, P.SLOT_DEPTH + 0.004])
+        e = s["tcp_R"].T @ (goal - bottom)               # tcp frame, m
+        rot = P.part_yaw(s["slot_R_in_tcp"]) - P.part_yaw(s["part_R_in_tcp"])   # part -> slot yaw, rad
+        env.step(np.r_[np.clip(0.8 * e / 0.01, -0.5, 0.5), 0.0, 0.0, np.clip(0.8 * rot / 0.03, -0.5, 0.5), 1.0])
+    before = env.expert_state()["part_in_slot"].copy()
+    for _ in range(15):                                  # tcp z points down
+        env.step(np.r_[0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0])
+    return before, env.expert_state()["part_in_slot"]
+
+
+def test_the_chamfer_guides_an_off_axis_part_into_the_slot(env, monkeypatch):
+    """2.5 mm off the axis (1 mm more than the clearance), as the seed-0 policy stalled: with the
+    lead-in chamfer pressing down seats the part; with plain walls it stays on the wall's top."""
+    before, after = _press_off_axis(env, 0.0025)
+    assert abs(before[1] - 0.0025) < 5e-4 and before[2] > P.SLOT_DEPTH, before
+    assert after[2] < 0.004 and abs(after[1]) < P.SLOT_CLEARANCE + 2e-4, after
+    monkeypatch.setattr(P, "SLOT_CHAMFER", 0.0)
+    plain = E.make("pick_insert")
+    assert plain.model.ngeom < env.model.ngeom           # the chamfer bars are gone
+    before, after = _press_off_axis(plain, 0.0025)
+    assert abs(before[1] - 0.0025) < 5e-4 and after[2] > P.SLOT_DEPTH - 0.002, after
