@@ -17,7 +17,8 @@ rng default_rng(0); December 2026)::
     insert  0.5    0.79     4.06 s
     insert  1.0    1.00     0.96 s
     pick_insert 0.5 1.00    4.17 s   (2026-12-16; a quarter of its first grasps are too low and
-    pick_insert 1.0 1.00    2.96 s    are recovered by releasing over the slot)
+    pick_insert 1.0 1.00    2.96 s    are recovered by releasing over the slot; the same
+                                      figures with the slot's chamfer, 07:01 UTC)
 
 ``tests/test_human.py`` checks that the default expert's success over 50 episodes stays in the
 band flip 0.55-0.90, insert 0.60-0.95, pick_insert 0.75-1.00.
