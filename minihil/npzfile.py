@@ -29,8 +29,12 @@ ALLOWED_KINDS = "biufU"      # bool, int, uint, float, unicode text (JSON metada
 MAX_COMPRESSED_BYTES = 2**31  # a compressed member may claim at most this much when inflated
 
 
-class _Refused(Exception):
-    """Internal: a problem found while checking, turned into the ValueError that names the file."""
+class Refused(Exception):
+    """A problem found while checking an archive; ``read_npz`` turns it into the ValueError that
+    names the file, ``transport.read_frame`` into a FrameError."""
+
+
+_Refused = Refused  # (the old, private name)
 
 
 def _header(z, info):
@@ -80,6 +84,23 @@ def _check_expected(headers, expect):
                            f"(f: float, i/u: integer, b: bool, U: text)")
 
 
+def check_members(z, size: int, stored_only: bool = False) -> dict:
+    """Check the header of every member of the open ``zipfile.ZipFile`` ``z`` (an archive of
+    ``size`` bytes), reading a few hundred bytes each: ``.npy`` members only (and with
+    ``stored_only`` none compressed), plain dtypes, shapes that fit the bytes held. Returns
+    ``{name: (shape, dtype)}``; raises ``Refused`` naming the member and what is wrong."""
+    headers = {}
+    for info in z.infolist():
+        if not info.filename.endswith(".npy"):
+            raise Refused(f"entry {info.filename!r} is not an .npy array")
+        if stored_only and info.compress_type != zipfile.ZIP_STORED:
+            raise Refused(f"entry {info.filename!r} is compressed; expected stored members")
+        shape, dtype, header_len = _header(z, info)
+        _check_member(info, shape, dtype, header_len, size)
+        headers[info.filename[:-4]] = (shape, dtype)
+    return headers
+
+
 def read_npz(path, kind="file", fix="", expect=None, finite=True, allow_extra=True):
     """All arrays of the .npz file ``path``, checked; ValueError naming the file otherwise.
 
@@ -110,13 +131,7 @@ def read_npz(path, kind="file", fix="", expect=None, finite=True, allow_extra=Tr
         if not zipfile.is_zipfile(path):
             raise _Refused("not a zip archive (truncated, damaged, or not written by minihil)")
         with zipfile.ZipFile(path) as z:
-            headers, infos = {}, {}
-            for info in z.infolist():
-                if not info.filename.endswith(".npy"):
-                    raise _Refused(f"entry {info.filename!r} is not an .npy array")
-                shape, dtype, header_len = _header(z, info)
-                _check_member(info, shape, dtype, header_len, size)
-                headers[info.filename[:-4]], infos[info.filename[:-4]] = (shape, dtype), info
+            headers = check_members(z, size)
             if expect is not None:
                 _check_expected(headers, expect)
                 extra = sorted(set(headers) - set(expect))

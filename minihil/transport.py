@@ -18,21 +18,29 @@ library's ``multiprocessing.connection``, with nothing ever unpickled:
 
 Frame types:
     ``hello``     actor -> learner, first frame; ``frame/actor`` names the actor (its id)
-    ``welcome``   learner -> actor; ``frame/seq`` is the last batch counted from this actor
+    ``welcome``   learner -> actor; ``frame/seq`` is the last batch counted from this actor, the
+                  entry ``saved`` the last one in the learner's checkpoint; any other entries
+                  are the learner's (``Server(welcome=...)``: the run's settings, for example)
     ``batch``     actor -> learner, a TransitionBatch; ``frame/seq`` = 1, 2, 3, ... per actor
     ``ack``       learner -> actor, ``frame/seq`` of a batch received (counted or a duplicate)
+    ``saved``     learner -> actor, ``frame/seq``: every batch up to it is in the learner's
+                  checkpoint (at once after the ack, unless the server is ``durable``)
     ``params``    learner -> actor, a ParamSnapshot
+    ``stop``      learner -> actor, the run is over: the actor may exit
     ``heartbeat`` either way, when nothing else was sent for ``heartbeat`` seconds
 
 Counting once: the learner counts batch ``seq`` of an actor only when it is the next one
 (last counted + 1); an older one (a resend after a lost ack) is acknowledged again but not
 counted; a newer one (a gap) is a protocol error. ``Server.state_dict`` holds the last counted
 sequence number of each actor, to be saved with the learner's checkpoint, so that a restarted
-learner still counts every batch once.
+learner still counts every batch once. Losing nothing: an actor that keeps each batch until it is
+``saved`` (``ActorClient(keep_until_saved=True)``) resends, after a learner restarted from its
+checkpoint, every batch that the checkpoint does not hold, however many were acknowledged.
 """
 import io
 import ipaddress
 import os
+import queue
 import socket
 import stat
 import struct
@@ -49,13 +57,13 @@ import numpy as np
 from minihil import npzfile
 from minihil.actor import decode, encode
 
-PROTOCOL = 1                       # bump when a frame's meaning changes
+PROTOCOL = 2                       # bump when a frame's meaning changes (2: saved, stop, the welcome's entries)
 MAX_FRAME_BYTES = 256 * 2**20       # a frame larger than this is refused before it is read
 AUTHKEY_ENV = "MINIHIL_AUTHKEY"     # the environment variable that may hold the key
 MIN_AUTHKEY_BYTES = 16
 DEFAULT_HOST = "127.0.0.1"
 BACKLOG = 16                        # connections waiting to be accepted
-TYPES = ("hello", "welcome", "batch", "ack", "params", "heartbeat")
+TYPES = ("hello", "welcome", "batch", "ack", "saved", "params", "stop", "heartbeat")
 BATCH_KEYS = ("action", "reward", "mask", "done", "intervened")
 
 
@@ -153,15 +161,10 @@ def read_frame(data: bytes) -> tuple:
     """
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
-            for info in z.infolist():
-                if info.compress_type != zipfile.ZIP_STORED or not info.filename.endswith(".npy"):
-                    raise FrameError(f"member {info.filename!r} is compressed or not an .npy array")
-                # the checks of every minihil loader: plain dtypes, a shape that fits the bytes held
-                npzfile._check_member(info, *npzfile._header(z, info), len(data))
+            # the checks of every minihil loader: plain dtypes, a shape that fits the bytes held
+            npzfile.check_members(z, len(data), stored_only=True)
         arrays = decode(data)
-    except FrameError:
-        raise
-    except npzfile._Refused as e:
+    except npzfile.Refused as e:
         raise FrameError(str(e)) from None
     except Exception as e:  # BadZipFile, EOFError, ValueError (object arrays, bad headers), ...
         raise FrameError(f"not a readable .npz frame ({type(e).__name__}: {e})") from None
@@ -264,24 +267,30 @@ class Server:
         timeout: seconds of silence after which a peer is dropped; also the read timeout inside
             a frame and for the handshake.
         state: a ``state_dict()`` of an earlier server (from the learner's checkpoint).
+        welcome: a dict of arrays every actor gets in its welcome frame (e.g. the run's settings).
+        durable: batches are ``saved`` only when the learner says so (``mark_saved``, after a
+            checkpoint); otherwise at once, when they are counted.
         log: ``(text) -> None`` for refusals and disconnects (default: stderr).
     """
 
     def __init__(self, on_batch, address=(DEFAULT_HOST, 0), authkey=None, heartbeat=0.5, timeout=5.0,
-                 max_frame_bytes=MAX_FRAME_BYTES, state=None, log=_log):
+                 max_frame_bytes=MAX_FRAME_BYTES, state=None, log=_log, welcome=None, durable=False):
         self.authkey = authkey
         check_address(address, authkey)
         if not 0 < heartbeat < timeout:
             raise ValueError(f"need 0 < heartbeat < timeout, got heartbeat={heartbeat}, timeout={timeout}")
         self.on_batch, self.heartbeat, self.timeout = on_batch, heartbeat, timeout
         self.max_frame_bytes, self.log = max_frame_bytes, log
+        self.welcome, self.durable = dict(welcome or {}), durable
         self.last_seq = {}        # actor id -> last counted batch sequence number
+        self.saved = {}           # actor id -> last batch in the learner's checkpoint (durable)
         self.counted = 0          # batches handed to on_batch
         self.duplicates = 0       # resent batches acknowledged but not counted
         self.refused = []         # (peer, reason) of every dropped connection
         self._params = (0, None)  # (snapshot number, frame bytes) of the newest snapshot
         self._lock = threading.Lock()
         self._closing = threading.Event()
+        self._stopping = threading.Event()  # the run is over: every actor gets a stop frame
         self._threads = []
         if state is not None:
             self.load_state_dict(state)
@@ -302,6 +311,18 @@ class Server:
             raise ValueError(f"transport state: {ids.shape} actor ids for {seqs.shape} sequence numbers")
         with self._lock:
             self.last_seq = {str(i): int(s) for i, s in zip(ids, seqs)}
+            self.saved = dict(self.last_seq)  # what a checkpoint holds is saved
+
+    def mark_saved(self, seqs: dict) -> None:
+        """The learner's checkpoint now holds every batch up to ``seqs[actor]`` of each actor:
+        tell them (``saved`` frames), so that they may forget those batches."""
+        with self._lock:
+            for actor, seq in seqs.items():
+                self.saved[actor] = max(self.saved.get(actor, 0), int(seq))
+
+    def stop(self) -> None:
+        """Tell every actor, connected now or later, that the run is over (a ``stop`` frame)."""
+        self._stopping.set()
 
     def publish(self, snapshot: dict) -> None:
         """Send ``snapshot`` (a ParamSnapshot) to every connected actor, and to later ones."""
@@ -344,9 +365,9 @@ class Server:
             if kind != "hello" or not actor or len(actor) > 64 or not actor.isprintable():
                 raise FrameError(f"first frame must be a hello with an actor id, got {kind!r} {actor!r}")
             with self._lock:
-                counted = self.last_seq.get(actor, 0)
-            send_frame(conn, "welcome", counted)
-            self._exchange(conn, actor)
+                counted, saved = self.last_seq.get(actor, 0), self.saved.get(actor, 0)
+            send_frame(conn, "welcome", counted, {**self.welcome, "saved": np.array(saved, np.int64)})
+            self._exchange(conn, actor, saved)
             self.log(f"peer {peer[0]}:{peer[1]} ({actor}): server closing")
         except AuthenticationError as e:
             self._refuse(peer, f"authentication failed ({e})")
@@ -359,13 +380,21 @@ class Server:
         finally:
             conn.close()
 
-    def _exchange(self, conn, actor):
+    def _exchange(self, conn, actor, sent_saved):
         sent_params, last_sent, last_heard = 0, time.monotonic(), time.monotonic()
+        stop_sent = False
         while not self._closing.is_set():
             number, frame = self._params
             if number > sent_params:
                 conn.send_bytes(frame)
                 sent_params, last_sent = number, time.monotonic()
+            saved = self.saved.get(actor, 0)
+            if saved > sent_saved:
+                send_frame(conn, "saved", saved)
+                sent_saved, last_sent = saved, time.monotonic()
+            if self._stopping.is_set() and not stop_sent:
+                send_frame(conn, "stop", 0)
+                stop_sent, last_sent = True, time.monotonic()
             if time.monotonic() - last_sent >= self.heartbeat:
                 send_frame(conn, "heartbeat", 0)
                 last_sent = time.monotonic()
@@ -395,6 +424,8 @@ class Server:
             except ValueError as e:
                 raise FrameError(f"batch {seq} refused by the learner: {e}") from None
             self.last_seq[actor] = seq
+            if not self.durable:
+                self.saved[actor] = seq
             self.counted += 1
 
     def close(self, wait: float = 5.0) -> None:
@@ -420,68 +451,103 @@ class Server:
 # The actor's side
 
 class ActorClient:
-    """The actor's end: an outbox of batches kept until acknowledged, across reconnects.
+    """The actor's end: an outbox of batches kept until acknowledged (or saved), across reconnects.
 
-    Single-threaded: the actor calls ``send`` after each ``collect`` and ``poll`` now and then
-    (``send`` polls too). Every connect, read and write is under ``timeout``. When the learner is gone,
-    batches stay in ``outbox`` and the client reconnects with exponential backoff (``backoff``:
-    first and largest delay in seconds; no jitter, so runs stay reproducible); on reconnect, the
-    learner's welcome says which batches it already counted, and the rest are sent again in order.
-    The outbox is not bounded: an actor that collects while its learner is down for long grows it.
+    Every connect, read and write is under ``timeout``. When the learner is gone, batches stay in
+    ``outbox`` and the client reconnects with exponential backoff (``backoff``: first and largest
+    delay in seconds; no jitter, so runs stay reproducible); on reconnect, the learner's welcome
+    says which batches it already counted, and the rest are sent again in order. The outbox is
+    not bounded here: the actor decides when to wait (``pending``).
+
+    Two ways to run it: single-threaded (the actor calls ``send`` after each ``collect`` and
+    ``poll`` now and then; ``send`` polls too), or with ``start()``, a thread that does all the
+    talking (connects, writes the queued batches, reads acks and snapshots, sends heartbeats even
+    while the actor is busy stepping its env); the actor then only calls ``send``,
+    ``take_params`` and reads ``stopped``.
 
     Args:
         address, authkey: as for ``Server``.
         actor_id: a name unique among the learner's actors (printable, <= 64 characters).
+        keep_until_saved: keep each batch until the learner's checkpoint holds it (a ``saved``
+            frame), not only until its ack: a learner restarted from that checkpoint gets again
+            every batch it lost.
     """
 
     def __init__(self, address, actor_id: str, authkey=None, heartbeat=0.5, timeout=5.0, backoff=(0.05, 2.0),
-                 max_frame_bytes=MAX_FRAME_BYTES, log=_log):
+                 max_frame_bytes=MAX_FRAME_BYTES, log=_log, keep_until_saved=False):
         check_address(address, authkey)
         if not actor_id or len(actor_id) > 64 or not actor_id.isprintable():
             raise ValueError(f"actor_id must be 1..64 printable characters, got {actor_id!r}")
         self.address, self.actor_id, self.authkey = address, actor_id, authkey
         self.heartbeat, self.timeout, self.backoff = heartbeat, timeout, backoff
-        self.max_frame_bytes, self.log = max_frame_bytes, log
-        self.outbox = OrderedDict()   # seq -> TransitionBatch, sent or not, until acknowledged
+        self.max_frame_bytes, self.log, self.keep_until_saved = max_frame_bytes, log, keep_until_saved
+        self.outbox = OrderedDict()   # seq -> TransitionBatch, sent or not, until acknowledged/saved
         self.next_seq = 1
         self.acked = []               # sequence numbers acknowledged, in order
-        self.params = None            # the newest ParamSnapshot not yet taken by take_params
+        self.welcome = None           # the entries of the last welcome frame (the learner's)
+        self.stopped = False          # the learner said the run is over
         self.connects = 0
+        self._queue = queue.SimpleQueue()   # batches handed to send(), not yet in the outbox
+        self.params = None            # the newest ParamSnapshot not yet taken by take_params
+        self._params_lock = threading.Lock()
+        self._acked_kept = set()      # acknowledged batches still in the outbox (kept until saved)
         self._conn = None
         self._retry_at, self._delay = 0.0, backoff[0]
         self._last_sent = self._last_heard = 0.0
+        self._thread, self._closing = None, threading.Event()
 
     @property
     def connected(self) -> bool:
         return self._conn is not None
 
-    def send(self, message: dict) -> int:
-        """Queue a TransitionBatch; returns its sequence number. Sent now if connected.
+    @property
+    def pending(self) -> int:
+        """Batches not yet acknowledged (or saved): in the outbox or still queued."""
+        return len(self.outbox) + self._queue.qsize()
 
-        The number shifts if the learner turns out to know an earlier actor with this id
-        (``_renumber``); ``acked`` lists the numbers the learner acknowledged."""
+    def send(self, message: dict):
+        """Queue a TransitionBatch. Single-threaded: sent now if connected, and its sequence
+        number returned (it shifts if the learner turns out to know an earlier actor with this id,
+        ``_renumber``); with ``start()`` the thread sends it and numbers it, and None is returned.
+        ``acked`` lists the numbers the learner acknowledged."""
+        self._queue.put(message)
+        if self._thread is not None:
+            return None
         seq = self.next_seq
-        self.outbox[seq] = message
-        self.next_seq += 1
-        if self._conn is not None:
-            self._write(make_frame("batch", seq, message, self.actor_id))
         self.poll(0.0)
         return seq
 
     def take_params(self):
         """The newest ParamSnapshot received since the last call, or None."""
-        params, self.params = self.params, None
+        with self._params_lock:
+            params, self.params = self.params, None
         return params
 
     def flush(self, timeout: float) -> bool:
-        """Poll until every batch is acknowledged or ``timeout`` s pass; True if the outbox is empty."""
+        """Wait until every batch is acknowledged (or saved) or ``timeout`` s pass; True if none is pending."""
         end = time.monotonic() + timeout
-        while self.outbox and time.monotonic() < end:
-            self.poll(min(0.05, max(0.0, end - time.monotonic())))
-        return not self.outbox
+        while self.pending and time.monotonic() < end:
+            if self._thread is None:
+                self.poll(min(0.05, max(0.0, end - time.monotonic())))
+            else:
+                time.sleep(0.01)
+        return not self.pending
+
+    def start(self) -> "ActorClient":
+        """Talk to the learner from a thread of its own from now on (see the class docstring)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._pump, daemon=True, name=f"client-{self.actor_id}")
+            self._thread.start()
+        return self
+
+    def _pump(self):
+        while not self._closing.is_set():
+            self.poll(0.02)
 
     def poll(self, wait: float = 0.0) -> None:
-        """Connect if due, read what has arrived (waiting up to ``wait`` s), send a heartbeat if due."""
+        """Connect if due, send what was queued, read what has arrived (waiting up to ``wait`` s),
+        send a heartbeat if due."""
+        self._take_queued()
         if self._conn is None and time.monotonic() >= self._retry_at:
             self._connect()
         if self._conn is None:
@@ -501,14 +567,45 @@ class ActorClient:
         except (FrameError, TimeoutError, EOFError, OSError) as e:
             self._drop(f"{type(e).__name__}: {e}")
 
+    def _take_queued(self) -> None:
+        """Number the batches handed to ``send`` and put them in the outbox (sent if connected)."""
+        while True:
+            try:
+                message = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            seq = self.next_seq
+            self.outbox[seq] = message
+            self.next_seq += 1
+            if self._conn is not None:
+                self._write(make_frame("batch", seq, message, self.actor_id))
+
     def _handle(self, kind, seq, _actor, message):
         if kind == "ack":
-            if self.outbox.pop(seq, None) is not None:
+            if seq in self.outbox and seq not in self._acked_kept:
                 self.acked.append(seq)
+                if self.keep_until_saved:
+                    self._acked_kept.add(seq)
+                else:
+                    del self.outbox[seq]
+        elif kind == "saved":
+            self._forget(seq)
         elif kind == "params":
-            self.params = message
+            with self._params_lock:
+                self.params = message
+        elif kind == "stop":
+            self.stopped = True
         elif kind != "heartbeat":
             raise FrameError(f"unexpected {kind!r} frame from the learner")
+
+    def _forget(self, saved: int) -> None:
+        """Drop every batch up to ``saved`` (the learner's checkpoint holds them)."""
+        for seq in [s for s in self.outbox if s <= saved]:
+            del self.outbox[seq]
+            if seq in self._acked_kept:
+                self._acked_kept.discard(seq)
+            else:
+                self.acked.append(seq)
 
     def _write(self, frame: bytes) -> None:
         try:
@@ -522,7 +619,7 @@ class ActorClient:
         try:
             conn = connect(self.address, self.authkey, self.timeout)
             send_frame(conn, "hello", 0, None, self.actor_id)
-            kind, counted, _, _ = recv_frame(conn, self.timeout, self.max_frame_bytes)
+            kind, counted, _, welcome = recv_frame(conn, self.timeout, self.max_frame_bytes)
             if kind != "welcome":
                 raise FrameError(f"expected a welcome frame, got {kind!r}")
         except (AuthenticationError, FrameError, TimeoutError, EOFError, OSError) as e:
@@ -533,18 +630,19 @@ class ActorClient:
                      f"({type(e).__name__}: {e}); retrying in {self._delay:.2f} s")
             self._delay = min(2 * self._delay, self.backoff[1])
             return
-        self._conn, self._delay = conn, self.backoff[0]
+        saved = int(welcome.pop("saved", counted))
+        self._conn, self._delay, self.welcome = conn, self.backoff[0], welcome
         self._last_heard = self._last_sent = time.monotonic()
         self.connects += 1
         if counted >= self.next_seq:
             self._renumber(counted)
-        for seq in [s for s in self.outbox if s <= counted]:  # counted, but the ack was lost
-            del self.outbox[seq]
-            self.acked.append(seq)
+        # counted, but the ack was lost (and, keeping until saved, only what the checkpoint holds)
+        self._forget(saved if self.keep_until_saved else counted)
         for seq, message in list(self.outbox.items()):
             if self._conn is None:
                 break
-            self._write(make_frame("batch", seq, message, self.actor_id))
+            if seq > counted:  # (counted, not yet saved: kept, but this learner has it)
+                self._write(make_frame("batch", seq, message, self.actor_id))
 
     def _renumber(self, counted: int) -> None:
         """The learner counted more batches from this id than this client sent: they came from an
@@ -553,6 +651,7 @@ class ActorClient:
         first = next(iter(self.outbox), self.next_seq)
         offset = counted + 1 - first                  # the oldest unacknowledged batch -> counted + 1
         self.outbox = OrderedDict((seq + offset, m) for seq, m in self.outbox.items())
+        self._acked_kept = set()  # (a new learner life: nothing of ours was acknowledged)
         self.next_seq += offset
         self.log(f"the learner already counted {counted} batches from {self.actor_id!r} (an earlier "
                  f"actor with this id); numbering this actor's batches from {counted + 1}")
@@ -565,6 +664,10 @@ class ActorClient:
         self._retry_at = time.monotonic() + self._delay
 
     def close(self) -> None:
+        """Stop the thread (if started) and hang up; the outbox stays as it is."""
+        self._closing.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(self.timeout + 1.0)
         if self._conn is not None:
             self._conn.close()
             self._conn = None
