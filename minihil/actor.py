@@ -27,6 +27,13 @@ ParamSnapshot (learner -> actor):
     ``version``         ()        int64, increases with every snapshot the learner emits
     ``actor/<name>``    arrays    the policy's parameters (``agent.actor_params()``)
 """
+import os
+import sys
+
+if __name__ == "__main__":  # python -m minihil.actor: one BLAS thread, as python -m minihil.train sets
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
 import io
 
 import numpy as np
@@ -225,6 +232,19 @@ def message_batch(message: dict) -> dict:
             **{k: message[k] for k in dqn.GRASP_COLUMNS if k in message}}
 
 
+def truncate_batch(message: dict, n: int) -> dict:
+    """The first ``n`` transitions of a TransitionBatch (all of them if it holds no more). A batch
+    ends at most one episode, at its last transition; cut before it, that episode has not ended
+    in what is kept, so its ``episode/*`` entries are dropped."""
+    T = len(message["action"])
+    if n >= T:
+        return message
+    if n < 1:
+        raise ValueError(f"truncate_batch needs n >= 1, got {n}")
+    return {k: (v[:0] if k.startswith("episode/") else v if k == "policy_version" else v[:n])
+            for k, v in message.items()}
+
+
 def evaluate(env, act, seeds, record: int = 0) -> dict:
     """Run one episode per seed with ``act(obs) -> action`` and judge by ground truth.
 
@@ -255,3 +275,8 @@ def evaluate(env, act, seeds, record: int = 0) -> dict:
             frames.append(episode_frames)
     return {"success": np.array(success, bool), "length": np.array(length, np.int64),
             "frames": frames}
+
+
+if __name__ == "__main__":  # python -m minihil.actor: the actor role, in minihil.roles
+    from minihil.roles import actor_main
+    sys.exit(actor_main())

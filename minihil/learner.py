@@ -5,10 +5,16 @@ It takes TransitionBatch messages from the actor, routes each transition to its 
 RLPD updates on batches drawn half from each buffer, and emits ParamSnapshot messages
 (``minihil.actor.pack_params``) that the actor loads. It never touches the env.
 """
-import math
+import os
 import sys
 
-import numpy as np
+if __name__ == "__main__":  # python -m minihil.learner: one BLAS thread, as python -m minihil.train sets
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+import math  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 from minihil.actor import message_batch, pack_params, unpack_obs
 from minihil.hil import route_batch
@@ -168,3 +174,8 @@ class BackgroundLearner:
         if self._error is not None:
             raise self._error
         return self.learner
+
+
+if __name__ == "__main__":  # python -m minihil.learner: the learner role, in minihil.roles
+    from minihil.roles import learner_main
+    sys.exit(learner_main())

@@ -15,7 +15,7 @@ from minihil import runfolder
 from minihil.actor import EVAL_SEED_BASE
 from minihil.runfolder import CHECKPOINT, POLICY
 from minihil.settings import PEOPLE
-from minihil.wiring import Run, make_expert, only, rng_states, set_rng_states
+from minihil.wiring import Run, make_env, make_expert, only, rng_states, set_rng_states
 
 
 class TrainingStopped(RuntimeError):
@@ -93,6 +93,7 @@ def restore_checkpoint(run, point: dict) -> None:
         raise ValueError(f"--resume {run.dir}: its checkpoint does not fit the run's settings "
                          f"({type(e).__name__}: {e})") from None
     set_rng_states(run.rngs, point["state"]["rng_states"])
+    run.transport = point["state"].get("transport")
     run.counters = dict(point["state"]["counters"])
 
 
@@ -114,6 +115,8 @@ def checkpoint(run: Run) -> None:
              "rng_states": rng_states(run.rngs), "learner_interval": run.learner_log.interval,
              "learner_rows": len(run.learner_log.rows),
              "buffer_capacity": run.capacity}
+    if run.transport is not None:  # --processes: which batches of each actor the buffers hold
+        state["transport"] = dict(run.transport)
     runfolder.save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, state)
 
 
@@ -238,3 +241,25 @@ def finish_curves(run: Run, evaluation: dict | None = None) -> None:
     plot_curves(os.path.join(run.dir, runfolder.CURVES), run.log.rows, evaluation=evaluation,
                 title=f"{c.task} {c.obs} {c.algo} seed {c.seed}: running averages over 20 training episodes")
 
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation: the policy alone, deterministic, on seeds never used in training.
+
+def run_eval(cfg, act, run_dir, counters: dict) -> dict:
+    """Evaluate ``act`` on ``cfg.eval_trials`` fresh seeds (ground truth, no human); write eval.json
+    (README "eval.json" documents each field) and rollout.gif; return eval.json's dict."""
+    from minihil.actor import evaluate
+    from minihil.metrics import eval_summary, write_gif
+    from minihil.progress import Ticker, WatchedEnv
+    env = make_env(cfg, evaluation=True)  # success judged by the simulator, never the classifier
+    seeds = [EVAL_SEED_BASE + i for i in range(cfg.eval_trials)]
+    watched = WatchedEnv(env, Ticker("eval", cfg.eval_trials, "episodes"))
+    result = evaluate(watched, act, seeds, record=1 if cfg.gif else 0)
+    watched.ticker.done()
+    if cfg.gif and result["frames"]:
+        write_gif(os.path.join(run_dir, runfolder.GIF), result["frames"][0], fps=1.0 / env.dt)
+    summary = {"algo": cfg.algo, "task": cfg.task, "obs": cfg.obs, "seed": cfg.seed,
+               **eval_summary(seeds, result["success"], result["length"], env.dt), **counters}
+    watched.close()
+    runfolder.write_json(os.path.join(run_dir, runfolder.EVAL), summary)
+    return summary

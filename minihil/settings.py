@@ -103,6 +103,12 @@ class TrainConfig:
     """grasp critic: epsilon-greedy rate of the gripper action at the first step, decaying linearly to min(0.01, this) over 10000 actor steps. Default 0: the plain argmax, as the official HIL-SERL code acts (exploration of the gripper comes from demos and interventions); a random "open" during a carry drops the part (at 0.1, two carries in three of 30 steps would)"""
     grasp_penalty: float = -0.02
     """grasp critic: reward added (to its own reward only) on every step whose gripper command changed the gripper's state"""
+    processes: bool = False
+    """run the learner and --actors actor processes (Section 3.2, Fig. 2), spawned and supervised by this command, talking over minihil.transport on 127.0.0.1: the actors do not wait for updates, and --utd caps the learner. Default: actor and learner take turns in one process (repeatable from the seed, easy to step through in a debugger)"""
+    actors: int = cli.field(1, low=1, high=64)
+    """--processes: how many actor processes feed the learner"""
+    actor_lead: int = cli.field(30, low=1)
+    """--processes: transitions an actor may collect beyond what the learner has taken in; the learner takes a batch in only once it has made the updates --utd allows for the earlier ones, so a run keeps --utd updates per transition while actor and learner work at the same time (a large value: the actors never wait, and the learner falls behind --utd)"""
 
 
 # ----------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ Frame types:
                   entry ``saved`` the last one in the learner's checkpoint; any other entries
                   are the learner's (``Server(welcome=...)``: the run's settings, for example)
     ``batch``     actor -> learner, a TransitionBatch; ``frame/seq`` = 1, 2, 3, ... per actor
-    ``ack``       learner -> actor, ``frame/seq`` of a batch received (counted or a duplicate)
+    ``ack``       learner -> actor, ``frame/seq``: every batch up to it received (counted or duplicates)
     ``saved``     learner -> actor, ``frame/seq``: every batch up to it is in the learner's
                   checkpoint (at once after the ack, unless the server is ``durable``)
     ``params``    learner -> actor, a ParamSnapshot
@@ -270,23 +270,29 @@ class Server:
         welcome: a dict of arrays every actor gets in its welcome frame (e.g. the run's settings).
         durable: batches are ``saved`` only when the learner says so (``mark_saved``, after a
             checkpoint); otherwise at once, when they are counted.
+        manual_ack: batches are acknowledged only when the learner says so (``ack``, once it
+            has taken them in), not when they are counted: an actor that waits for its acks
+            then keeps pace with the learner.
         log: ``(text) -> None`` for refusals and disconnects (default: stderr).
     """
 
     def __init__(self, on_batch, address=(DEFAULT_HOST, 0), authkey=None, heartbeat=0.5, timeout=5.0,
-                 max_frame_bytes=MAX_FRAME_BYTES, state=None, log=_log, welcome=None, durable=False):
+                 max_frame_bytes=MAX_FRAME_BYTES, state=None, log=_log, welcome=None, durable=False,
+                 manual_ack=False):
         self.authkey = authkey
         check_address(address, authkey)
         if not 0 < heartbeat < timeout:
             raise ValueError(f"need 0 < heartbeat < timeout, got heartbeat={heartbeat}, timeout={timeout}")
         self.on_batch, self.heartbeat, self.timeout = on_batch, heartbeat, timeout
         self.max_frame_bytes, self.log = max_frame_bytes, log
-        self.welcome, self.durable = dict(welcome or {}), durable
+        self.welcome, self.durable, self.manual_ack = dict(welcome or {}), durable, manual_ack
+        self.acks = {}            # manual_ack: actor id -> last batch the learner took in
         self.last_seq = {}        # actor id -> last counted batch sequence number
         self.saved = {}           # actor id -> last batch in the learner's checkpoint (durable)
         self.counted = 0          # batches handed to on_batch
         self.duplicates = 0       # resent batches acknowledged but not counted
         self.refused = []         # (peer, reason) of every dropped connection
+        self.connected = {}       # actor id -> connections open now (after the welcome)
         self._params = (0, None)  # (snapshot number, frame bytes) of the newest snapshot
         self._lock = threading.Lock()
         self._closing = threading.Event()
@@ -319,6 +325,11 @@ class Server:
         with self._lock:
             for actor, seq in seqs.items():
                 self.saved[actor] = max(self.saved.get(actor, 0), int(seq))
+
+    def ack(self, actor: str, seq: int) -> None:
+        """manual_ack: the learner has taken in every batch up to ``seq`` of ``actor``."""
+        with self._lock:
+            self.acks[actor] = max(self.acks.get(actor, 0), int(seq))
 
     def stop(self) -> None:
         """Tell every actor, connected now or later, that the run is over (a ``stop`` frame)."""
@@ -367,7 +378,15 @@ class Server:
             with self._lock:
                 counted, saved = self.last_seq.get(actor, 0), self.saved.get(actor, 0)
             send_frame(conn, "welcome", counted, {**self.welcome, "saved": np.array(saved, np.int64)})
-            self._exchange(conn, actor, saved)
+            with self._lock:
+                self.connected[actor] = self.connected.get(actor, 0) + 1
+            try:
+                self._exchange(conn, actor, saved)
+            finally:
+                with self._lock:
+                    self.connected[actor] -= 1
+                    if not self.connected[actor]:
+                        del self.connected[actor]
             self.log(f"peer {peer[0]}:{peer[1]} ({actor}): server closing")
         except AuthenticationError as e:
             self._refuse(peer, f"authentication failed ({e})")
@@ -382,12 +401,16 @@ class Server:
 
     def _exchange(self, conn, actor, sent_saved):
         sent_params, last_sent, last_heard = 0, time.monotonic(), time.monotonic()
-        stop_sent = False
+        stop_sent, sent_ack = False, sent_saved
         while not self._closing.is_set():
             number, frame = self._params
             if number > sent_params:
                 conn.send_bytes(frame)
                 sent_params, last_sent = number, time.monotonic()
+            acked = self.acks.get(actor, 0)
+            if self.manual_ack and acked > sent_ack:
+                send_frame(conn, "ack", acked)  # (acknowledges every batch up to it)
+                sent_ack, last_sent = acked, time.monotonic()
             saved = self.saved.get(actor, 0)
             if saved > sent_saved:
                 send_frame(conn, "saved", saved)
@@ -405,9 +428,9 @@ class Server:
             kind, seq, _, message = recv_frame(conn, self.timeout, self.max_frame_bytes)
             last_heard = time.monotonic()
             if kind == "batch":
-                self._receive(actor, seq, message)
-                send_frame(conn, "ack", seq)
-                last_sent = time.monotonic()
+                if self._receive(actor, seq, message) or not self.manual_ack:
+                    send_frame(conn, "ack", seq)
+                    last_sent = time.monotonic()
             elif kind != "heartbeat":
                 raise FrameError(f"unexpected {kind!r} frame from an actor")
 
@@ -416,7 +439,7 @@ class Server:
             last = self.last_seq.get(actor, 0)
             if seq <= last:
                 self.duplicates += 1        # a resend after a lost ack: ack again, count nothing
-                return
+                return True
             if seq != last + 1:
                 raise FrameError(f"batch {seq} from {actor!r} after batch {last}: batches were skipped")
             try:
@@ -427,6 +450,7 @@ class Server:
             if not self.durable:
                 self.saved[actor] = seq
             self.counted += 1
+            return False
 
     def close(self, wait: float = 5.0) -> None:
         """Stop accepting, drop every connection, and wait for the threads (at most ``wait`` s)."""
@@ -505,6 +529,11 @@ class ActorClient:
         """Batches not yet acknowledged (or saved): in the outbox or still queued."""
         return len(self.outbox) + self._queue.qsize()
 
+    @property
+    def unacked(self) -> int:
+        """Batches the learner has not acknowledged yet (queued, sent or to be resent)."""
+        return len(self.outbox) - len(self._acked_kept) + self._queue.qsize()
+
     def send(self, message: dict):
         """Queue a TransitionBatch. Single-threaded: sent now if connected, and its sequence
         number returned (it shifts if the learner turns out to know an earlier actor with this id,
@@ -548,7 +577,7 @@ class ActorClient:
         """Connect if due, send what was queued, read what has arrived (waiting up to ``wait`` s),
         send a heartbeat if due."""
         self._take_queued()
-        if self._conn is None and time.monotonic() >= self._retry_at:
+        if self._conn is None and time.monotonic() >= self._retry_at and not self.stopped:
             self._connect()
         if self._conn is None:
             time.sleep(min(wait, max(0.0, self._retry_at - time.monotonic())))
@@ -581,13 +610,13 @@ class ActorClient:
                 self._write(make_frame("batch", seq, message, self.actor_id))
 
     def _handle(self, kind, seq, _actor, message):
-        if kind == "ack":
-            if seq in self.outbox and seq not in self._acked_kept:
-                self.acked.append(seq)
+        if kind == "ack":  # every batch up to seq (one frame may acknowledge several)
+            for s in [s for s in self.outbox if s <= seq and s not in self._acked_kept]:
+                self.acked.append(s)
                 if self.keep_until_saved:
-                    self._acked_kept.add(seq)
+                    self._acked_kept.add(s)
                 else:
-                    del self.outbox[seq]
+                    del self.outbox[s]
         elif kind == "saved":
             self._forget(seq)
         elif kind == "params":
@@ -660,7 +689,8 @@ class ActorClient:
         if self._conn is not None:
             self._conn.close()
             self._conn = None
-            self.log(f"lost the learner ({reason}); {len(self.outbox)} batches kept, reconnecting")
+            if not self.stopped:  # (after a stop frame the learner hangs up: nothing is lost)
+                self.log(f"lost the learner ({reason}); {len(self.outbox)} batches kept, reconnecting")
         self._retry_at = time.monotonic() + self._delay
 
     def close(self) -> None:

@@ -181,6 +181,7 @@ class Run:
     clock: float = 0.0  # time.time() at which this process started the run
     learner_log: object = None  # learner.csv (metrics.LearnerLog)
     capacity: int = 0  # transitions each buffer keeps
+    transport: dict = None  # --processes: actor id -> the last of its batches in the buffers (saved with checkpoints)
 
 
 def build_run(cfg: TrainConfig, clock: float) -> Run:
