@@ -271,6 +271,9 @@ def run_actor(address, actor_id: str, authkey=None, index=None, life: int = 0, l
         while client.welcome is None or client.params is None:  # the settings, then the first snapshot
             if client.stopped:
                 return 0
+            if client.refused:
+                raise ValueError(f"{client.refused}; give both the same key (--authkey-file or "
+                                 f"${transport.AUTHKEY_ENV})")
             time.sleep(0.05)
         cfg = config_from_welcome(client.welcome, where)
         actor = make_actor(cfg, actor_rngs(cfg.seed, index, life))

@@ -220,6 +220,8 @@ def recv_frame(conn, timeout: float, max_bytes: int = MAX_FRAME_BYTES) -> tuple:
         if isinstance(e, BlockingIOError):  # SO_RCVTIMEO inside a frame
             raise TimeoutError(f"frame stalled for {timeout} s before its end (truncated)") from None
         raise
+    if data.startswith(b"#CHALLENGE#"):  # multiprocessing.connection's HMAC challenge: a keyed peer
+        raise AuthenticationError("the peer asks for a key (an HMAC challenge) and none is set here")
     return read_frame(data)
 
 
@@ -510,6 +512,7 @@ class ActorClient:
         self.acked = []               # sequence numbers acknowledged, in order
         self.welcome = None           # the entries of the last welcome frame (the learner's)
         self.stopped = False          # the learner said the run is over
+        self.refused = None           # why the learner refused our key (retrying would not help)
         self.connects = 0
         self._queue = queue.SimpleQueue()   # batches handed to send(), not yet in the outbox
         self.params = None            # the newest ParamSnapshot not yet taken by take_params
@@ -654,6 +657,8 @@ class ActorClient:
         except (AuthenticationError, FrameError, TimeoutError, EOFError, OSError) as e:
             if conn is not None:
                 conn.close()
+            if isinstance(e, AuthenticationError):
+                self.refused = f"the learner at {self.address[0]}:{self.address[1]} refused the key ({e})"
             self._retry_at = time.monotonic() + self._delay
             self.log(f"cannot reach the learner at {self.address[0]}:{self.address[1]} "
                      f"({type(e).__name__}: {e}); retrying in {self._delay:.2f} s")
