@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from minihil import cli, runfolder
 
-DESCRIPTION = "``python -m minihil.train``: HIL-SERL's training loop (Sections 3.1-3.4, Fig. 2), in one process."
+DESCRIPTION = "``python -m minihil.train``: HIL-SERL's training loop (Sections 3.1-3.4, Fig. 2), in one process (or, with --processes, a learner and actor processes)."
 
 # "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
 # the object flipping task" / "... for the RAM insertion task"): the online budget per task.
@@ -60,7 +60,7 @@ class TrainConfig:
     eval_trials: int = cli.field(100, low=0, high=100_000)
     """evaluation episodes after training, on seeds never used in training (0: no evaluation; a later --resume RUN --eval-trials N evaluates the finished run)"""
     utd: typing.Optional[float] = cli.field(None, low=0, low_open=True, high=100)
-    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 1.0 with state; 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
+    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional; with --processes a cap (at most that many). Default 1.0 with state; 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
     learning_starts: int = cli.field(100, low=0)
     """online transitions before the first update"""
     random_steps: int = cli.field(0, low=0)

@@ -1,9 +1,13 @@
 """``python -m minihil.train``: HIL-SERL's training loop (Sections 3.1-3.4, Fig. 2), in one process.
 
+With ``--processes`` the command supervises a learner and actor processes instead
+(``minihil.processes``, ``minihil.roles``); the run folder is the same.
+
     python -m minihil.train --task flip                    # the paper's system: cameras + learned reward
     python -m minihil.train --task insert --obs state --seed 0
     python -m minihil.train --task flip --algo bc          # the BC baseline on the same demos (pixels)
     python -m minihil.train --resume runs/<folder>         # continue from its checkpoint
+    python -m minihil.train --task insert --obs state --processes --actors 2   # learner + 2 actor processes
 
 By default the policy sees the wrist and side cameras (as backbone codes, ``vision.CachedFeaturesEnv``)
 and proprioception, and the reward is the task's learned classifier (``classifier.make_pixel_env``;
