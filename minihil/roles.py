@@ -41,7 +41,7 @@ from minihil import cli, runfolder, transport, wiring
 from minihil.actor import Actor, truncate_batch
 from minihil.loop import TrainingStopped, checkpoint, finish_curves, progress_text
 from minihil.runner import run_training
-from minihil.settings import TrainConfig, config_for_resume, parse_args, resolve
+from minihil.settings import TrainConfig, build_parser, config_for_resume, resolve
 
 DEFAULT_PORT = 5555
 
@@ -188,24 +188,37 @@ def serve(run, address, authkey, heartbeat: float = 0.5, timeout: float = 5.0) -
         server.close()
 
 
+OWN_FLAGS = ("listen", "run", "authkey_file")  # the learner's own; every other flag is a TrainConfig setting
+
+
+def learner_parser(suppress_defaults: bool = False) -> argparse.ArgumentParser:
+    """``python -m minihil.train``'s parser (every TrainConfig setting) plus the learner's flags."""
+    parser = build_parser(suppress_defaults)
+    parser.prog = "python -m minihil.learner"
+    parser.description = ("HIL-SERL's learner process (Section 3.2): serves actors (python -m minihil.actor) over "
+                          "minihil.transport. A --run folder that holds a run is continued from its checkpoint (then "
+                          "only --steps, --eval-trials, --log-every, --checkpoint-every and --gif may be given).")
+    keep = {} if not suppress_defaults else {"default": argparse.SUPPRESS}
+    parser.add_argument("--listen", help=f"HOST:PORT to listen on (default: 127.0.0.1:{DEFAULT_PORT})",
+                        **(keep or {"default": f"127.0.0.1:{DEFAULT_PORT}"}))
+    parser.add_argument("--run", required=True, help="the run folder (a new one, or one to continue)")
+    parser.add_argument("--authkey-file", help=f"a file (chmod 600) holding the shared key; else "
+                        f"${transport.AUTHKEY_ENV}; needed for a non-loopback address", **keep)
+    return parser
+
+
 def learner_main(argv=None) -> int:
     """``python -m minihil.learner``: the learner role (see the module docstring)."""
-    parser = argparse.ArgumentParser(
-        prog="python -m minihil.learner", description="HIL-SERL's learner process (Section 3.2): serves actors "
-        "over minihil.transport. Every other flag is a python -m minihil.train setting (see its --help); a --run "
-        "folder that holds a run is continued from its checkpoint (then only --steps, --eval-trials, --log-every, "
-        "--checkpoint-every and --gif may be given).")
-    parser.add_argument("--listen", default=f"127.0.0.1:{DEFAULT_PORT}", help="HOST:PORT to listen on (default: %(default)s)")
-    parser.add_argument("--run", required=True, help="the run folder (a new one, or one to continue)")
-    parser.add_argument("--authkey-file", help=f"a file (chmod 600) holding the shared key; else ${transport.AUTHKEY_ENV}; "
-                        "needed for a non-loopback address")
-    own, rest = parser.parse_known_args(argv)
+    values = vars(learner_parser().parse_args(argv))
+    given = set(vars(learner_parser(suppress_defaults=True).parse_args(argv))) - set(OWN_FLAGS)
+    own = argparse.Namespace(**{k: values.pop(k) for k in OWN_FLAGS})
+    rest = [a for a in (sys.argv[1:] if argv is None else argv)]  # (config.json's command line)
 
     def body():
         address = parse_address(own.listen, "--listen")
         authkey = transport.load_authkey(own.authkey_file)
         transport.check_address(address, authkey)
-        cfg, given = parse_args(rest)
+        cfg = TrainConfig(**values)
         if given & {"out", "resume"}:
             raise ValueError("give the run folder with --run DIR, not --out or --resume")
         if os.path.isfile(os.path.join(own.run, runfolder.CONFIG)) and not cfg.overwrite:

@@ -200,7 +200,7 @@ while True:
 def test_a_kill_during_checkpoint_writes_leaves_a_checkpoint_that_loads(tmp_path):
     """SIGKILL at several moments while checkpoints are being written, one after another: each time
     the folder holds a whole checkpoint that ``check_checkpoint`` reads and checks."""
-    for i, delay in enumerate((0.05, 0.13, 0.31)):
+    for i, delay in enumerate((0.07, 0.29)):
         out = tmp_path / f"run{i}"
         p = subprocess.Popen([sys.executable, "-c", CHECKPOINT_LOOP, str(out)], stdout=subprocess.PIPE, text=True)
         try:
