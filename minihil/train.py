@@ -69,6 +69,9 @@ def train(cfg: TrainConfig, argv=None) -> dict:
 
 
 def main(argv=None) -> int:
+    if any(a == "--ray" or a.startswith("--ray=") for a in (sys.argv[1:] if argv is None else argv)):
+        from minihil import ray_cluster  # many machines, on Ray (optional extra: pip install -e '.[ray]')
+        return ray_cluster.main(argv)
     cfg, given = parse_args(argv)
 
     def body():
