@@ -57,7 +57,7 @@ def counters(run_dir: str) -> dict:
 
 def throughput(n_actors: int, steps: int, utd: float, learning_starts: int, folder: str) -> dict:
     """Transitions/s and updates/s at the learner between its first and last checkpoint."""
-    run_dir, port = os.path.join(folder, f"n{n_actors}-utd{utd}"), free_port()
+    run_dir, port = os.path.join(folder, f"n{n_actors}-utd{utd}-starts{learning_starts}"), free_port()
     env = dict(os.environ, MINIHIL_AUTHKEY=secrets.token_hex(32), OPENBLAS_NUM_THREADS="1")
     flags = STATE + ["--steps", str(steps), "--utd", str(utd), "--learning-starts", str(learning_starts),
                      "--checkpoint-every", str(steps // 5), "--log-every", str(steps // 5)]
@@ -115,12 +115,14 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="bench_processes.jsonl", help="JSON lines appended here")
     parser.add_argument("--keep", action="store_true", help="keep the run folders")
+    parser.add_argument("--only-updates", action="store_true", help="throughput: only the pass with updates")
     args = parser.parse_args(argv)
     folder = tempfile.mkdtemp(prefix="bench_processes-")
     try:
         if args.what == "throughput":
             steps = args.steps or 3000
-            for utd, starts in ((0.5, 10 * steps), (0.5, 100)):
+            passes = ((0.5, 10 * steps), (0.5, 100)) if not args.only_updates else ((0.5, 100),)
+            for utd, starts in passes:
                 for n in (1, 2, 4):
                     before = load()
                     r = throughput(n, steps, utd, starts, folder)
