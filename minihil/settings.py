@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from minihil import cli, runfolder
 
-DESCRIPTION = "``python -m minihil.train``: HIL-SERL's training loop (Sections 3.1-3.4, Fig. 2), in one process."
+DESCRIPTION = "``python -m minihil.train``: HIL-SERL's training loop (Sections 3.1-3.4, Fig. 2), in one process (or, with --processes, a learner and actor processes)."
 
 # "Total number of RL transitions" in the HIL-SERL appendix tables ("Policy training details for
 # the object flipping task" / "... for the RAM insertion task"): the online budget per task.
@@ -87,7 +87,7 @@ class TrainConfig:
     eval_trials: int = cli.field(100, low=0, high=100_000)
     """evaluation episodes after training, on seeds never used in training (0: no evaluation; a later --resume RUN --eval-trials N evaluates the finished run)"""
     utd: typing.Optional[float] = cli.field(None, low=0, low_open=True, high=100)
-    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional. Default 0.5 (--preset laptop); --preset paper: 1.0 with state, 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
+    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional; with --processes a cap (at most that many). Default 0.5 (--preset laptop); --preset paper: 1.0 with state, 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
     learning_starts: int = cli.field(100, low=0)
     """online transitions before the first update"""
     random_steps: int = cli.field(0, low=0)
@@ -134,6 +134,12 @@ class TrainConfig:
     """grasp critic: epsilon-greedy rate of the gripper action at the first step, decaying linearly to min(0.01, this) over 10000 actor steps. Default 0: the plain argmax, as the official HIL-SERL code acts (exploration of the gripper comes from demos and interventions); a random "open" during a carry drops the part (at 0.1, two carries in three of 30 steps would)"""
     grasp_penalty: float = -0.02
     """grasp critic: reward added (to its own reward only) on every step whose gripper command changed the gripper's state"""
+    processes: bool = False
+    """run the learner and --actors actor processes (Section 3.2, Fig. 2), spawned and supervised by this command, talking over minihil.transport on 127.0.0.1: the actors step their envs while the learner updates, and --utd caps the learner (see --actor-lead). Default: actor and learner take turns in one process (repeatable from the seed, easy to step through in a debugger)"""
+    actors: int = cli.field(1, low=1, high=64)
+    """--processes: how many actor processes feed the learner"""
+    actor_lead: int = cli.field(30, low=1)
+    """--processes: transitions an actor may collect beyond what the learner has taken in; the learner takes a batch in only once it has made the updates --utd allows for the earlier ones, so a run keeps --utd updates per transition while actor and learner work at the same time (a large value: the actors never wait, and the learner falls behind --utd)"""
 
 
 # ----------------------------------------------------------------------------------------------
