@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from minihil import cli, nn, vision
+from minihil import cli, nn, progress, vision
 
 # The learned reward itself (model, files, env wrapper) lives in minihil.reward (layer 1); its names
 # are re-exported here so that ``classifier.load_classifier`` etc. keep working.
@@ -132,7 +132,15 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
         labels.append(bool(info["success"]))
         episodes.append(ep)
 
-    ep = 0
+    ep, shown = 0, time.time()
+
+    def show_progress():  # a line every few seconds, so that a long collection is never silent
+        nonlocal shown
+        if log and time.time() - shown >= progress.EVERY_S:
+            shown = time.time()
+            log(f"  collecting: {ep} episodes so far, {int(sum(labels))} positive and "
+                f"{len(labels) - int(sum(labels))} negative frames")
+
     while (sum(labels) < positives or len(labels) - sum(labels) < expert_negatives) and ep < max_episodes:
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)))
         expert.reset()
@@ -149,6 +157,7 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
             if truncated or held >= hold_steps or (terminated and not info["success"]):
                 break
         ep += 1
+        show_progress()
     n_expert_frames = len(labels)
     n_wander = negatives - expert_negatives
     # Three times the frames needed, of which a random third is kept: more episodes (start states
@@ -162,6 +171,7 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
             if terminated or truncated:
                 break
         ep += 1
+        show_progress()
     env.close()
     labels, episodes = np.asarray(labels), np.asarray(episodes)
     from_expert = np.arange(len(labels)) < n_expert_frames

@@ -145,7 +145,7 @@ t = time.perf_counter()
 data = classifier.collect("flip", ("wrist",), n_pos, n_neg, rng, backbone, noise=0.15, wander=0.0, log=print)
 train, held = classifier.holdout_split(data, 0.2, rng)  # whole episodes, with and without success
 clf = reward.RewardClassifier(("wrist",), rng, backbone=backbone)
-losses = classifier.train_classifier(clf, train, steps=steps, batch_size=64, lr=3e-4, rng=rng)
+losses = classifier.train_classifier(clf, train, steps=steps, batch_size=64, lr=3e-4, rng=rng, log=print)
 print(f"trained in {time.perf_counter() - t:.0f} s; loss {np.mean(losses[:10]):.3f} -> {np.mean(losses[-10:]):.3f}")
 
 c = classifier.confusion(clf, held)
