@@ -248,7 +248,7 @@ if QUICK:  # seconds: tiny networks, a few hundred steps, 2 evaluation episodes
 else:      # 2-5 minutes on 2 cores with train's default (--preset laptop: 2 critics of 256x256, 0.5 updates per transition)
     args = ["--steps", "3000", "--eval-trials", "20", "--log-every", "500"]
 cmd = [sys.executable, "-m", "minihil.train", "--task", "insert", "--obs", "state", "--seed", "0",
-       "--out", run_dir, *args]
+       "--out", run_dir, "--overwrite", *args]  # --overwrite: a rerun replaces the tutorial's own run
 print(" ".join(cmd[1:]), flush=True)
 # The run prints its own progress lines (with an ETA) as it goes; nothing is captured here.
 result = subprocess.run(cmd)

@@ -192,7 +192,7 @@ if QUICK:
     print("MINIHIL_QUICK=1: skipping the pixel training run")
 else:
     cmd = [sys.executable, "-m", "minihil.train", "--task", "flip", "--obs", "pixels", "--steps", "2000",
-           "--eval-trials", "20", "--out", os.path.join(OUT, "04_pixels_run")]
+           "--eval-trials", "20", "--out", os.path.join(OUT, "04_pixels_run"), "--overwrite"]
     print("running:", " ".join(cmd[1:]), flush=True)
     result = subprocess.run(cmd)  # its progress lines (with an ETA) appear as it goes
     if result.returncode != 0:

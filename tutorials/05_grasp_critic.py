@@ -164,7 +164,7 @@ run_dir = os.path.join(OUT, "pick_insert_run")
 cmd = [sys.executable, "-m", "minihil.train", "--task", "pick_insert", "--obs", "state", "--steps", str(steps),
        "--demos", "2" if QUICK else "20", "--num-qs", "2", "--hidden", "32" if QUICK else "256",
        "--batch-size", "32" if QUICK else "256", "--eval-trials", "2" if QUICK else "20",
-       "--learning-starts", "50", "--no-gif", "--out", run_dir]
+       "--learning-starts", "50", "--no-gif", "--out", run_dir, "--overwrite"]
 print("$", " ".join(cmd[1:]))
 subprocess.run(cmd, check=True)
 with open(os.path.join(run_dir, "config.json")) as f:
