@@ -45,7 +45,7 @@ rng = np.random.default_rng(0)  # the only source of randomness in this tutorial
 # %%
 size = dict(task="insert", obs="state", steps=200 if QUICK else 300, eval_trials=5 if QUICK else 10,
             demos=5 if QUICK else 20, bc_demos=10 if QUICK else 20, hidden=32 if QUICK else 64, batch_size=32,
-            bc_steps=100 if QUICK else 300, retrain_every=5, checkpoints=3, out=os.path.join(OUT, "table"))
+            bc_steps=100 if QUICK else 300, retrain_every=5, checkpoints=3, out=os.path.join(OUT, "table-quick" if QUICK else "table"))
 cfg = experiments.TableConfig(**size)
 for cell in ("hilserl", "no_itv", "no_demo_no_itv", "bc"):
     t = experiments.cell_train_config(experiments.resolve(cfg), cell, seed=0)
