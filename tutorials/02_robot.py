@@ -14,7 +14,7 @@
 # We look at each, then watch the scripted expert do one episode of each task (`flip`: toss an
 # object over in a pan; `insert`: a RAM-stick-like peg into a slot with 1 mm clearance) and save
 # GIFs. The code is in `minihil/controller.py` (+ `controller.c`), `minihil/se3.py`,
-# `minihil/env.py` and `minihil/human.py`.
+# `minihil/env.py` and `minihil/human.py`. It takes a few seconds (2 s, 16 Dec 2026, 2 cores).
 
 # %%
 import os

@@ -17,7 +17,8 @@
 # 6. a short training run with `python -m minihil.train`, and its learning curves.
 #
 # The code is in `minihil/rlpd.py`, `minihil/buffers.py` and `minihil/hil.py`. Run this file as a
-# plain script or cell by cell; MINIHIL_QUICK=1 shrinks the training run to a few seconds.
+# plain script or cell by cell. It takes about a minute on a 2-core laptop (41 s, 16 Dec 2026, at
+# load 1; several times that on a busy machine); MINIHIL_QUICK=1 shrinks the run to a few seconds.
 
 # %%
 import csv

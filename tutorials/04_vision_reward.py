@@ -17,7 +17,9 @@
 # (`python -m minihil.pretrain`; the weights ship in `minihil/weights/`). This tutorial shows what
 # the backbone sees, the random-crop augmentation, and trains a reward classifier.
 #
-# Set `MINIHIL_QUICK=1` for a one-minute run; images go to `MINIHIL_TUTORIAL_OUT`.
+# It takes about 3 minutes on a 2-core laptop (154 s, 16 Dec 2026, at load 1), most of it the
+# short pixel run of section 5. Set `MINIHIL_QUICK=1` for a run of a few seconds (no pixel run);
+# images go to `MINIHIL_TUTORIAL_OUT`.
 
 # %%
 import os

@@ -15,7 +15,8 @@
 # 5. one update of the combined agent, and a short run on `pick_insert`.
 #
 # The code is in `minihil/dqn.py` (the equations and the agent) and `minihil/pick_insert.py` (the
-# gripper and the task). MINIHIL_QUICK=1 shrinks the run to a few seconds.
+# gripper and the task). It takes about a minute on a 2-core laptop (65 s, 16 Dec 2026, at load 1);
+# MINIHIL_QUICK=1 shrinks the run to a few seconds.
 
 # %%
 import json

@@ -17,7 +17,8 @@
 # 5. draws one analysis figure (the funnel) and asks what it shows.
 #
 # The code is in `minihil/experiments.py`, `minihil/hgdagger.py`, `minihil/analysis.py` and
-# `minihil/plot.py`. MINIHIL_QUICK=1 shrinks everything to well under a minute.
+# `minihil/plot.py`. It takes about 15 seconds on a 2-core laptop (13 s, 16 Dec 2026, at load 1);
+# MINIHIL_QUICK=1 shrinks everything further.
 
 # %%
 import json

@@ -19,7 +19,8 @@
 #
 # The code is in `minihil/transport.py` (the wire), `minihil/roles.py` (the two roles) and
 # `minihil/processes.py` (`python -m minihil.train --processes`, which starts and watches both).
-# MINIHIL_QUICK=1 shrinks the run to well under a minute.
+# It takes under a minute on a 2-core laptop (44 s, 16 Dec 2026, at load 1); MINIHIL_QUICK=1
+# shrinks the run to a few seconds.
 
 # %%
 import os
