@@ -65,13 +65,15 @@ def probe(env, act, episodes, seed=0, reset_expert=None):
             "mean_cycle_time_s": float(np.mean(lengths) * env.dt) if lengths else None}
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def probe_command(argv, task: str, script: str, probe_fn, doc: str) -> int:
+    """The command line of a robustness probe (this file's for pick_insert, bench_handover.py's for
+    handover): a run folder's policy or the scripted expert, ``probe_fn`` over N episodes, JSON out."""
+    parser = argparse.ArgumentParser(description=doc.split("\n")[0])
     who = parser.add_mutually_exclusive_group(required=True)
-    who.add_argument("--run", help="a pick_insert training run folder (minihil.train --out)")
+    who.add_argument("--run", help=f"a {task} training run folder (minihil.train --out)")
     who.add_argument("--expert", action="store_true", help="probe the scripted expert instead")
     parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance times")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance times (and the expert)")
     parser.add_argument("--out", default="", help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -79,26 +81,30 @@ def main(argv=None):
     reset_expert = None
     if args.expert:
         from minihil import human
-        env = E.make("pick_insert")
-        expert = human.make_expert("pick_insert", rng=np.random.default_rng(args.seed))
+        env = E.make(task)
+        expert = human.make_expert(task, rng=np.random.default_rng(args.seed))
         act, reset_expert = (lambda obs: expert.act(env, obs)), expert.reset
         who_ = "scripted expert (default skill)"
     else:
         from minihil import train
         act, cfg = train.load_policy(args.run)
-        if cfg.task != "pick_insert":
-            parser.error(f"--run {args.run} is a {cfg.task} run; the probe needs pick_insert")
+        if cfg.task != task:
+            parser.error(f"--run {args.run} is a {cfg.task} run; the probe needs {task}")
         env = train.make_env(cfg, evaluation=True)
         who_ = f"policy of {args.run}"
-    result = probe(env, act, args.episodes, args.seed, reset_expert)
-    result.update(who=who_, command=" ".join(["python", "benchmarks/bench_grasp.py", *(argv or sys.argv[1:])]),
-                  date_utc=f"{datetime.datetime.utcnow():%Y-%m-%d %H:%M}",
+    result = probe_fn(env, act, args.episodes, args.seed, reset_expert)
+    result.update(who=who_, command=" ".join(["python", script, *(argv or sys.argv[1:])]),
+                  date_utc=f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M}",
                   load_average=os.getloadavg()[0])
     print(json.dumps(result, indent=1))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)
     return 0
+
+
+def main(argv=None):
+    return probe_command(argv, "pick_insert", "benchmarks/bench_grasp.py", probe, __doc__)
 
 
 if __name__ == "__main__":

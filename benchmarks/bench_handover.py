@@ -17,9 +17,6 @@ saves (``--out``, JSON): ``success_undisturbed``, ``success_disturbed`` (fractio
 ``disturbed_episodes`` (the handover began at all), ``regrasped`` (count), ``mean_cycle_time_s``
 (undisturbed successes), the command, date and load.
 """
-import argparse
-import datetime
-import json
 import os
 import sys
 
@@ -79,39 +76,8 @@ def probe(env, act, episodes, seed=0, reset_expert=None):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    who = parser.add_mutually_exclusive_group(required=True)
-    who.add_argument("--run", help="a handover training run folder (minihil.train --out)")
-    who.add_argument("--expert", action="store_true", help="probe the scripted expert instead")
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=0, help="seed of the disturbance times (and the expert)")
-    parser.add_argument("--out", default="", help="also write the figures to this JSON file")
-    args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes must be >= 1, got {args.episodes}")
-    reset_expert = None
-    if args.expert:
-        from minihil import human
-        env = E.make("handover")
-        expert = human.make_expert("handover", rng=np.random.default_rng(args.seed))
-        act, reset_expert = (lambda obs: expert.act(env, obs)), expert.reset
-        who_ = "scripted expert (default skill)"
-    else:
-        from minihil import train
-        act, cfg = train.load_policy(args.run)
-        if cfg.task != "handover":
-            parser.error(f"--run {args.run} is a {cfg.task} run; the probe needs handover")
-        env = train.make_env(cfg, evaluation=True)
-        who_ = f"policy of {args.run}"
-    result = probe(env, act, args.episodes, args.seed, reset_expert)
-    result.update(who=who_, command=" ".join(["python", "benchmarks/bench_handover.py", *(argv or sys.argv[1:])]),
-                  date_utc=f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M}",
-                  load_average=os.getloadavg()[0])
-    print(json.dumps(result, indent=1))
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
-    return 0
+    from bench_grasp import probe_command  # (the same command line as pick_insert's probe)
+    return probe_command(argv, "handover", "benchmarks/bench_handover.py", probe, __doc__)
 
 
 if __name__ == "__main__":
