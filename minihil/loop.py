@@ -171,6 +171,21 @@ def start(run: Run, point: dict | None) -> None:
         checkpoint(run)
 
 
+def record(run, message: dict, stats: dict, n_updates: int, n: int, steps: int, next_row: int) -> tuple:
+    """Log one message's episodes and the updates made for its ``n`` transitions; write a
+    learner.csv row once ``steps`` passes ``next_row`` (or the budget). Returns (row written,
+    the next row's step). The one bookkeeping of every loop (this one and ``ray_roles``')."""
+    run.learner_log.add(stats if n_updates else {}, n_updates, n)
+    for success, length, itv in zip(message["episode/success"], message["episode/length"],
+                                    message["episode/intervened_steps"]):
+        run.log.add(steps, bool(success), int(length), int(itv))
+    row_due = steps >= next_row or steps >= run.cfg.steps
+    if row_due:
+        run.learner_log.row(steps, run.learner.updates)
+        next_row = (steps // run.cfg.log_every + 1) * run.cfg.log_every
+    return row_due, next_row
+
+
 def learn(run: Run) -> None:
     """The loop of Fig. 2 until ``cfg.steps`` online transitions: actor -> learner -> actor."""
     from minihil.progress import Ticker
@@ -205,14 +220,7 @@ def learn(run: Run) -> None:
             actor.load_params(run.snapshot)  # learner -> actor: the only way weights travel
             counters["last_sync"] = actor.steps
         # ------------------------------------------------------------------------------------
-        run.learner_log.add(stats if n_updates else {}, n_updates, n)
-        for success, length, itv in zip(message["episode/success"], message["episode/length"],
-                                        message["episode/intervened_steps"]):
-            run.log.add(actor.steps, bool(success), int(length), int(itv))
-        row_due = actor.steps >= next_row or actor.steps >= cfg.steps
-        if row_due:
-            run.learner_log.row(actor.steps, learner.updates)
-            next_row = (actor.steps // cfg.log_every + 1) * cfg.log_every
+        row_due, next_row = record(run, message, stats, n_updates, n, actor.steps, next_row)
         if actor.at_episode_boundary and actor.steps >= counters["next_checkpoint"]:
             run.log.write()
             counters["next_checkpoint"] = actor.steps + cfg.checkpoint_every

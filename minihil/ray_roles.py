@@ -352,14 +352,7 @@ class LearnerRole:
                     synced_at = learner.updates
                 counters["last_sync"] = total.steps
             # ------------------------------------------------------------------------------------
-            run.learner_log.add(stats if n_updates else {}, n_updates, n)
-            for success, length, itv in zip(message["episode/success"], message["episode/length"],
-                                            message["episode/intervened_steps"]):
-                run.log.add(total.steps, bool(success), int(length), int(itv))
-            row_due = total.steps >= next_row or total.steps >= cfg.steps
-            if row_due:
-                run.learner_log.row(total.steps, learner.updates)
-                next_row = (total.steps // cfg.log_every + 1) * cfg.log_every
+            row_due, next_row = loop.record(run, message, stats, n_updates, n, total.steps, next_row)
             if total.steps >= counters["next_checkpoint"]:  # (no episode boundary: actors are mid-episode)
                 run.log.write()
                 counters["next_checkpoint"] = total.steps + cfg.checkpoint_every
