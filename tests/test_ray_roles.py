@@ -245,6 +245,11 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
     ray.kill(actors[0], no_restart=True)
     with pytest.raises(ray.exceptions.RayActorError):
         _get(ray, refs[0])
+    # a push the actor sent just before the kill may still be on its way to the learner's threads
+    # (CI saw one land: 232 -> 237): let it land, while the survivor goes on, before counting
+    settle = taken()
+    time.sleep(1.0)
+    wait_for(lambda t: t["actor-1"] >= settle["actor-1"] + 20, "the learner stopped taking batches after a kill")
     before = taken()
     wait_for(lambda t: t["actor-1"] >= before["actor-1"] + 100, "the learner stopped taking batches after a kill")
     assert taken()["actor-0"] == before["actor-0"]
