@@ -156,3 +156,48 @@ def test_the_chamfer_guides_an_off_axis_part_into_the_slot(env, monkeypatch):
     assert plain.model.ngeom < env.model.ngeom           # the chamfer bars are gone
     before, after = _press_off_axis(plain, 0.0025)
     assert abs(before[1] - 0.0025) < 5e-4 and after[2] > P.SLOT_DEPTH - 0.002, after
+
+
+def _drop_at_the_mouth(env, dx, dy):
+    """Set the part upright 1 mm above the hole's top, (dx, dy) m off its axis, out of the hand
+    (the gripper open, far away), and let it fall with the arm still. -> the step count, the last
+    step's (reward, terminated, truncated, info)."""
+    import mujoco
+    env.reset(seed=0)
+    a, v = env._part_qpos, env._part_dof
+    env.data.qpos[a:a + 3] = env.data.site_xpos[env._slot_bottom] + np.array(
+        [dx, dy, P.SLOT_DEPTH + 0.001 + P.PART_HALF[2]])
+    env.data.qpos[a + 3:a + 7] = [1, 0, 0, 0]
+    env.data.qvel[v:v + 6] = 0.0
+    mujoco.mj_forward(env.model, env.data)
+    for t in range(1, 61):
+        _, reward, term, trunc, info = env.step(np.zeros(7))
+        if term or trunc:
+            return t, (reward, term, trunc, info)
+    return t, (reward, term, trunc, info)
+
+
+def test_a_part_dropped_off_axis_wedges_and_ends_the_episode_as_a_failure(env):
+    """Released 5 mm off the axis at the hole's mouth (what the seed-1 and seed-2 policies did),
+    the part tips in and jams; LOST_STEPS steps later the episode ends: terminated, not
+    truncated, no reward, info["dropped"]. On the axis, the same drop seats it: a success."""
+    steps, (reward, term, trunc, info) = _drop_at_the_mouth(env, 0.005, 0.0)
+    assert term and not trunc and info["dropped"] and not info["success"] and reward == 0.0
+    assert env.part_tilt() > P.LOST_TILT and env.part_in_slot()[2] > P.SEAT_TOL
+    assert P.LOST_STEPS <= steps <= P.LOST_STEPS + 15, steps   # the grace, then the end
+    steps, (reward, term, trunc, info) = _drop_at_the_mouth(env, 0.0, 0.0)
+    assert term and info["success"] and not info["dropped"] and reward == 1.0
+
+
+def test_a_part_in_the_hand_is_never_lost(env, monkeypatch):
+    """With every tilt counting as lost, a pinched part at rest still is not (a pad touches it);
+    let go over the table, it is lost once it rests there."""
+    monkeypatch.setattr(P, "LOST_TILT", -1.0)
+    _grasp(env, seed=2)
+    for _ in range(5):
+        env.step(np.r_[np.zeros(6), 1.0])
+    assert env.expert_state()["pads_touching"] == 2 and not env.part_lost()
+    env.step(np.r_[np.zeros(6), -1.0])
+    for _ in range(15):
+        _, _, term, _, info = env.step(np.r_[0.0, 0.0, -0.5, 0.0, 0.0, 0.0, 0.0])   # tcp z points down: up
+    assert env.expert_state()["pads_touching"] == 0 and env.part_lost()
