@@ -169,8 +169,7 @@ class ClassifierRewardEnv:
     """Wraps an env so that its reward is the classifier's, as in HIL-SERL training.
 
     ``step`` returns reward = ``clf.reward(next_obs)`` (0.0 or 1.0); a classifier reward of 1 ends
-    the episode (terminated), as does the env's own failure termination (flip: the object fell;
-    pick_insert: the part lost, wedged or fallen over;
+    the episode (terminated), as does the env's own failure termination (flip: the object fell,
     ``info["dropped"]``); the env's ground-truth success no longer ends it. ``truncated`` comes
     at ``max_steps``. ``info["success"]`` stays the simulator's ground truth (for metrics and
     evaluation only), ``info["env_reward"]`` the env's reward, ``info["classifier_p"]`` the
