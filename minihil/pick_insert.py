@@ -25,8 +25,7 @@ insert's); pixel mode: ``wrist`` and ``side`` cameras.
 The task: a 30 x 16 x 40 mm part stands on the table at a random pose (+-2 cm in x and y,
 +-10 deg in yaw: the paper's table), 10 cm from a slot 15 mm deep with 1.5 mm clearance per
 side and a 2 mm 45-deg lead-in chamfer round its top edge (``SLOT_CHAMFER``). Grasp, carry, insert, release. Success: the part's bottom within 3 mm of the slot bottom,
-inside the opening, AND the gripper open (and off the part). A part lost out of the hand (wedged
-across the hole, or fallen over: ``part_lost``) for 3 s ends the episode as a failure. A poor grasp is a real failure
+inside the opening, AND the gripper open (and off the part). A poor grasp is a real failure
 mode here, and it is recoverable: the fingertips (the tcp) cannot go below the slot block's top,
 so a part gripped with less than 15 mm of it below the fingertips stops short of the bottom (the
 expert's low grasp leaves 6 mm: 9 mm short). Released there, the part slides home by its own
@@ -64,20 +63,6 @@ GRIP_FORCE = 10.0                    # N per finger at most (the actuator's forc
 GRIP_KP = 3000.0                     # N/m of the fingers' position servo (saturates at GRIP_FORCE)
 IMPRATIO = 100.0                     # friction-to-normal impedance ratio (see build_model)
 SEAT_TOL = 0.003                     # success: part bottom within 3 mm of the slot bottom
-# A lost part ends the episode as a failure (terminated, mask 0; info["dropped"], as flip's object
-# that fell off the pan): out of the hand (no pad touching it), at rest and tilted more than
-# LOST_TILT from upright for LOST_STEPS steps in a row. That is a part wedged across the hole
-# (released at the mouth 2-5 mm off the axis, it tips in and jams at 25-40 deg) or lying on its
-# side. Why: the scripted expert got none of these back (0 of 13 wedged or fallen parts left by the
-# trained policies of seeds 1 and 2, within 120 more steps; 2026-12-16 10:15 UTC) and the policies
-# spent the rest of the episode closing on air; under the time limit those ~100 steps bootstrap, so
-# the critics learnt only many updates later that releasing at the mouth leads nowhere. The grace
-# of LOST_STEPS: the seed-1 policy once freed a part wedged at 25 deg by nudging it with a finger,
-# 21 steps after it jammed, and it then slid home.
-LOST_TILT = np.deg2rad(20.0)         # rad from upright
-LOST_SPEED = 0.01                    # m/s and LOST_SPIN rad/s: at rest (a released part tips
-LOST_SPIN = 0.2                      #   through LOST_TILT on its way in and seats in the same step)
-LOST_STEPS = 30                      # env steps (3 s) lost in a row before the episode ends
 # Safety box of the tcp reference: over the table between the part's range and the slot.
 BOX_LO = (0.45, -0.09, 0.004)
 BOX_HI = (0.55, 0.09, 0.12)
@@ -192,7 +177,6 @@ class PickInsertEnv(E.Env):
         self.action_space = E.Box((7,), np.float32, -1.0, 1.0)   # twist (6) + gripper command (1)
         self._part = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "part")
         self._part_qpos = m.jnt_qposadr[m.body_jntadr[self._part]]
-        self._part_dof = m.jnt_dofadr[m.body_jntadr[self._part]]       # 3 linear, then 3 angular
         self._part_bottom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "part_bottom")
         self._fingers_qpos = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"finger_{s}")]
                               for s in ("l", "r")]
@@ -202,7 +186,6 @@ class PickInsertEnv(E.Env):
         self._box_lo, self._box_hi = np.array(BOX_LO), np.array(BOX_HI)
         self.closed = False
         self._changed, self._command = False, 1
-        self._lost_steps = 0
         self.observation_space = self._make_observation_space()
 
     def _build_model(self, task):
@@ -255,7 +238,6 @@ class PickInsertEnv(E.Env):
         d.qvel[:] = 0.0
         self.set_gripper(False)
         self._changed, self._command = False, 1
-        self._lost_steps = 0
         mujoco.mj_kinematics(m, d)
         self._ref_pos, R_ref = self.tcp_pose_world()
         self._ref_quat = E._quat(R_ref)
@@ -274,22 +256,14 @@ class PickInsertEnv(E.Env):
         self._changed = self.closed != was   # a "close" on a closed gripper changes nothing
 
     def step(self, action):
-        """insert's step; ``info["dropped"]``: the part has been lost (``part_lost``) for
-        LOST_STEPS steps in a row, which ends the episode as a true failure (terminated, not
-        truncated)."""
         obs, reward, terminated, truncated, info = super().step(action)
         info["gripper_changed"] = bool(self._changed)
         info["gripper_command"] = int(self._command)
-        self._lost_steps = self._lost_steps + 1 if not info["success"] and self.part_lost() else 0
-        info["dropped"] = self._lost_steps >= LOST_STEPS
-        if info["dropped"]:
-            terminated, truncated = True, False
         return obs, reward, terminated, truncated, info
 
     def reset(self, seed=None):
         obs, info = super().reset(seed)
         info["gripper_changed"], info["gripper_command"] = False, 1
-        info["dropped"] = False
         return obs, info
 
     # -- observations, success -------------------------------------------------------------------
@@ -316,18 +290,6 @@ class PickInsertEnv(E.Env):
         released = (not self.closed and self.gripper_opening() > 2 * PART_HALF[1] + 0.004
                     and not self.part_contacts())
         return bool(inserted and released)
-
-    def part_tilt(self):
-        """Angle of the part's long (z) axis from the vertical, rad in [0, pi/2] (the box is
-        symmetric, so upside down counts as upright)."""
-        return float(np.arccos(min(1.0, abs(self.data.xmat[self._part][8]))))
-
-    def part_lost(self):
-        """True when the part is out of the hand, at rest and tilted more than LOST_TILT: wedged
-        across the hole or fallen over (see LOST_TILT)."""
-        v = self.data.qvel[self._part_dof:self._part_dof + 6]
-        return bool(self.part_tilt() > LOST_TILT and np.linalg.norm(v[:3]) < LOST_SPEED
-                    and np.linalg.norm(v[3:]) < LOST_SPIN and not self.part_contacts())
 
     def expert_state(self):
         """insert's privileged state plus the part: its pose in the tcp frame, its bottom relative
