@@ -92,8 +92,9 @@ ffibuilder.set_source(
 KERNELS_CDEF = """
 void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
                            const float* gamma, const float* beta, float eps, int act, float* xhat,
-                           float* rstd, float* z);
+                           float* rstd, float* z, const float* head_w, float* head_out);
 void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const float* g,
+                            const float* head_g, const float* head_w, float* dhead_w,
                             const float* y, const float* xhat, const float* rstd,
                             const float* gamma, float* dx, float* dgamma, float* dbeta,
                             float* dbias);

@@ -75,7 +75,7 @@ def _unbroadcast(g, shape):
 class Tensor:
     """An array (``.data``, float32 unless given float64) and, after backward, its ``.grad``."""
 
-    __slots__ = ("data", "grad", "requires_grad", "_parents", "_backward", "_owned", "name")
+    __slots__ = ("data", "grad", "requires_grad", "_parents", "_backward", "_owned", "name", "_parts")
     __array_priority__ = 1000  # so that ndarray + Tensor calls Tensor.__radd__
 
     def __init__(self, data, requires_grad=False, name=None):
@@ -86,6 +86,7 @@ class Tensor:
         self._backward = None
         self._owned = False  # True when self.grad is an array this tensor may add into in place
         self.name = name
+        self._parts = None  # set by concat on the last axis: (tensors, edges, needs), see concat
 
     @classmethod
     def _make(cls, data, parents, backward):
@@ -93,7 +94,7 @@ class Tensor:
         out = Tensor.__new__(Tensor)
         if not isinstance(data, np.ndarray):  # NumPy turns 0-d results into scalars
             data = np.asarray(data)
-        out.data, out.grad, out._owned, out.name = data, None, False, None
+        out.data, out.grad, out._owned, out.name, out._parts = data, None, False, None, None
         if any(p.requires_grad for p in parents) and _grad_enabled():
             # Which inputs get a gradient is decided here, when the graph is built (each op's
             # backward captured the same flags), even if requires_grad changes before backward().
@@ -535,7 +536,13 @@ def concat(tensors, axis=0):
                 sl = [slice(None)] * g.ndim
                 sl[axis] = slice(lo, hi)
                 t._accum(g[tuple(sl)])
-    return Tensor._make(data, tuple(tensors), backward)
+    out = Tensor._make(data, tuple(tensors), backward)
+    if out.requires_grad and axis % data.ndim == data.ndim - 1:
+        # For a layer that reads this concatenation as its input (fused.layer_norm_mlp): it can
+        # add into the parts that need a gradient directly, computing only their columns (the
+        # actor step needs dQ/d action, not dQ/d features).
+        out._parts = (tuple(tensors), tuple(int(e) for e in edges), tuple(needs))
+    return out
 
 
 def stack(tensors, axis=0):
@@ -763,7 +770,7 @@ def _layer_norm_forward(rows, bias, g3, b3, eps, activation, keep_xhat):
     def forward_rows(lo, hi):  # flat rows lo:hi of the (E * R) rows
         if use_c:
             kernels.lib().mh_layer_norm_forward(R, D, lo, hi, *map(kernels.ptr, (rows, bias, g3, b3)), eps,
-                                                _ACT_CODES[activation], *map(kernels.ptr, (xhat, rstd, y)))
+                                                _ACT_CODES[activation], *map(kernels.ptr, (xhat, rstd, y, None, None)))
             return  # the activation too
         else:  # the reference: whole members when E > 1, rows when E == 1
             m = slice(lo // R, hi // R) if E > 1 else slice(None)
@@ -796,7 +803,8 @@ def _layer_norm_backward(g, y, xhat, rstd, g3, activation, use_c, need_x, need_g
 
         def members(lo, hi):  # each thread owns whole members (it adds into their rows of dg, db)
             kernels.lib().mh_layer_norm_backward(
-                R, D, lo, hi, _ACT_CODES[activation], *map(kernels.ptr, (g, y, xhat, rstd, g3, dx, dg, db, dbias)))
+                R, D, lo, hi, _ACT_CODES[activation],
+                *map(kernels.ptr, (g, None, None, None, y, xhat, rstd, g3, dx, dg, db, dbias)))
         split_work(members, E, y.size)
         return dx, dg, db, dbias
     gz = _activation_grad(g, y, activation) if activation is not None else g

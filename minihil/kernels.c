@@ -19,11 +19,12 @@
 
 #include "kernels.h"
 
-/* Each loop is compiled twice, for AVX2 (8 floats per instruction) and for the baseline x86-64
-   (4), and the loader picks the version the processor runs (GCC's function multiversioning).
-   Both do the same operations in the same order: no fused multiply-add in ISO C mode. */
+/* Each loop is compiled three times, for AVX-512 (16 floats per instruction), AVX2 (8) and the
+   baseline x86-64 (4), and the loader picks the version the processor runs (GCC's function
+   multiversioning).
+   All do the same operations in the same order: no fused multiply-add in ISO C mode. */
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
-#define MH_CLONES __attribute__((target_clones("avx2", "default")))
+#define MH_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
 #else
 #define MH_CLONES
 #endif
@@ -69,15 +70,19 @@ MH_INLINE float mh_tanh(float x) {
 
 /* z = gamma * (x - mean) / sqrt(var + eps) + beta for the flat rows lo..hi-1 of (E * R) rows;
    flat row k belongs to member e = k / R.
-   x, z: (E, R, D); gamma, beta: (E, D); xhat: (E, R, D) or NULL (not stored: no backward);
-   rstd: (E, R) or NULL, 1 / sqrt(var + eps). z may not alias x.
+   x, z: (E, R, D); gamma, beta: (E, D); xhat: (E, R, D) or NULL (not stored: no backward), and
+   it may be x itself (each x[i] is read before xhat[i] is written); rstd: (E, R) or NULL,
+   1 / sqrt(var + eps). z may not alias x.
    bias: (E, D) or NULL: when given, x += bias first, in place (a linear layer's bias, so that
    x @ W + b and the LayerNorm after it are one pass over the rows).
-   act: then z = act(z): 0 none, 1 tanh (mh_tanh), 2 relu. */
+   act: then z = act(z): 0 none, 1 tanh (mh_tanh), 2 relu.
+   head_w: (E, D) or NULL: then also head_out[k] = sum_i z[k, i] * head_w[e, i], (E, R): a
+   1-unit linear layer on top (the critics' output layer, without its bias), computed while the
+   row is in cache instead of as E matrix-vector products. */
 MH_CLONES
 void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
                            const float* gamma, const float* beta, float eps, int act, float* xhat,
-                           float* rstd, float* z) {
+                           float* rstd, float* z, const float* head_w, float* head_out) {
     for (long k = lo; k < hi; k++) {
         const float* ge = gamma + (size_t)(k / R) * D;
         const float* be = beta + (size_t)(k / R) * D;
@@ -124,13 +129,24 @@ void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float
 #pragma omp simd
             for (int i = 0; i < D; i++) zr[i] = zr[i] > 0.0f ? zr[i] : 0.0f;
         }
+        if (head_w) {
+            const float* hw = head_w + (size_t)(k / R) * D;
+            float q = 0.0f;
+#pragma omp simd reduction(+:q)
+            for (int i = 0; i < D; i++) q += zr[i] * hw[i];
+            head_out[k] = q;
+        }
     }
 }
 
 /* The backward of LayerNorm followed by an activation y = act(z), for members e_lo..e_hi-1.
    act: 0 none, 1 tanh (y' = 1 - y^2), 2 relu (y' = [y > 0]).
    g, y, xhat: (E, R, D); rstd: (E, R); gamma: (E, D).
-   dx: (E, R, D) or NULL; written (not accumulated), may alias nothing else.
+   g may be NULL when head_g and head_w are given (and dx is): the gradient then comes from the
+   1-unit layer of mh_layer_norm_forward's head, g[e, r, i] = head_g[e, r] * head_w[e, i]
+   (head_g: (E, R), head_w: (E, D)), first written into dx's row; and dhead_w (E, D) or NULL
+   is accumulated: dhead_w[e, i] += sum_r head_g[e, r] * y[e, r, i], the head's weight gradient.
+   dx: (E, R, D) or NULL; written (not accumulated), may alias nothing else (g included).
    dgamma, dbeta: (E, D) or NULL; accumulated (+=), so start them at 0.
    dbias: (E, D) or NULL (only with dx); accumulated: the sum over rows of dx, the gradient of the
    bias that mh_layer_norm_forward added.
@@ -138,19 +154,32 @@ void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float
      dgamma += gz * xhat,  dbeta += gz,  dx = (gh - mean(gh) - xhat * mean(gh * xhat)) * rstd. */
 MH_CLONES
 void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const float* g,
+                            const float* head_g, const float* head_w, float* dhead_w,
                             const float* y, const float* xhat, const float* rstd,
                             const float* gamma, float* dx, float* dgamma, float* dbeta,
                             float* dbias) {
     for (int e = e_lo; e < e_hi; e++) {
         const float* ge = gamma + (size_t)e * D;
+        const float* hw = head_w ? head_w + (size_t)e * D : NULL;
         float* dge = dgamma ? dgamma + (size_t)e * D : NULL;
         float* dbe = dbeta ? dbeta + (size_t)e * D : NULL;
+        float* dhw = dhead_w ? dhead_w + (size_t)e * D : NULL;
         for (int r = 0; r < R; r++) {
             size_t row = ((size_t)e * R + r) * D;
-            const float* gr = g + row;
             const float* yr = y + row;
             const float* hr = xhat + row;
+            float* dr = dx ? dx + row : NULL;
+            const float* gr = g ? g + row : dr;
             float a = 0.0f, b = 0.0f;  /* sums of gh and of gh * xhat */
+            if (!g) {  /* the head's outer product, written into dx's row (read back below) */
+                const float hg = head_g[(size_t)e * R + r];
+#pragma omp simd
+                for (int i = 0; i < D; i++) dr[i] = hg * hw[i];
+                if (dhw) {
+#pragma omp simd
+                    for (int i = 0; i < D; i++) dhw[i] += hg * yr[i];
+                }
+            }
             if (dge) {
 #pragma omp simd
                 for (int i = 0; i < D; i++) {
@@ -161,13 +190,12 @@ void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const flo
                 }
             }
             if (!dx) continue;
-            float* dr = dx + row;
 #pragma omp simd reduction(+:a, b)
             for (int i = 0; i < D; i++) {
                 float gz = act == 1 ? gr[i] * (1.0f - yr[i] * yr[i])
                          : act == 2 ? (yr[i] > 0.0f ? gr[i] : 0.0f) : gr[i];
                 float gh = gz * ge[i];
-                dr[i] = gh;  /* kept for the second pass */
+                dr[i] = gh;  /* kept for the second pass (gr may be dr: read first) */
                 a += gh;
                 b += gh * hr[i];
             }

@@ -24,6 +24,7 @@ from minihil.autodiff import (  # noqa: F401
     log_softmax,
     matmul, max_pool2d, maximum, mean, minimum, mul, no_grad, power, relu, reshape, sigmoid,
     softplus, sqrt, square, stack, sub, sum_, tanh, transpose)
+from minihil.fused import layer_norm_mlp  # noqa: F401
 from minihil.optim import Adam, pack_parameters, polyak_update, split_work  # noqa: F401
 from minihil.npzfile import read_npz  # noqa: F401  (re-exported: every loader's checks)
 
@@ -240,17 +241,27 @@ class MLP(Module):
         return LayerNorm(h)
 
     fused = True
-    """Hidden layers as one linear_layer_norm node each (same math); False: the plain composition
-    Linear -> LayerNorm -> activation of three nodes (the reference the tests compare with)."""
+    """The whole MLP as one fused.layer_norm_mlp node (same math; LayerNorm MLPs with tanh or
+    relu); False: the plain composition Linear -> LayerNorm -> activation of three nodes per
+    hidden layer (the reference the tests compare with)."""
+
+    def fused_layers(self, take=lambda p: p):
+        """The (hidden, out) arguments of fused.layer_norm_mlp for this MLP, each parameter passed
+        through take (e.g. to select ensemble members), or None when it cannot be fused."""
+        if not (self.fused and self.norms and self.activation in ("tanh", "relu")):
+            return None
+        hidden = [(take(layer.W), None if layer.b is None else take(layer.b), take(norm.gamma), take(norm.beta), norm.eps)
+                  for layer, norm in zip(self.layers[:-1], self.norms)]
+        out = self.layers[-1]
+        return hidden, (take(out.W), None if out.b is None else take(out.b))
 
     def forward(self, x):
+        fused = self.fused_layers()
+        if fused is not None:
+            if isinstance(self.layers[0], EnsembleLinear):
+                self.layers[0].check_input(x)
+            return self.final_act(layer_norm_mlp(x, *fused, activation=self.activation))
         for k, layer in enumerate(self.layers[:-1]):
-            if self.norms and self.activation in ("tanh", "relu") and self.fused:
-                if isinstance(layer, EnsembleLinear):
-                    layer.check_input(x)
-                norm = self.norms[k]  # Linear, LayerNorm and activation as one fused node
-                x = linear_layer_norm(x, layer.W, layer.b, norm.gamma, norm.beta, norm.eps, self.activation)
-                continue
             x = layer(x)
             if self.norms:
                 x = self.act(self.norms[k](x))

@@ -211,6 +211,9 @@ def _ensemble_subset_forward(ensemble, x, members):
         return nn.Tensor(p.data if every else p.data[members])
 
     with nn.no_grad():
+        fused = ensemble.fused_layers(take)
+        if fused is not None:  # one node for the whole subset (minihil/fused.py)
+            return ensemble.final_act(nn.layer_norm_mlp(x, *fused, activation=ensemble.activation))  # (M, B, out)
         h = x
         for k, layer in enumerate(ensemble.layers):
             W = take(layer.W)
@@ -218,10 +221,7 @@ def _ensemble_subset_forward(ensemble, x, members):
             if k < len(ensemble.layers) - 1 and ensemble.norms:
                 norm = ensemble.norms[k]
                 gamma, beta = take(norm.gamma), take(norm.beta)
-                if ensemble.activation in ("tanh", "relu") and ensemble.fused:
-                    h = nn.linear_layer_norm(h, W, b, gamma, beta, norm.eps, ensemble.activation)  # (M, B, out)
-                else:
-                    h = ensemble.act(nn.layer_norm(nn.linear(h, W, b), gamma, beta, norm.eps))
+                h = ensemble.act(nn.layer_norm(nn.linear(h, W, b), gamma, beta, norm.eps))  # the plain path
             else:
                 h = nn.linear(h, W, b)                                      # (M, B, out)
                 if k < len(ensemble.layers) - 1:

@@ -1,0 +1,244 @@
+"""A whole MLP of LayerNorm hidden layers as ONE autodiff node: the critic ensemble and the actor.
+
+HIL-SERL's networks are hidden layers Linear -> LayerNorm -> tanh and a Linear output layer
+(``nn.MLP``, ``nn.EnsembleMLP``). As separate nodes (``autodiff.linear_layer_norm`` per hidden
+layer, ``autodiff.linear`` for the output) they compute the same numbers; this node only changes
+the order and the bookkeeping, which is where a 10-critic update loses time above its BLAS floor:
+
+1. Member by member: member e's whole forward (its matrix products and its C LayerNorm passes)
+   runs before member e + 1's, and so does its backward, so every (B, 256) array it makes
+   (256 KB) is still in the 2 MB L2 cache when the next step reads it. Layer by layer over all
+   ten members, each (10, 256, 256) array (2.6 MB) goes through memory between two steps.
+2. The critics' 1-unit output layer is computed inside the last LayerNorm pass (kernels.c's
+   "head": q = y . w per row while the row is in cache) instead of as E matrix-vector products,
+   and its backward (the outer product g_q w^T, the weight gradient y^T g_q) inside the
+   LayerNorm backward's pass over the same rows.
+3. A concatenated input (``concat([features, action])``, see ``autodiff.concat``'s ``_parts``)
+   gets the gradient of only the parts that need one: the actor step needs dQ/d action, 3 of the
+   43 input columns, not a (B, 43) product summed over the ensemble.
+4. One node instead of five (concat's aside), and parameter gradients written straight into the
+   parameters' flat gradient buffers (``Parameter._fresh_buffer``).
+
+The NumPy path (float64, e.g. gradcheck, or ``MINIHIL_KERNELS=numpy``) runs the same member loop
+with ``autodiff``'s NumPy references of the LayerNorm forward and backward and a plain matrix
+product for the output layer. tests/test_fused.py holds the node against finite differences and
+against the composition of the unfused nodes, and the C path against the NumPy path.
+
+Layer 0 (the engine): imports autodiff, kernels and optim only.
+"""
+import numpy as np
+
+from minihil import kernels
+from minihil.autodiff import (_ACT_CODES, Tensor, _grad_enabled, _layer_norm_backward, _layer_norm_rows_numpy,
+                              _reduce_into, _tensor)
+from minihil.optim import split_work
+
+
+def _grad_buffer(p, shape, zero):
+    """(array to write p's gradient into, whether it is p's own buffer). p's flat-buffer gradient
+    view when p has no gradient yet (no copy), else a new array to be added afterwards."""
+    buf = p._fresh_buffer()
+    if buf is None:
+        return (np.zeros if zero else np.empty)(shape, p.data.dtype), False
+    buf = buf.reshape(shape)
+    if zero:
+        buf.fill(0)
+    return buf, True
+
+
+def _check(x, hidden, out, activation):
+    """Shapes of the layers as (E, ensemble?, [(K_l, D_l)], N); ValueError naming what does not fit."""
+    if activation not in ("tanh", "relu"):
+        raise ValueError(f"layer_norm_mlp: activation must be 'tanh' or 'relu', got {activation!r}")
+    if not hidden:
+        raise ValueError("layer_norm_mlp: needs at least one hidden layer")
+    W_out = out[0]
+    ensemble = W_out.ndim == 3
+    E = W_out.shape[0] if ensemble else 1
+    if x.ndim < 1 or (ensemble and x.ndim not in (2, 3)) or (ensemble and x.ndim == 3 and x.shape[0] != E):
+        raise ValueError(f"layer_norm_mlp: input shape {x.shape} does not fit an ensemble of {E} "
+                         f"(expected (B, in) or ({E}, B, in))" if ensemble else
+                         f"layer_norm_mlp: input shape {x.shape}, expected (..., in)")
+    dims, k = [], x.shape[-1]
+    for l, (W, b, gamma, beta, eps) in enumerate(list(hidden) + [(W_out, out[1], None, None, None)]):
+        want = (E, k) if ensemble else (k,)
+        if W.ndim != (3 if ensemble else 2) or W.shape[:-1] != want:
+            raise ValueError(f"layer_norm_mlp: layer {l} weight shape {W.shape}, expected {want + ('out',)}")
+        D = W.shape[-1]
+        vec = (E, 1, D) if ensemble else (D,)
+        for name, t in (("bias", b), ("scale", gamma), ("shift", beta)):
+            if t is not None and t.shape != vec:
+                raise ValueError(f"layer_norm_mlp: layer {l} {name} shape {t.shape}, expected {vec}")
+        if l < len(hidden):
+            if gamma is None or beta is None:
+                raise ValueError(f"layer_norm_mlp: hidden layer {l} needs a scale and a shift")
+            dims.append((k, D))
+        k = D
+    return E, ensemble, dims, k
+
+
+def layer_norm_mlp(x, hidden, out, activation="tanh"):
+    """act(LayerNorm(x W_l + b_l)) for each hidden layer, then a Linear output layer, as one node.
+
+    Args:
+        x: Tensor (B, in) shared by every member, or (E, B, in) one input per member; without an
+            ensemble (..., in).
+        hidden: list of (W, b, gamma, beta, eps) per hidden layer: W (E, in_l, D_l) (or (in_l, D_l)),
+            b, gamma, beta (E, 1, D_l) (or (D_l,)); b may be None.
+        out: (W, b) of the output layer: W (E, D_last, N) (or (D_last, N)), b (E, 1, N) or None.
+        activation: "tanh" or "relu".
+    Returns: Tensor (E, B, N) (without an ensemble: (..., N)). Equal to the composition
+        ``linear(h, W, b)`` of ``linear_layer_norm`` layers (up to float rounding).
+    """
+    x = _tensor(x)
+    E, ensemble, dims, N = _check(x, hidden, out, activation)
+    W_out, b_out = out
+    params = [t for (W, b, g, be, _) in hidden for t in (W, b, g, be) if t is not None]
+    params += [W_out] + ([b_out] if b_out is not None else [])
+    stacked = ensemble and x.ndim == 3
+    R = x.shape[-2] if ensemble else int(np.prod(x.shape[:-1], dtype=np.int64))
+    xs = x.data if stacked else x.data.reshape(R, x.shape[-1])           # (E, R, K) or (R, K)
+    dtype = np.result_type(x.data, *[p.data for p in params])
+    act, L = _ACT_CODES[activation], len(hidden)
+    Ws = [W.data.reshape(E, k, D) for (W, *_), (k, D) in zip(hidden, dims)]
+    b3 = [None if b is None else b.data.reshape(E, 1, D) for (_, b, *_), (_, D) in zip(hidden, dims)]
+    g3 = [g.data.reshape(E, 1, D) for (_, _, g, _, _), (_, D) in zip(hidden, dims)]
+    be3 = [be.data.reshape(E, 1, D) for (_, _, _, be, _), (_, D) in zip(hidden, dims)]
+    eps = [float(h[4]) for h in hidden]
+    Wo = W_out.data.reshape(E, dims[-1][1], N)
+    graph = _grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params))
+    use_c = (dtype == np.float32 and kernels.available()
+             and kernels.fits(*Ws, *g3, *be3, Wo, *[b for b in b3 if b is not None]))
+    head = use_c and N == 1  # the 1-unit output layer inside the last LayerNorm pass
+    # Buffers, each (E, R, D_l): h holds x W (+ b), then xhat in place; y = act(gamma xhat + beta).
+    h = [np.empty((E, R, D), dtype) for _, D in dims]
+    y = [np.empty((E, R, D), dtype) for _, D in dims]
+    rstd = [np.empty((E, R, 1), dtype) for _ in dims]
+    q = np.empty((E, R, N), dtype)
+    if use_c:
+        lib, P = kernels.lib(), kernels.ptr
+        ph, py, pr = [P(a) for a in h], [P(a) for a in y], [P(a) for a in rstd]
+        pb, pg, pbe = [P(a) for a in b3], [P(a) for a in g3], [P(a) for a in be3]
+        pWo, pq = P(Wo) if head else None, P(q) if head else None
+
+    def forward(e_lo, e_hi):
+        for e in range(e_lo, e_hi):
+            inp = xs[e] if stacked else xs
+            for l in range(L):
+                D = dims[l][1]
+                np.matmul(inp, Ws[l][e], out=h[l][e])                       # (R, D)
+                if use_c:
+                    last = head and l == L - 1
+                    lib.mh_layer_norm_forward(R, D, e * R, (e + 1) * R, ph[l], pb[l], pg[l], pbe[l], eps[l], act,
+                                              ph[l] if graph else kernels.ptr(None), pr[l], py[l],
+                                              pWo if last else kernels.ptr(None), pq if last else kernels.ptr(None))
+                else:  # autodiff's NumPy reference on this member's rows (xhat in place of h)
+                    m = slice(e, e + 1)
+                    if b3[l] is not None:
+                        h[l][e] += b3[l][e]
+                    _layer_norm_rows_numpy(h[l][m], g3[l][m], be3[l][m], eps[l], h[l][m], rstd[l][m], y[l][m], 0, R)
+                    if activation == "tanh":
+                        np.tanh(y[l][e], out=y[l][e])
+                    else:
+                        np.maximum(y[l][e], 0, out=y[l][e])
+                inp = y[l][e]
+            if not head:
+                np.matmul(inp, Wo[e], out=q[e])                               # (R, N)
+    work = E * R * dims[-1][1] if use_c else 0  # the NumPy references split their own work: no nesting
+    split_work(forward, E, work)
+    if b_out is not None:
+        q += b_out.data.reshape(E, 1, N)
+    data = q if ensemble else q.reshape(x.shape[:-1] + (N,))          # (E, R, N) or (..., N)
+    if not graph:
+        return Tensor._make(data, (x,) + tuple(params), None)
+
+    need_W = [W.requires_grad for (W, *_) in hidden]
+    need_b = [b is not None and b.requires_grad for (_, b, *_) in hidden]
+    need_g = [g.requires_grad for (_, _, g, _, _) in hidden]
+    need_be = [be.requires_grad for (_, _, _, be, _) in hidden]
+    need_gb = [a or b for a, b in zip(need_g, need_be)]  # the loops compute dgamma and dbeta together
+    need_Wo, need_bo = W_out.requires_grad, b_out is not None and b_out.requires_grad
+    parts = x._parts if x._parts is not None else ((x,), (0, x.shape[-1]), (x.requires_grad,))
+    need_x = any(parts[2])
+    # below[l]: the gradient of layer l's input is needed (by the input x or a layer under l)
+    below = [need_x]
+    for l in range(1, L):
+        below.append(below[-1] or need_W[l - 1] or need_b[l - 1] or need_g[l - 1] or need_be[l - 1])
+
+    def backward(g):
+        gq = np.ascontiguousarray(g.reshape(E, R, N))
+        if use_c and not kernels.fits(gq):
+            gq = gq.astype(np.float32)
+        dz = [np.empty((E, R, D), dtype) for _, D in dims]  # dL/d(x W + b) of each layer
+        dy = [np.empty((E, R, D), dtype) for _, D in dims]  # dL/dy of each layer (unused for the top with a head)
+        dW = [_grad_buffer(W, (E, k, D), False) if n else (None, False) for (W, *_), (k, D), n in zip(hidden, dims, need_W)]
+        zero = use_c  # the C loops add into dgamma, dbeta, dbias (and the head's dW)
+        dg = [_grad_buffer(t, (E, D), zero) if n else (np.zeros((E, D), dtype), False) if nn else (None, False)
+              for (_, _, t, _, _), (_, D), n, nn in zip(hidden, dims, need_g, need_gb)]
+        dbe = [_grad_buffer(t, (E, D), zero) if n else (np.zeros((E, D), dtype), False) if nn else (None, False)
+               for (_, _, _, t, _), (_, D), n, nn in zip(hidden, dims, need_be, need_gb)]
+        db = [_grad_buffer(t, (E, D), zero) if n else (None, False) for (_, t, *_), (_, D), n in zip(hidden, dims, need_b)]
+        dWo = _grad_buffer(W_out, (E, dims[-1][1], N), head) if need_Wo else (None, False)
+        dparts = [np.empty((E,) + t.shape if not stacked else t.shape, dtype) if n else None
+                  for t, n in zip(parts[0], parts[2])]
+        if use_c:
+            c = [P(a) for a in (gq, *dz, *dy, *[d[0] for d in dg], *[d[0] for d in dbe], *[d[0] for d in db],
+                                dWo[0] if head else None)]
+            pgq, pdz, pdy = c[0], c[1:1 + L], c[1 + L:1 + 2 * L]
+            pdg, pdbe, pdb, pdWo = c[1 + 2 * L:1 + 3 * L], c[1 + 3 * L:1 + 4 * L], c[1 + 4 * L:1 + 5 * L], c[-1]
+            NULL = kernels.ptr(None)
+
+        def ln_backward(l, e, from_head):
+            """dz[l][e] (and this member's dgamma, dbeta, dbias) from dy[l][e] or the head."""
+            D = dims[l][1]
+            if use_c:
+                lib.mh_layer_norm_backward(R, D, e, e + 1, act, NULL if from_head else pdy[l],
+                                           pgq if from_head else NULL, pWo if from_head else NULL,
+                                           pdWo if from_head and need_Wo else NULL,
+                                           py[l], ph[l], pr[l], pg[l], pdz[l], pdg[l], pdbe[l], pdb[l])
+                return
+            m = slice(e, e + 1)
+            dx, dgam, dbet, dbias = _layer_norm_backward(dy[l][m], y[l][m], h[l][m], rstd[l][m], g3[l][m], activation,
+                                                         False, True, need_gb[l], need_b[l])
+            dz[l][e] = dx[0]
+            for (buf, _), d, n in ((dg[l], dgam, need_g[l]), (dbe[l], dbet, need_be[l]), (db[l], dbias, need_b[l])):
+                if n:
+                    buf[e] = d[0]
+
+        def members(e_lo, e_hi):
+            for e in range(e_lo, e_hi):
+                top = y[L - 1][e]
+                if head:
+                    ln_backward(L - 1, e, True)  # dWo[e] too
+                else:
+                    if need_Wo:
+                        np.matmul(top.T, gq[e], out=dWo[0][e])                # (D, N)
+                    np.matmul(gq[e], Wo[e].T, out=dy[L - 1][e])               # (R, D)
+                    ln_backward(L - 1, e, False)
+                for l in range(L - 1, -1, -1):
+                    inp = (xs[e] if stacked else xs) if l == 0 else y[l - 1][e]
+                    if need_W[l]:
+                        np.matmul(inp.T, dz[l][e], out=dW[l][0][e])           # (k, D)
+                    if l > 0 and below[l]:
+                        np.matmul(dz[l][e], Ws[l][e].T, out=dy[l - 1][e])     # (R, k)
+                        ln_backward(l - 1, e, False)
+                if need_x:  # only the columns of the parts that need a gradient
+                    for t, (lo, hi), n, d in zip(parts[0], zip(parts[1][:-1], parts[1][1:]), parts[2], dparts):
+                        if n:
+                            np.matmul(dz[0][e], Ws[0][e][lo:hi].T, out=d[e].reshape(R, hi - lo))
+        split_work(members, E, work)
+        for t, n, d in zip(parts[0], parts[2], dparts):  # summed over the members in order: the same bits on any thread split
+            if n:
+                t._accum(d if stacked else (d.sum(axis=0) if E > 1 else d[0]))
+        for (W, *_), (buf, own) in zip(hidden, dW):
+            if buf is not None and not own:
+                W._accum(buf.reshape(W.shape))
+        for (_, b, g_, be, _), bufs, needs in zip(hidden, zip(db, dg, dbe), zip(need_b, need_g, need_be)):
+            for t, (buf, own), n in zip((b, g_, be), bufs, needs):
+                if n and not own:
+                    t._accum(buf.reshape(t.shape))
+        if dWo[0] is not None and not dWo[1]:
+            W_out._accum(dWo[0].reshape(W_out.shape))
+        if need_bo:
+            _reduce_into(b_out, gq if ensemble else gq[0])
+    return Tensor._make(data, (x,) + tuple(params), backward)
