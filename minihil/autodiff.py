@@ -95,11 +95,11 @@ class Tensor:
         if not isinstance(data, np.ndarray):  # NumPy turns 0-d results into scalars
             data = np.asarray(data)
         out.data, out.grad, out._owned, out.name, out._parts = data, None, False, None, None
-        if any(p.requires_grad for p in parents) and _grad_enabled():
+        tracked = tuple(p for p in parents if p.requires_grad) if _grad_enabled() else ()
+        if tracked:
             # Which inputs get a gradient is decided here, when the graph is built (each op's
             # backward captured the same flags), even if requires_grad changes before backward().
-            out.requires_grad, out._backward = True, backward
-            out._parents = tuple(p for p in parents if p.requires_grad)
+            out.requires_grad, out._backward, out._parents = True, backward, tracked
         else:
             out.requires_grad, out._parents, out._backward = False, (), None
         return out
@@ -232,7 +232,11 @@ def _topological_order(root):
         stack.append((node, True))
         for p in node._parents:
             if id(p) not in visited:
-                stack.append((p, False))
+                if p._parents:
+                    stack.append((p, False))
+                else:  # a leaf (a parameter, an input): it comes first, nothing to visit under it
+                    visited.add(id(p))
+                    order.append(p)
     return order
 
 

@@ -34,6 +34,13 @@ from minihil.autodiff import (_ACT_CODES, Tensor, _grad_enabled, _layer_norm_bac
 from minihil.optim import split_work
 
 
+def _pointers(*arrays):
+    """float* of arrays already known to be C-contiguous float32 (None: NULL), for kernels.lib()
+    (kernels.ptr checks each array again; here they are this node's own buffers, or checked)."""
+    ffi = kernels.ffi()
+    return [ffi.NULL if a is None else ffi.from_buffer("float[]", a) for a in arrays]
+
+
 def _grad_buffer(p, shape, zero):
     """(array to write p's gradient into, whether it is p's own buffer). p's flat-buffer gradient
     view when p has no gradient yet (no copy), else a new array to be added afterwards."""
@@ -116,10 +123,9 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
     rstd = [np.empty((E, R, 1), dtype) for _ in dims]
     q = np.empty((E, R, N), dtype)
     if use_c:
-        lib, P = kernels.lib(), kernels.ptr
-        ph, py, pr = [P(a) for a in h], [P(a) for a in y], [P(a) for a in rstd]
-        pb, pg, pbe = [P(a) for a in b3], [P(a) for a in g3], [P(a) for a in be3]
-        pWo, pq = P(Wo) if head else None, P(q) if head else None
+        lib, NULL = kernels.lib(), kernels.ffi().NULL
+        ph, py, pr, pb, pg, pbe = (_pointers(*a) for a in (h, y, rstd, b3, g3, be3))
+        pWo, pq = _pointers(Wo if head else None, q if head else None)
 
     def forward(e_lo, e_hi):
         for e in range(e_lo, e_hi):
@@ -130,8 +136,8 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
                 if use_c:
                     last = head and l == L - 1
                     lib.mh_layer_norm_forward(R, D, e * R, (e + 1) * R, ph[l], pb[l], pg[l], pbe[l], eps[l], act,
-                                              ph[l] if graph else kernels.ptr(None), pr[l], py[l],
-                                              pWo if last else kernels.ptr(None), pq if last else kernels.ptr(None))
+                                              ph[l] if graph else NULL, pr[l], py[l], pWo if last else NULL,
+                                              pq if last else NULL)
                 else:  # autodiff's NumPy reference on this member's rows (xhat in place of h)
                     m = slice(e, e + 1)
                     if b3[l] is not None:
@@ -182,11 +188,10 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
         dparts = [np.empty((E,) + t.shape if not stacked else t.shape, dtype) if n else None
                   for t, n in zip(parts[0], parts[2])]
         if use_c:
-            c = [P(a) for a in (gq, *dz, *dy, *[d[0] for d in dg], *[d[0] for d in dbe], *[d[0] for d in db],
-                                dWo[0] if head else None)]
+            c = _pointers(gq, *dz, *dy, *[d[0] for d in dg], *[d[0] for d in dbe], *[d[0] for d in db],
+                          dWo[0] if head else None)
             pgq, pdz, pdy = c[0], c[1:1 + L], c[1 + L:1 + 2 * L]
             pdg, pdbe, pdb, pdWo = c[1 + 2 * L:1 + 3 * L], c[1 + 3 * L:1 + 4 * L], c[1 + 4 * L:1 + 5 * L], c[-1]
-            NULL = kernels.ptr(None)
 
         def ln_backward(l, e, from_head):
             """dz[l][e] (and this member's dgamma, dbeta, dbias) from dy[l][e] or the head."""

@@ -180,34 +180,55 @@ void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const flo
                     for (int i = 0; i < D; i++) dhw[i] += hg * yr[i];
                 }
             }
-            if (dge) {
+            if (!dx) {  /* dgamma and dbeta only */
+                if (dge) {
 #pragma omp simd
+                    for (int i = 0; i < D; i++) {
+                        float gz = act == 1 ? gr[i] * (1.0f - yr[i] * yr[i])
+                                 : act == 2 ? (yr[i] > 0.0f ? gr[i] : 0.0f) : gr[i];
+                        dge[i] += gz * hr[i];
+                        dbe[i] += gz;
+                    }
+                }
+                continue;
+            }
+            if (dge) {  /* the first pass: dgamma, dbeta, gh and its two sums */
+#pragma omp simd reduction(+:a, b)
                 for (int i = 0; i < D; i++) {
                     float gz = act == 1 ? gr[i] * (1.0f - yr[i] * yr[i])
                              : act == 2 ? (yr[i] > 0.0f ? gr[i] : 0.0f) : gr[i];
                     dge[i] += gz * hr[i];
                     dbe[i] += gz;
+                    float gh = gz * ge[i];
+                    dr[i] = gh;  /* kept for the second pass (gr may be dr: read first) */
+                    a += gh;
+                    b += gh * hr[i];
                 }
-            }
-            if (!dx) continue;
+            } else {
 #pragma omp simd reduction(+:a, b)
-            for (int i = 0; i < D; i++) {
-                float gz = act == 1 ? gr[i] * (1.0f - yr[i] * yr[i])
-                         : act == 2 ? (yr[i] > 0.0f ? gr[i] : 0.0f) : gr[i];
-                float gh = gz * ge[i];
-                dr[i] = gh;  /* kept for the second pass (gr may be dr: read first) */
-                a += gh;
-                b += gh * hr[i];
+                for (int i = 0; i < D; i++) {
+                    float gz = act == 1 ? gr[i] * (1.0f - yr[i] * yr[i])
+                             : act == 2 ? (yr[i] > 0.0f ? gr[i] : 0.0f) : gr[i];
+                    float gh = gz * ge[i];
+                    dr[i] = gh;
+                    a += gh;
+                    b += gh * hr[i];
+                }
             }
             a /= (float)D;
             b /= (float)D;
             float rs = rstd[(size_t)e * R + r];
-#pragma omp simd
-            for (int i = 0; i < D; i++) dr[i] = (dr[i] - a - hr[i] * b) * rs;
-            if (dbias) {
+            if (dbias) {  /* the second pass: dx, and the bias gradient */
                 float* dbe_bias = dbias + (size_t)e * D;
 #pragma omp simd
-                for (int i = 0; i < D; i++) dbe_bias[i] += dr[i];
+                for (int i = 0; i < D; i++) {
+                    float d = (dr[i] - a - hr[i] * b) * rs;
+                    dr[i] = d;
+                    dbe_bias[i] += d;
+                }
+            } else {
+#pragma omp simd
+                for (int i = 0; i < D; i++) dr[i] = (dr[i] - a - hr[i] * b) * rs;
             }
         }
     }

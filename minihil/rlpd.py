@@ -384,6 +384,9 @@ class RLPDAgent(Policy):
 
         encoder_params = [] if encoder is None else list(encoder.parameters())
         self.critic_opt = nn.Adam(self.critic.parameters() + encoder_params, lr=cfg.critic_lr)
+        # The same Parameter objects for the whole run (loading copies into them in place), listed
+        # once: walking the modules for them on every step cost more than the Polyak update itself.
+        self._critic_params, self._target_params = self.critic.parameters(), self.target_critic.parameters()
         self.actor_opt = nn.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.temp_opt = nn.Adam([self.log_alpha], lr=cfg.temp_lr)
         self.num_updates = 0          # calls of update(): actor and temperature steps
@@ -495,7 +498,7 @@ class RLPDAgent(Policy):
         self.critic_opt.zero_grad()
         loss.backward()
         _step(self.critic_opt, "critic")
-        nn.polyak_update(self.target_critic, self.critic, cfg.tau)
+        nn.polyak_update(self._target_params, self._critic_params, cfg.tau)  # in critic.named_parameters() order
         self.num_critic_updates += 1
         return {"loss/critic": float(loss.data), "q/mean": float(q.data.mean()),
                 "q/std": float(q.data.std(axis=0).mean()), "q/target": float(y.mean())}
@@ -506,7 +509,7 @@ class RLPDAgent(Policy):
             f = self._features(mb["obs"])  # the encoder is trained by the critic loss only
         a, logp = self._sample(f, self.rng)
         # The critics are frozen through forward and backward: only dQ/da is needed, not dQ/dphi.
-        with _Frozen(self.critic.parameters()):
+        with _Frozen(self._critic_params):
             q = self._q(self.critic, f, a)                                  # (E, B)
             loss = actor_loss(q, logp, self.alpha)
             t_loss = temperature_loss(self.log_alpha, logp.data, self.target_entropy)
