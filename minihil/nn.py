@@ -250,6 +250,9 @@ class MLP(Module):
         through take (e.g. to select ensemble members), or None when it cannot be fused."""
         if not (self.fused and self.norms and self.activation in ("tanh", "relu")):
             return None
+        kinds = {type(layer) for layer in self.layers}
+        if len(kinds) != 1 or kinds.pop() not in (Linear, EnsembleLinear):
+            return None  # e.g. an ensemble whose output layer is a shared Linear: the plain nodes
         hidden = [(take(layer.W), None if layer.b is None else take(layer.b), take(norm.gamma), take(norm.beta), norm.eps)
                   for layer, norm in zip(self.layers[:-1], self.norms)]
         out = self.layers[-1]
