@@ -20,21 +20,26 @@ Configurations: the RLPD defaults (10 critics, ratio 2), the official HIL-SERL c
 PixelEncoder over two 16x16x32 code maps (wrist, side; cropped on every call) and 13 proprio
 values, as ``python -m minihil.train --task flip`` trains it; batch 256 everywhere.
 
-Profile of one update (py-spy --native at 500 Hz over 100 updates, 1 BLAS thread, 10 critics,
-ratio 2, obs 40, act 3; December 2026, load ~4; the counts do not depend on load):
-    BLAS calls per update: 36 stacked products in the engine (autodiff._bmm), which make 216
-    np.matmul calls with 10 critics and 64 with 2 (one 2-D GEMM/GEMV per member; the floor
-    below makes the same calls).
-    Before this file's figures (main at 130dc99): 20,800 minor page faults and 37 ms of system
-    time per update -- glibc returned the freed (10, 256, 256) temporaries to the kernel and
-    faulted them back in on the next allocation; BLAS ~40 % of samples, LayerNorm's NumPy passes
-    ~35 % (forward 7 passes, backward 11, each over a 2.6 MB array), Adam's 11 vector ops ~6 %,
-    Polyak ~2 %, Python bookkeeping (graph nodes, closures, dicts) ~3 %.
-    Now: 0 page faults (optim.retain_freed_memory); BLAS ~47 % (plus ~3 % of OpenBLAS zeroing C
-    before beta=0 GEMMs, also paid by the floor); LayerNorm's C loops ~15 %; NumPy's tanh ~5 %;
-    Adam ~2 % and Polyak ~1.5 % (C, one pass each); the 1-unit output layer's outer product
-    ~2 %; Python ~8 % (of which graph bookkeeping ~3 %). The pixel update before: np.take of the
-    code crop 12 %, the uint8 -> float decode 11 %, the embedding's 32-channel small GEMMs ~15 %.
+Profile of one update (cProfile with process-time clock, 20 updates; node and product counts by
+wrapping Tensor._make and np.matmul; 1 BLAS thread, MINIHIL_THREADS=1, obs 40, act 3; 2026-12-16
+~10:30 UTC, load 3-12 from other helpers' runs; the counts do not depend on load):
+    Graph: 36 nodes with a backward and 38 without per update (ratio 2; 44 and 46 before
+    fused.layer_norm_mlp): each critic, target critic and actor network is one node.
+    BLAS calls per update: 162 np.matmul with 10 critics and 50 with 2 (216 and 64 before), one
+    2-D GEMM per member and layer, no matrix-vector products for the critics' 1-unit output
+    (computed in the C LayerNorm pass) and only 3 of 43 input columns in the actor step's
+    backward through the critics (the floor below still makes 216 and 64 calls).
+    10 critics, ratio 2 (~50 ms CPU): GEMMs ~70 %; the C LayerNorm forward ~15 % (74 member-layer
+    passes; about two thirds of each is the tanh: a pass without the activation costs a third
+    as much) and backward ~8 %; Adam ~4 % and Polyak ~1.5 % (one C pass each over the flat buffers); Python
+    bookkeeping and small NumPy ops the rest (~1.7 ms of fixed cost per update, measured with
+    8-wide layers). 0 page faults (optim.retain_freed_memory).
+    2 critics, ratio 2 (~15 ms CPU): GEMMs ~60 %, LayerNorm forward ~16 % (26 passes) and
+    backward ~5 %, Adam + Polyak ~3 %, Python and small NumPy ops ~16 % (the same ~1.7 ms).
+    History: main at 130dc99 had 20,800 page faults and 37 ms of system time per 10-critic
+    update and LayerNorm as 7 + 11 NumPy passes; the first round of issue 13 moved LayerNorm,
+    Adam, Polyak and the pixel crop to C. The pixel update before that: np.take of the code crop
+    12 %, the uint8 -> float decode 11 %, the embedding's 32-channel small GEMMs ~15 %.
 """
 import argparse
 import os
