@@ -53,35 +53,42 @@ def _grad_buffer(p, shape, zero):
     return buf, True
 
 
-def _check(x, hidden, out, activation):
-    """Shapes of the layers as (E, ensemble?, [(K_l, D_l)], N); ValueError naming what does not fit."""
+def _layers(x, hidden, out, activation):
+    """The layers' arrays as (E, ensemble?, [(W (E, k, D), b (E, 1, D) or None, gamma, beta (E, 1, D),
+    eps, k, D)], W_out (E, D_last, N), N); ValueError naming what does not fit. Reads .data
+    (the arrays) only: this runs on every call."""
     if activation not in ("tanh", "relu"):
         raise ValueError(f"layer_norm_mlp: activation must be 'tanh' or 'relu', got {activation!r}")
     if not hidden:
         raise ValueError("layer_norm_mlp: needs at least one hidden layer")
-    W_out = out[0]
-    ensemble = W_out.ndim == 3
-    E = W_out.shape[0] if ensemble else 1
-    if x.ndim < 1 or (ensemble and x.ndim not in (2, 3)) or (ensemble and x.ndim == 3 and x.shape[0] != E):
-        raise ValueError(f"layer_norm_mlp: input shape {x.shape} does not fit an ensemble of {E} "
+    Wo = out[0].data
+    ensemble = Wo.ndim == 3
+    E = Wo.shape[0] if ensemble else 1
+    xshape = x.data.shape
+    if not xshape or (ensemble and len(xshape) not in (2, 3)) or (ensemble and len(xshape) == 3 and xshape[0] != E):
+        raise ValueError(f"layer_norm_mlp: input shape {xshape} does not fit an ensemble of {E} "
                          f"(expected (B, in) or ({E}, B, in))" if ensemble else
-                         f"layer_norm_mlp: input shape {x.shape}, expected (..., in)")
-    dims, k = [], x.shape[-1]
-    for l, (W, b, gamma, beta, eps) in enumerate(list(hidden) + [(W_out, out[1], None, None, None)]):
+                         f"layer_norm_mlp: input shape {xshape}, expected (..., in)")
+    layers, k = [], xshape[-1]
+    for l, (W, b, gamma, beta, eps) in enumerate(list(hidden) + [(out[0], out[1], None, None, None)]):
+        W = W.data
         want = (E, k) if ensemble else (k,)
         if W.ndim != (3 if ensemble else 2) or W.shape[:-1] != want:
             raise ValueError(f"layer_norm_mlp: layer {l} weight shape {W.shape}, expected {want + ('out',)}")
         D = W.shape[-1]
         vec = (E, 1, D) if ensemble else (D,)
+        arrays = []
         for name, t in (("bias", b), ("scale", gamma), ("shift", beta)):
-            if t is not None and t.shape != vec:
-                raise ValueError(f"layer_norm_mlp: layer {l} {name} shape {t.shape}, expected {vec}")
-        if l < len(hidden):
-            if gamma is None or beta is None:
-                raise ValueError(f"layer_norm_mlp: hidden layer {l} needs a scale and a shift")
-            dims.append((k, D))
+            if t is not None and t.data.shape != vec:
+                raise ValueError(f"layer_norm_mlp: layer {l} {name} shape {t.data.shape}, expected {vec}")
+            arrays.append(None if t is None else t.data if ensemble else t.data.reshape(1, 1, D))
+        W3 = W if ensemble else W.reshape(1, k, D)
+        if l == len(hidden):
+            return E, ensemble, layers, W3, D
+        if gamma is None or beta is None:
+            raise ValueError(f"layer_norm_mlp: hidden layer {l} needs a scale and a shift")
+        layers.append((W3, *arrays, float(eps), k, D))
         k = D
-    return E, ensemble, dims, k
 
 
 def layer_norm_mlp(x, hidden, out, activation="tanh"):
@@ -98,24 +105,20 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
         ``linear(h, W, b)`` of ``linear_layer_norm`` layers (up to float rounding).
     """
     x = _tensor(x)
-    E, ensemble, dims, N = _check(x, hidden, out, activation)
+    E, ensemble, layers, Wo, N = _layers(x, hidden, out, activation)
     W_out, b_out = out
     params = [t for (W, b, g, be, _) in hidden for t in (W, b, g, be) if t is not None]
     params += [W_out] + ([b_out] if b_out is not None else [])
-    stacked = ensemble and x.ndim == 3
-    R = x.shape[-2] if ensemble else int(np.prod(x.shape[:-1], dtype=np.int64))
-    xs = x.data if stacked else x.data.reshape(R, x.shape[-1])           # (E, R, K) or (R, K)
+    xshape = x.data.shape
+    stacked = ensemble and len(xshape) == 3
+    R = xshape[-2] if ensemble else int(np.prod(xshape[:-1], dtype=np.int64))
+    xs = x.data if stacked else x.data.reshape(R, xshape[-1])           # (E, R, K) or (R, K)
     dtype = np.result_type(x.data, *[p.data for p in params])
     act, L = _ACT_CODES[activation], len(hidden)
-    Ws = [W.data.reshape(E, k, D) for (W, *_), (k, D) in zip(hidden, dims)]
-    b3 = [None if b is None else b.data.reshape(E, 1, D) for (_, b, *_), (_, D) in zip(hidden, dims)]
-    g3 = [g.data.reshape(E, 1, D) for (_, _, g, _, _), (_, D) in zip(hidden, dims)]
-    be3 = [be.data.reshape(E, 1, D) for (_, _, _, be, _), (_, D) in zip(hidden, dims)]
-    eps = [float(h[4]) for h in hidden]
-    Wo = W_out.data.reshape(E, dims[-1][1], N)
+    Ws, b3, g3, be3, eps, _, Ds = zip(*layers)
+    dims = [(k, D) for *_, k, D in layers]
     graph = _grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params))
-    use_c = (dtype == np.float32 and kernels.available()
-             and kernels.fits(*Ws, *g3, *be3, Wo, *[b for b in b3 if b is not None]))
+    use_c = dtype == np.float32 and kernels.available() and kernels.fits(*Ws, *g3, *be3, *b3, Wo)
     head = use_c and N == 1  # the 1-unit output layer inside the last LayerNorm pass
     # Buffers, each (E, R, D_l): h holds x W (+ b), then xhat in place; y = act(gamma xhat + beta).
     h = [np.empty((E, R, D), dtype) for _, D in dims]
@@ -154,7 +157,7 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
     split_work(forward, E, work)
     if b_out is not None:
         q += b_out.data.reshape(E, 1, N)
-    data = q if ensemble else q.reshape(x.shape[:-1] + (N,))          # (E, R, N) or (..., N)
+    data = q if ensemble else q.reshape(xshape[:-1] + (N,))          # (E, R, N) or (..., N)
     if not graph:
         return Tensor._make(data, (x,) + tuple(params), None)
 
@@ -164,7 +167,7 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
     need_be = [be.requires_grad for (_, _, _, be, _) in hidden]
     need_gb = [a or b for a, b in zip(need_g, need_be)]  # the loops compute dgamma and dbeta together
     need_Wo, need_bo = W_out.requires_grad, b_out is not None and b_out.requires_grad
-    parts = x._parts if x._parts is not None else ((x,), (0, x.shape[-1]), (x.requires_grad,))
+    parts = x._parts if x._parts is not None else ((x,), (0, xshape[-1]), (x.requires_grad,))
     need_x = any(parts[2])
     # below[l]: the gradient of layer l's input is needed (by the input x or a layer under l)
     below = [need_x]
@@ -185,7 +188,7 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
                for (_, _, _, t, _), (_, D), n, nn in zip(hidden, dims, need_be, need_gb)]
         db = [_grad_buffer(t, (E, D), zero) if n else (None, False) for (_, t, *_), (_, D), n in zip(hidden, dims, need_b)]
         dWo = _grad_buffer(W_out, (E, dims[-1][1], N), head) if need_Wo else (None, False)
-        dparts = [np.empty((E,) + t.shape if not stacked else t.shape, dtype) if n else None
+        dparts = [np.empty((E,) + t.data.shape if not stacked else t.data.shape, dtype) if n else None
                   for t, n in zip(parts[0], parts[2])]
         if use_c:
             c = _pointers(gq, *dz, *dy, *[d[0] for d in dg], *[d[0] for d in dbe], *[d[0] for d in db],

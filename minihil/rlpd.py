@@ -229,6 +229,13 @@ def _ensemble_subset_forward(ensemble, x, members):
         return ensemble.final_act(h)
 
 
+class _Span:
+    """A flat array as a parameter list's one entry, for nn.polyak_update (it reads .data)."""
+
+    def __init__(self, data):
+        self.data = data
+
+
 class _Frozen:
     """Context manager: the given parameters get no gradient inside (the critics while the actor
     loss is backpropagated, which only needs d Q / d a)."""
@@ -387,6 +394,12 @@ class RLPDAgent(Policy):
         # The same Parameter objects for the whole run (loading copies into them in place), listed
         # once: walking the modules for them on every step cost more than the Polyak update itself.
         self._critic_params, self._target_params = self.critic.parameters(), self.target_critic.parameters()
+        # ... and Polyak's two sides as the one flat span each fills in its buffer (the target's
+        # from pack_parameters, the critics' the head of critic_opt's): the update is then one C
+        # pass over the span, without the per-parameter checks on every critic step.
+        spans = [nn.flat_span(ps) for ps in (self._target_params, self._critic_params)]
+        self._polyak_sides = ([_Span(spans[0])], [_Span(spans[1])]) if all(a is not None for a in spans) else \
+            (self._target_params, self._critic_params)
         self.actor_opt = nn.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.temp_opt = nn.Adam([self.log_alpha], lr=cfg.temp_lr)
         self.num_updates = 0          # calls of update(): actor and temperature steps
@@ -498,7 +511,7 @@ class RLPDAgent(Policy):
         self.critic_opt.zero_grad()
         loss.backward()
         _step(self.critic_opt, "critic")
-        nn.polyak_update(self._target_params, self._critic_params, cfg.tau)  # in critic.named_parameters() order
+        nn.polyak_update(*self._polyak_sides, cfg.tau)  # the target critics move toward the critics
         self.num_critic_updates += 1
         return {"loss/critic": float(loss.data), "q/mean": float(q.data.mean()),
                 "q/std": float(q.data.std(axis=0).mean()), "q/target": float(y.mean())}

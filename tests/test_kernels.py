@@ -195,3 +195,17 @@ def test_c_crop_and_decode_of_codes_equals_the_numpy_take_and_decode_bit_for_bit
         np.testing.assert_array_equal(fast[0], ref)
         np.testing.assert_array_equal(fast[1], np.multiply(batch.transpose(1, 0, 2, 3), scale.reshape(-1, 1, 1, 1),
                                                             dtype=np.float32))
+
+
+def test_the_agents_polyak_step_moves_every_target_weight_by_tau():
+    """RLPDAgent's Polyak step runs over the flat spans of both sides (one C pass): every target
+    parameter must end at (1 - tau) target + tau critic, the law of optim.polyak_update."""
+    agent, batch = _agent_and_batch(3, fused=True)
+    tau = agent.config.tau
+    before = agent.target_critic.state_dict()
+    agent._critic_step({k: v[:32] for k, v in batch.items()})
+    after, critic = agent.target_critic.state_dict(), agent.critic.state_dict()
+    for k, v in before.items():
+        expect = (v * np.float32(1 - tau) + critic[k] * np.float32(tau)).astype(np.float32)
+        np.testing.assert_allclose(after[k], expect, rtol=0, atol=1e-7, err_msg=k)
+        assert not np.array_equal(after[k], v) or np.array_equal(critic[k], v), k
