@@ -31,7 +31,7 @@ MAX_COMPRESSED_BYTES = 2**31  # a compressed member may claim at most this much 
 
 class Refused(Exception):
     """A problem found while checking an archive; ``read_npz`` turns it into the ValueError that
-    names the file, ``transport.read_frame`` into a FrameError."""
+    names the file, ``frames.read_frame`` into a FrameError."""
 
 
 _Refused = Refused  # (the old, private name)

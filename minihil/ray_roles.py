@@ -5,14 +5,14 @@ that starts and watches them; ``pip install -e '.[ray]'``): ``LearnerRole``, one
 the buffers, the agent and the run folder (a train run whose loop is ``serve``), and
 ``ActorRole``, N Ray actors on any node, each owning an env, a scripted human (or none) and a
 policy copy (``minihil.actor.Actor``), pulling parameter snapshots and pushing TransitionBatch
-messages: the messages of ``minihil.actor``, in the frames of ``minihil.transport``.
+messages: the messages of ``minihil.actor``, in the frames of ``minihil.frames``.
 
 What Ray gives: the cluster (nodes join with ``ray start``), scheduling the actors onto its nodes,
 restarting an actor that dies (``max_restarts``), and carrying bytes between processes.
 
 What minihil keeps doing itself, as ``minihil.transport`` does over a socket:
-* every value between the Ray actors is a frame, the bytes of ``transport.make_frame`` (an npz,
-  never pickle), checked on receipt with ``transport.read_frame``; a malformed frame is refused
+* every value between the Ray actors is a frame, the bytes of ``frames.make_frame`` (an npz,
+  never pickle), checked on receipt with ``frames.read_frame``; a malformed frame is refused
   (``FrameError`` to its sender, recorded in the learner's status) and the learner keeps serving.
   (Ray itself pickles the call around those bytes: a Ray cluster must be on a trusted network, as
   Ray's documentation says; minihil adds no key of its own.)
@@ -46,7 +46,7 @@ import time
 import numpy as np
 
 from minihil import loop, runfolder, settings, wiring
-from minihil.transport import FrameError, make_frame, read_frame
+from minihil.frames import FrameError, make_frame, read_frame
 
 EXTRA = "pip install -e '.[ray]'"
 QUEUE_MESSAGES = 256     # batches waiting for the learner; a push beyond this is answered "busy"

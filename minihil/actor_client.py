@@ -1,0 +1,250 @@
+"""The actor's end of the wire (HIL-SERL Section 3.2, Fig. 2): an outbox, acks, reconnects.
+
+An actor hands each TransitionBatch to ``ActorClient.send``; the client numbers it (1, 2, 3, ...)
+and keeps it in its outbox until the learner acknowledges it (or, with ``keep_until_saved``,
+until the learner's checkpoint holds it). When the learner is gone the outbox stays, and the
+client reconnects with exponential backoff; the learner's welcome then says which batches it
+already counted, and the rest are sent again, in order. Snapshots (ParamSnapshot) come back the
+other way; ``take_params`` hands out the newest. The frames are ``minihil.frames``', the
+connection ``minihil.channel``'s; ``minihil.transport`` is the learner's end.
+"""
+import queue
+import threading
+import time
+from collections import OrderedDict
+from multiprocessing.connection import AuthenticationError
+
+from minihil.channel import _log, check_address, connect, recv_frame, send_frame
+from minihil.frames import MAX_FRAME_BYTES, FrameError, make_frame
+
+
+class ActorClient:
+    """The actor's end: an outbox of batches kept until acknowledged (or saved), across reconnects.
+
+    Every connect, read and write is under ``timeout``. When the learner is gone, batches stay in
+    ``outbox`` and the client reconnects with exponential backoff (``backoff``: first and largest
+    delay in seconds; no jitter, so runs stay reproducible); on reconnect, the learner's welcome
+    says which batches it already counted, and the rest are sent again in order. The outbox is
+    not bounded here: the actor decides when to wait (``pending``).
+
+    Two ways to run it: single-threaded (the actor calls ``send`` after each ``collect`` and
+    ``poll`` now and then; ``send`` polls too), or with ``start()``, a thread that does all the
+    talking (connects, writes the queued batches, reads acks and snapshots, sends heartbeats even
+    while the actor is busy stepping its env); the actor then only calls ``send``,
+    ``take_params`` and reads ``stopped``.
+
+    Args:
+        address, authkey: as for ``Server``.
+        actor_id: a name unique among the learner's actors (printable, <= 64 characters).
+        keep_until_saved: keep each batch until the learner's checkpoint holds it (a ``saved``
+            frame), not only until its ack: a learner restarted from that checkpoint gets again
+            every batch it lost.
+    """
+
+    def __init__(self, address, actor_id: str, authkey=None, heartbeat=0.5, timeout=5.0, backoff=(0.05, 2.0),
+                 max_frame_bytes=MAX_FRAME_BYTES, log=_log, keep_until_saved=False):
+        check_address(address, authkey)
+        if not actor_id or len(actor_id) > 64 or not actor_id.isprintable():
+            raise ValueError(f"actor_id must be 1..64 printable characters, got {actor_id!r}")
+        self.address, self.actor_id, self.authkey = address, actor_id, authkey
+        self.heartbeat, self.timeout, self.backoff = heartbeat, timeout, backoff
+        self.max_frame_bytes, self.log, self.keep_until_saved = max_frame_bytes, log, keep_until_saved
+        self.outbox = OrderedDict()   # seq -> TransitionBatch, sent or not, until acknowledged/saved
+        self.next_seq = 1
+        self.acked = []               # sequence numbers acknowledged, in order
+        self.welcome = None           # the entries of the last welcome frame (the learner's)
+        self.stopped = False          # the learner said the run is over
+        self.refused = None           # why the learner refused our key (retrying would not help)
+        self.connects = 0
+        self._queue = queue.SimpleQueue()   # batches handed to send(), not yet in the outbox
+        self.params = None            # the newest ParamSnapshot not yet taken by take_params
+        self._params_lock = threading.Lock()
+        self._acked_kept = set()      # acknowledged batches still in the outbox (kept until saved)
+        self._conn = None
+        self._retry_at, self._delay = 0.0, backoff[0]
+        self._last_sent = self._last_heard = 0.0
+        self._thread, self._closing = None, threading.Event()
+
+    @property
+    def connected(self) -> bool:
+        return self._conn is not None
+
+    @property
+    def pending(self) -> int:
+        """Batches not yet acknowledged (or saved): in the outbox or still queued."""
+        return len(self.outbox) + self._queue.qsize()
+
+    @property
+    def unacked(self) -> int:
+        """Batches the learner has not acknowledged yet (queued, sent or to be resent)."""
+        return len(self.outbox) - len(self._acked_kept) + self._queue.qsize()
+
+    def send(self, message: dict):
+        """Queue a TransitionBatch. Single-threaded: sent now if connected, and its sequence
+        number returned (it shifts if the learner turns out to know an earlier actor with this id,
+        ``_renumber``); with ``start()`` the thread sends it and numbers it, and None is returned.
+        ``acked`` lists the numbers the learner acknowledged."""
+        self._queue.put(message)
+        if self._thread is not None:
+            return None
+        seq = self.next_seq
+        self.poll(0.0)
+        return seq
+
+    def take_params(self):
+        """The newest ParamSnapshot received since the last call, or None."""
+        with self._params_lock:
+            params, self.params = self.params, None
+        return params
+
+    def flush(self, timeout: float) -> bool:
+        """Wait until every batch is acknowledged (or saved) or ``timeout`` s pass; True if none is pending."""
+        end = time.monotonic() + timeout
+        while self.pending and time.monotonic() < end:
+            if self._thread is None:
+                self.poll(min(0.05, max(0.0, end - time.monotonic())))
+            else:
+                time.sleep(0.01)
+        return not self.pending
+
+    def start(self) -> "ActorClient":
+        """Talk to the learner from a thread of its own from now on (see the class docstring)."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._pump, daemon=True, name=f"client-{self.actor_id}")
+            self._thread.start()
+        return self
+
+    def _pump(self):
+        while not self._closing.is_set():
+            self.poll(0.02)
+
+    def poll(self, wait: float = 0.0) -> None:
+        """Connect if due, send what was queued, read what has arrived (waiting up to ``wait`` s),
+        send a heartbeat if due."""
+        self._take_queued()
+        if self._conn is None and time.monotonic() >= self._retry_at and not self.stopped:
+            self._connect()
+        if self._conn is None:
+            time.sleep(min(wait, max(0.0, self._retry_at - time.monotonic())))
+            return
+        end = time.monotonic() + wait
+        try:
+            for _ in range(1000):  # a bounded number of frames per call, however fast they come
+                if self._conn is None or not self._conn.poll(max(0.0, end - time.monotonic())):
+                    break
+                self._handle(*recv_frame(self._conn, self.timeout, self.max_frame_bytes))
+                self._last_heard = time.monotonic()
+            if self._conn is not None and time.monotonic() - self._last_heard > self.timeout:
+                raise TimeoutError(f"nothing heard from the learner for {self.timeout} s")
+            if self._conn is not None and time.monotonic() - self._last_sent >= self.heartbeat:
+                self._write(make_frame("heartbeat", 0, None, self.actor_id))
+        except (FrameError, TimeoutError, EOFError, OSError) as e:
+            self._drop(f"{type(e).__name__}: {e}")
+
+    def _take_queued(self) -> None:
+        """Number the batches handed to ``send`` and put them in the outbox (sent if connected)."""
+        while True:
+            try:
+                message = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            seq = self.next_seq
+            self.outbox[seq] = message
+            self.next_seq += 1
+            if self._conn is not None:
+                self._write(make_frame("batch", seq, message, self.actor_id))
+
+    def _handle(self, kind, seq, _actor, message):
+        if kind == "ack":  # every batch up to seq (one frame may acknowledge several)
+            for s in [s for s in self.outbox if s <= seq and s not in self._acked_kept]:
+                self.acked.append(s)
+                if self.keep_until_saved:
+                    self._acked_kept.add(s)
+                else:
+                    del self.outbox[s]
+        elif kind == "saved":
+            self._forget(seq)
+        elif kind == "params":
+            with self._params_lock:
+                self.params = message
+        elif kind == "stop":
+            self.stopped = True
+        elif kind != "heartbeat":
+            raise FrameError(f"unexpected {kind!r} frame from the learner")
+
+    def _forget(self, saved: int) -> None:
+        """Drop every batch up to ``saved`` (the learner's checkpoint holds them)."""
+        for seq in [s for s in self.outbox if s <= saved]:
+            del self.outbox[seq]
+            if seq in self._acked_kept:
+                self._acked_kept.discard(seq)
+            else:
+                self.acked.append(seq)
+
+    def _write(self, frame: bytes) -> None:
+        try:
+            self._conn.send_bytes(frame)
+            self._last_sent = time.monotonic()
+        except OSError as e:
+            self._drop(f"send failed ({type(e).__name__}: {e})")
+
+    def _connect(self) -> None:
+        conn = None
+        try:
+            conn = connect(self.address, self.authkey, self.timeout)
+            send_frame(conn, "hello", 0, None, self.actor_id)
+            kind, counted, _, welcome = recv_frame(conn, self.timeout, self.max_frame_bytes)
+            if kind != "welcome":
+                raise FrameError(f"expected a welcome frame, got {kind!r}")
+        except (AuthenticationError, FrameError, TimeoutError, EOFError, OSError) as e:
+            if conn is not None:
+                conn.close()
+            if isinstance(e, AuthenticationError):
+                self.refused = f"the learner at {self.address[0]}:{self.address[1]} refused the key ({e})"
+            self._retry_at = time.monotonic() + self._delay
+            self.log(f"cannot reach the learner at {self.address[0]}:{self.address[1]} "
+                     f"({type(e).__name__}: {e}); retrying in {self._delay:.2f} s")
+            self._delay = min(2 * self._delay, self.backoff[1])
+            return
+        saved = int(welcome.pop("saved", counted))
+        self._conn, self._delay, self.welcome = conn, self.backoff[0], welcome
+        self._last_heard = self._last_sent = time.monotonic()
+        self.connects += 1
+        if counted >= self.next_seq:
+            self._renumber(counted)
+        # counted, but the ack was lost (and, keeping until saved, only what the checkpoint holds)
+        self._forget(saved if self.keep_until_saved else counted)
+        for seq, message in list(self.outbox.items()):
+            if self._conn is None:
+                break
+            if seq > counted:  # (counted, not yet saved: kept, but this learner has it)
+                self._write(make_frame("batch", seq, message, self.actor_id))
+
+    def _renumber(self, counted: int) -> None:
+        """The learner counted more batches from this id than this client sent: they came from an
+        earlier actor with the same id (a restarted process). Number ours after them, or the
+        learner would take them for resends and drop them."""
+        first = next(iter(self.outbox), self.next_seq)
+        offset = counted + 1 - first                  # the oldest unacknowledged batch -> counted + 1
+        self.outbox = OrderedDict((seq + offset, m) for seq, m in self.outbox.items())
+        self._acked_kept = set()  # (a new learner life: nothing of ours was acknowledged)
+        self.next_seq += offset
+        self.log(f"the learner already counted {counted} batches from {self.actor_id!r} (an earlier "
+                 f"actor with this id); numbering this actor's batches from {counted + 1}")
+
+    def _drop(self, reason: str) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+            if not self.stopped:  # (after a stop frame the learner hangs up: nothing is lost)
+                self.log(f"lost the learner ({reason}); {len(self.outbox)} batches kept, reconnecting")
+        self._retry_at = time.monotonic() + self._delay
+
+    def close(self) -> None:
+        """Stop the thread (if started) and hang up; the outbox stays as it is."""
+        self._closing.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(self.timeout + 1.0)
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
