@@ -24,8 +24,11 @@ class ActorClient:
     Every connect, read and write is under ``timeout``. When the learner is gone, batches stay in
     ``outbox`` and the client reconnects with exponential backoff (``backoff``: first and largest
     delay in seconds; no jitter, so runs stay reproducible); on reconnect, the learner's welcome
-    says which batches it already counted, and the rest are sent again in order. The outbox is
-    not bounded here: the actor decides when to wait (``pending``).
+    says which batches it already counted, and the rest are sent again in order (``_line_up``:
+    numbered after the learner's count, whatever the learner remembers). The outbox is not
+    bounded here: the actor decides when to wait (``unacked``, ``pending``); ``minihil.roles``
+    waits at ``--actor-lead`` unacknowledged transitions, and the acknowledged ones kept until
+    saved are at most the learner's ``--checkpoint-every`` transitions.
 
     Two ways to run it: single-threaded (the actor calls ``send`` after each ``collect`` and
     ``poll`` now and then; ``send`` polls too), or with ``start()``, a thread that does all the
@@ -51,7 +54,7 @@ class ActorClient:
         self.max_frame_bytes, self.log, self.keep_until_saved = max_frame_bytes, log, keep_until_saved
         self.outbox = OrderedDict()   # seq -> TransitionBatch, sent or not, until acknowledged/saved
         self.next_seq = 1
-        self.acked = []               # sequence numbers acknowledged, in order
+        self.acked = []               # sequence numbers acknowledged, in order (each once per numbering)
         self.welcome = None           # the entries of the last welcome frame (the learner's)
         self.stopped = False          # the learner said the run is over
         self.refused = None           # why the learner refused our key (retrying would not help)
@@ -60,6 +63,8 @@ class ActorClient:
         self.params = None            # the newest ParamSnapshot not yet taken by take_params
         self._params_lock = threading.Lock()
         self._acked_kept = set()      # acknowledged batches still in the outbox (kept until saved)
+        self._acked_once = set()      # every number in ``acked`` (a learner restarted from its
+                                      # checkpoint acknowledges some batches a second time)
         self._conn = None
         self._retry_at, self._delay = 0.0, backoff[0]
         self._last_sent = self._last_heard = 0.0
@@ -157,7 +162,7 @@ class ActorClient:
     def _handle(self, kind, seq, _actor, message):
         if kind == "ack":  # every batch up to seq (one frame may acknowledge several)
             for s in [s for s in self.outbox if s <= seq and s not in self._acked_kept]:
-                self.acked.append(s)
+                self._note_acked(s)
                 if self.keep_until_saved:
                     self._acked_kept.add(s)
                 else:
@@ -176,10 +181,13 @@ class ActorClient:
         """Drop every batch up to ``saved`` (the learner's checkpoint holds them)."""
         for seq in [s for s in self.outbox if s <= saved]:
             del self.outbox[seq]
-            if seq in self._acked_kept:
-                self._acked_kept.discard(seq)
-            else:
-                self.acked.append(seq)
+            self._acked_kept.discard(seq)
+            self._note_acked(seq)
+
+    def _note_acked(self, seq: int) -> None:
+        if seq not in self._acked_once:
+            self._acked_once.add(seq)
+            self.acked.append(seq)
 
     def _write(self, frame: bytes) -> None:
         try:
@@ -189,10 +197,11 @@ class ActorClient:
             self._drop(f"send failed ({type(e).__name__}: {e})")
 
     def _connect(self) -> None:
-        conn = None
+        conn, said_hello = None, False
         try:
             conn = connect(self.address, self.authkey, self.timeout)
             send_frame(conn, "hello", 0, None, self.actor_id)
+            said_hello = True
             kind, counted, _, welcome = recv_frame(conn, self.timeout, self.max_frame_bytes)
             if kind != "welcome":
                 raise FrameError(f"expected a welcome frame, got {kind!r}")
@@ -201,36 +210,61 @@ class ActorClient:
                 conn.close()
             if isinstance(e, AuthenticationError):
                 self.refused = f"the learner at {self.address[0]}:{self.address[1]} refused the key ({e})"
+            why = f"{type(e).__name__}: {e}"
+            if said_hello and isinstance(e, EOFError):
+                why = (f"it hung up after our hello; its log says why, e.g. an actor with the id "
+                       f"{self.actor_id!r} is connected already")
             self._retry_at = time.monotonic() + self._delay
             self.log(f"cannot reach the learner at {self.address[0]}:{self.address[1]} "
-                     f"({type(e).__name__}: {e}); retrying in {self._delay:.2f} s")
+                     f"({why}); retrying in {self._delay:.2f} s")
             self._delay = min(2 * self._delay, self.backoff[1])
             return
         saved = int(welcome.pop("saved", counted))
+        first_welcome = self.connects == 0
         self._conn, self._delay, self.welcome = conn, self.backoff[0], welcome
         self._last_heard = self._last_sent = time.monotonic()
         self.connects += 1
-        if counted >= self.next_seq:
-            self._renumber(counted)
-        # counted, but the ack was lost (and, keeping until saved, only what the checkpoint holds)
-        self._forget(saved if self.keep_until_saved else counted)
+        self._line_up(counted, saved, first_welcome)
         for seq, message in list(self.outbox.items()):
             if self._conn is None:
                 break
             if seq > counted:  # (counted, not yet saved: kept, but this learner has it)
                 self._write(make_frame("batch", seq, message, self.actor_id))
 
-    def _renumber(self, counted: int) -> None:
-        """The learner counted more batches from this id than this client sent: they came from an
-        earlier actor with the same id (a restarted process). Number ours after them, or the
-        learner would take them for resends and drop them."""
+    def _line_up(self, counted: int, saved: int, first_welcome: bool) -> None:
+        """Make the outbox agree with a welcome: ``counted`` (the last batch the learner counted
+        from this id) and ``saved`` (the last in its checkpoint). Afterwards the first batch this
+        learner lacks is numbered ``counted + 1``, so it is neither taken for a resend (and
+        dropped) nor refused as a gap (and resent forever)."""
+        where = f"the learner at {self.address[0]}:{self.address[1]}"
+        if counted >= self.next_seq or (first_welcome and counted):
+            # Batches this client never sent (on a first welcome, any at all): an earlier actor
+            # with this id (a restarted process) sent them. Ours follow them.
+            self._renumber(counted, f"{where} already counted {counted} batches from {self.actor_id!r} (an "
+                                    f"earlier actor with this id)")
+            return
+        # counted, but the ack was lost (and, keeping until saved, only what the checkpoint holds)
+        self._forget(saved if self.keep_until_saved else counted)
+        # a learner restarted from its checkpoint has acknowledged nothing after ``counted``
+        self._acked_kept = {s for s in self._acked_kept if s <= counted}
+        first_lacking = next((s for s in self.outbox if s > counted), self.next_seq)
+        if first_lacking > counted + 1:
+            # The learner holds less than this client forgot: it was restarted from an older
+            # checkpoint, or an earlier actor with this id died with batches counted only by a
+            # learner that died too. No one has them any more: say so, and go on after them.
+            self._renumber(counted, f"{where} holds batches up to {counted} from {self.actor_id!r} and "
+                                    f"batches {counted + 1}..{first_lacking - 1} are no longer here (lost "
+                                    f"with an earlier actor or learner)")
+
+    def _renumber(self, counted: int, why: str) -> None:
+        """Number the outbox (and the batches to come) from ``counted + 1``."""
         first = next(iter(self.outbox), self.next_seq)
-        offset = counted + 1 - first                  # the oldest unacknowledged batch -> counted + 1
+        offset = counted + 1 - first                  # the oldest batch kept -> counted + 1
         self.outbox = OrderedDict((seq + offset, m) for seq, m in self.outbox.items())
         self._acked_kept = set()  # (a new learner life: nothing of ours was acknowledged)
+        self._acked_once = set()  # (numbers acknowledged before meant other batches)
         self.next_seq += offset
-        self.log(f"the learner already counted {counted} batches from {self.actor_id!r} (an earlier "
-                 f"actor with this id); numbering this actor's batches from {counted + 1}")
+        self.log(f"{why}; numbering this actor's batches from {counted + 1}")
 
     def _drop(self, reason: str) -> None:
         if self._conn is not None:

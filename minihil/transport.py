@@ -82,7 +82,7 @@ class Server:
         self.counted = 0          # batches handed to on_batch
         self.duplicates = 0       # resent batches acknowledged but not counted
         self.refused = []         # (peer, reason) of every dropped connection
-        self.connected = {}       # actor id -> connections open now (after the welcome)
+        self.connected = {}       # actor id -> 1 while it is connected (one connection per id)
         self._params = (0, None)  # (snapshot number, frame bytes) of the newest snapshot
         self._lock = threading.Lock()
         self._closing = threading.Event()
@@ -166,17 +166,19 @@ class Server:
             if kind != "hello" or not actor or len(actor) > 64 or not actor.isprintable():
                 raise FrameError(f"first frame must be a hello with an actor id, got {kind!r} {actor!r}")
             with self._lock:
+                if actor in self.connected:
+                    # Two processes with one id would share its numbering: a batch of one would
+                    # be taken for a resend of the other's, acknowledged and dropped.
+                    raise FrameError(f"actor id {actor!r} is connected already (give each actor its own "
+                                     f"--id; a restarted one gets in once the old connection ends)")
                 counted, saved = self.last_seq.get(actor, 0), self.saved.get(actor, 0)
-            send_frame(conn, "welcome", counted, {**self.welcome, "saved": np.array(saved, np.int64)})
-            with self._lock:
-                self.connected[actor] = self.connected.get(actor, 0) + 1
+                self.connected[actor] = 1
             try:
+                send_frame(conn, "welcome", counted, {**self.welcome, "saved": np.array(saved, np.int64)})
                 self._exchange(conn, actor, saved)
             finally:
                 with self._lock:
-                    self.connected[actor] -= 1
-                    if not self.connected[actor]:
-                        del self.connected[actor]
+                    del self.connected[actor]
             self.log(f"peer {peer[0]}:{peer[1]} ({actor}): server closing")
         except AuthenticationError as e:
             self._refuse(peer, f"authentication failed ({e})")

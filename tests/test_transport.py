@@ -404,3 +404,77 @@ def test_a_restarted_actor_with_the_same_id_is_numbered_after_its_earlier_life()
         client.close()
     assert sink.seqs() == [6, 7] and client.acked == [6, 7] and server.duplicates == 0
     assert same(sink.got[0][2], batches[0]) and same(sink.got[1][2], batches[1])
+
+
+def test_a_learner_that_lost_batches_the_actor_forgot_gets_the_next_ones_numbered_after_its_count():
+    """A learner restarted from an older checkpoint (it counted 2 of the 4 batches this actor sent
+    and forgot): the actor's next batch is numbered 3 for it, not refused as a gap forever."""
+    batches, _ = real_batches(5)
+    first, second, lines = Sink(), Sink(), []
+    with tp.Server(first, authkey=KEY, log=quiet, **FAST) as server:
+        address = server.address
+        client = tp.ActorClient(address, "a", authkey=KEY, log=lines.append, backoff=(0.02, 0.1), **FAST)
+        for b in batches[:4]:
+            client.send(b)
+        assert client.flush(3.0) and not client.outbox      # acknowledged and saved: forgotten
+    with tp.Server(second, address=address, authkey=KEY, log=quiet, state={
+            "transport/actor": np.array(["a"]), "transport/last_seq": np.array([2])}, **FAST) as server:
+        client.send(batches[4])
+        assert client.flush(3.0), lines[-3:]
+        client.close()
+        assert not server.refused
+    assert second.seqs() == [3] and same(second.got[0][2], batches[4])
+    assert any("batches 3..4 are no longer here" in line for line in lines)
+
+
+def test_after_a_learner_restart_the_kept_batches_count_as_unacknowledged_until_it_takes_them():
+    """keep_until_saved: batches acknowledged by a learner that died unsaved are the new learner's
+    to acknowledge; until it does, they count in ``unacked`` (the actor's lead), and each number
+    is listed in ``acked`` once."""
+    batches, _ = real_batches(4)
+    first, second = Sink(), Sink()
+    with tp.Server(first, authkey=KEY, log=quiet, durable=True, **FAST) as server:
+        address = server.address
+        client = tp.ActorClient(address, "a", authkey=KEY, log=quiet, backoff=(0.02, 0.1), keep_until_saved=True,
+                                **FAST)
+        for b in batches:
+            client.send(b)
+        assert until(lambda: len(client.acked) == 4, step=lambda: client.poll(0.01))
+        assert client.unacked == 0 and len(client.outbox) == 4  # acknowledged, kept until saved
+    with tp.Server(second, address=address, authkey=KEY, log=quiet, durable=True, manual_ack=True, **FAST) as server:
+        assert until(lambda: second.seqs() == [1, 2, 3, 4], step=lambda: client.poll(0.01))
+        client.poll(0.05)
+        assert client.connects == 2 and client.unacked == 4       # resent, not acknowledged by this learner
+        server.ack("a", 4)
+        assert until(lambda: client.unacked == 0, step=lambda: client.poll(0.01))
+        server.mark_saved({"a": 4})
+        assert until(lambda: not client.outbox, step=lambda: client.poll(0.01))
+        client.close()
+    assert client.acked == [1, 2, 3, 4]
+
+
+def test_a_second_actor_with_an_id_in_use_waits_and_no_acknowledged_batch_is_dropped():
+    """Two processes given the same id: the second is refused while the first is connected (else a
+    batch of one would be acknowledged as a resend of the other's and dropped), and gets in after."""
+    batches, _ = real_batches(5)
+    sink = Sink()
+    with tp.Server(sink, authkey=KEY, log=quiet, **FAST) as server:
+        one = tp.ActorClient(server.address, "a", authkey=KEY, log=quiet, backoff=(0.02, 0.1), **FAST)
+        lines = []
+        two = tp.ActorClient(server.address, "a", authkey=KEY, log=lines.append, backoff=(0.02, 0.1), **FAST)
+        for b in batches[:2]:
+            one.send(b)
+        assert one.flush(3.0)
+        two.send(batches[2])
+        assert until(lambda: any("connected already" in r for _, r in server.refused), step=lambda: two.poll(0.01))
+        assert not two.connected and two.outbox and sink.seqs() == [1, 2]
+        assert any("hung up after our hello" in line for line in lines)
+        one.send(batches[3])                        # the first goes on meanwhile: its batch 3
+        assert one.flush(3.0)
+        one.close()
+        two.send(batches[4])
+        assert two.flush(3.0)                       # then the second gets in: its batches after it
+        two.close()
+    assert sink.seqs() == [1, 2, 3, 4, 5] and server.duplicates == 0
+    for sent, (_, _, got) in zip([batches[i] for i in (0, 1, 3, 2, 4)], sink.got):
+        assert same(sent, got)
