@@ -1,7 +1,7 @@
 """Actor and learner as processes (issue 11): actor throughput with N actors, and the side by side.
 
     python benchmarks/bench_processes.py throughput              # N = 1, 2, 4 actors, insert from state
-    python benchmarks/bench_processes.py side-by-side            # flip from pixels, 25,000 transitions
+    python benchmarks/bench_processes.py side-by-side            # flip from pixels, train's default budget
     python benchmarks/bench_processes.py side-by-side --steps 3000 --eval-trials 20   # a small budget
 
 throughput: ``python -m minihil.learner`` and N ``python -m minihil.actor`` on 127.0.0.1 (insert,
@@ -13,7 +13,10 @@ measured between the first and the last checkpoint the learner writes (demos and
 side-by-side: ``python -m minihil.train --task flip`` (the default: pixels, the classifier reward)
 in one process, then the same with ``--processes``, one after the other, same seed: wall time,
 success over the evaluation trials, updates per transition. Target (issue 11): the processes run
-at <= 0.6x the one-process wall time, with success >= 0.95 over 100 trials at 25,000 transitions.
+at <= 0.6x the one-process wall time, with success >= 0.95 over 100 trials, at the same budget as
+the one-process loop of the default command: ``--steps`` defaults to the budget that
+``python -m minihil.train --task flip`` resolves to (``settings.resolve``: under the default
+``--preset laptop``, ``settings.LAPTOP_STEPS``' pixel budget for flip).
 
 Every result is printed and appended, with the command, the UTC time and the load average, to
 ``--out`` (a JSON-lines file). Run it on a quiet machine: the figures are wall times.
@@ -31,7 +34,7 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
-from minihil import runfolder  # noqa: E402
+from minihil import runfolder, settings  # noqa: E402
 from minihil.processes import end, free_port  # noqa: E402
 
 STATE = ["--task", "insert", "--obs", "state", "--num-qs", "2", "--demos", "5", "--eval-trials", "0", "--no-gif"]
@@ -85,6 +88,11 @@ def throughput(n_actors: int, steps: int, utd: float, learning_starts: int, fold
             "updates_per_s": (last[2] - first[2]) / dt, "updates_per_transition": last[2] / last[1]}
 
 
+def train_default_steps(task: str = "flip") -> int:
+    """The transitions ``python -m minihil.train --task TASK`` runs when ``--steps`` is not given."""
+    return settings.resolve(settings.TrainConfig(task=task, out="unused")).steps
+
+
 def side_by_side(args, folder: str) -> list:
     results = []
     for mode in ("one-process", "processes"):
@@ -109,7 +117,8 @@ def side_by_side(args, folder: str) -> list:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("what", choices=("throughput", "side-by-side"))
-    parser.add_argument("--steps", type=int, default=None, help="throughput: 3000; side-by-side: 25000")
+    parser.add_argument("--steps", type=int, default=None,
+                        help=f"throughput: 3000; side-by-side: train's default for flip ({train_default_steps()})")
     parser.add_argument("--actors", type=int, default=1, help="side-by-side: actor processes")
     parser.add_argument("--eval-trials", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
@@ -129,7 +138,7 @@ def main(argv=None):
                     record(args.out, {"bench": "throughput", "updates": starts < steps, "steps": steps, **r,
                                       "load_before": before, "load_after": load()})
         else:
-            args.steps = args.steps or 25_000
+            args.steps = args.steps or train_default_steps()
             for r in side_by_side(args, folder):
                 record(args.out, {"bench": "side-by-side", "steps": args.steps, "seed": args.seed, **r})
     finally:
