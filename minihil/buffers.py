@@ -245,6 +245,14 @@ class ReplayBuffer:
         Args: ``obs``/``next_obs`` dicts of (N, *shape) arrays, ``action`` (N, A), ``reward``,
         ``mask``, ``done`` (N,). The whole batch is validated before anything is stored.
         """
+        rows = self.check_batch(obs, action, reward, next_obs, mask, done, **extra)
+        with self._lock:
+            for o, a, r, m, d, o2, e in rows:
+                self._add_checked(o, a, r, o2, m, d, e)
+
+    def check_batch(self, obs, action, reward, next_obs, mask, done, **extra) -> list:
+        """``add_batch``'s checks alone (ValueError naming what is wrong); stores nothing, reads
+        only the buffer's layout, so any thread may call it. Returns the checked rows."""
         action = np.asarray(action)
         if action.ndim != 2:
             raise ValueError(f"ReplayBuffer.add_batch: action must be (N, {self.action_dim}), got {action.shape}")
@@ -268,9 +276,7 @@ class ReplayBuffer:
                     raise ValueError(f"ReplayBuffer.add_batch: {k} has shape {np.shape(v)}, expected ({n},)")
             e = self._check_extras({k: np.asarray(v)[i] for k, v in extra.items()}, row=i)
             rows.append((o, *self._check_step(action[i], reward[i], mask[i], done[i]), o2, e))
-        with self._lock:
-            for o, a, r, m, d, o2, e in rows:
-                self._add_checked(o, a, r, o2, m, d, e)
+        return rows
 
     # ---------------------------------------------------------------- reading
     def _gather(self, slots):

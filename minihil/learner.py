@@ -20,6 +20,8 @@ from minihil.actor import message_batch, pack_params, unpack_obs
 from minihil.hil import route_batch
 from minihil.rlpd import NonFiniteLossError
 
+EPISODE_KEYS = ("episode/success", "episode/length", "episode/intervened_steps")  # (E,) each
+
 
 class Learner:
     """Buffers + agent; the only way in is ``ingest`` and the only way out is ``snapshot``.
@@ -44,6 +46,26 @@ class Learner:
         self.updates = 0
         self.version = 0
         self.received = 0  # online transitions ingested (interventions included)
+
+    def check(self, message: dict) -> None:
+        """ValueError (saying what is wrong) unless ``ingest`` and the loops that log a message's
+        episodes can take this TransitionBatch: the ``episode/*`` entries, one row per finished
+        episode, and transitions the RL buffer (which gets every one) accepts. Reads only the
+        buffers' layout, so a server thread may call it for a batch from another process before
+        it counts it: a bad batch is then its sender's fault, not the learner's crash."""
+        shapes = {k: np.shape(message.get(k)) for k in EPISODE_KEYS}
+        if any(k not in message for k in EPISODE_KEYS) or len({s for s in shapes.values()}) != 1 or any(
+                len(s) != 1 or message[k].dtype.kind not in "biu" for k, s in shapes.items()):
+            raise ValueError(f"a TransitionBatch needs {list(EPISODE_KEYS)} as (E,) bool/int arrays of one "
+                             f"length E, got shapes {shapes}")
+        if np.asarray(message.get("intervened")).dtype.kind != "b":
+            raise ValueError(f"'intervened' must be a bool array, got {np.asarray(message.get('intervened')).dtype}")
+        batch, rl = message_batch(message), self.buffers["rl"]
+        missing = [k for k in rl.extras if k not in batch]
+        if missing:
+            raise ValueError(f"a TransitionBatch of this task needs the columns {missing}")
+        rl.check_batch(batch["obs"], batch["action"], batch["reward"], batch["next_obs"], batch["mask"],
+                       batch["done"], **{k: batch[k] for k in rl.extras})
 
     def ingest(self, message: dict) -> dict:
         """Route a TransitionBatch into the buffers; returns ``{buffer name: added}``."""

@@ -171,6 +171,7 @@ class LearnerRole:
         self._params = make_frame("heartbeat", -1)  # the newest ParamSnapshot frame (none yet)
         self._version = -1
         self._abort = None
+        self._check = None        # serving: the learner's check of a batch (``Learner.check``)
         # the updates hold the GIL for long stretches; pushes wait for it at most this long
         sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
 
@@ -207,6 +208,13 @@ class LearnerRole:
         except FrameError as e:
             self._refused(f"push: {e}")
             raise
+        check = self._check
+        if check is not None:  # (serving) a batch the learner could not take in is its sender's fault
+            try:
+                check(message)
+            except ValueError as e:
+                self._refused(f"push: batch {seq} from {actor!r}: {e}")
+                raise FrameError(f"batch {seq} refused by the learner: {e}") from None
         with self._lock:
             if int(session) != self.sessions[actor]:
                 self.stale += 1
@@ -324,6 +332,7 @@ class LearnerRole:
         next_row = (total.steps // cfg.log_every + 1) * cfg.log_every
         stats, synced_at = {}, learner.updates
         self._publish(run.snapshot)
+        self._check = learner.check
         with self._lock:
             self.accepted = self.received = total.steps
             self.steps, self.state = cfg.steps, "serving"

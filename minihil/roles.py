@@ -122,7 +122,11 @@ def serve(run, address, authkey, heartbeat: float = 0.5, timeout: float = 5.0) -
     state = {"transport/actor": np.array(ids, dtype=str).reshape(len(ids)),
              "transport/last_seq": np.array([ingested[i] for i in ids], np.int64)}
     welcome = {"config": np.array(json.dumps(dataclasses.asdict(cfg)))}
-    server = transport.Server(lambda actor, seq, message: inbox.put((actor, seq, message)), address, authkey,
+
+    def take(actor, seq, message):  # (in a server thread) a ValueError refuses the batch, and its sender
+        learner.check(message)
+        inbox.put((actor, seq, message))
+    server = transport.Server(take, address, authkey,
                               heartbeat=heartbeat, timeout=timeout, state=state, welcome=welcome, durable=True,
                               manual_ack=True)
     print(f"learner: listening on {server.address[0]}:{server.address[1]} for actors "

@@ -107,9 +107,24 @@ def test_a_learner_killed_mid_run_resumes_and_no_acknowledged_transition_is_lost
     thread = threading.Thread(target=act, daemon=True)
     thread.start()
     try:
+        until(lambda: counters(run_dir).get("env_transitions", 0) >= 100, 120, "a first checkpoint")
+        # a well-framed batch the learner cannot take in (an observation of another shape): refused,
+        # its sender disconnected, and the learner serves on
+        bad = dict(sent[0])
+        key = next(k for k in bad if k.startswith("obs/"))
+        bad[key] = np.zeros((len(bad["action"]), 3, 3), np.float32)
+        liar = transport.connect(("127.0.0.1", port), KEY.encode(), timeout=5.0)
+        transport.send_frame(liar, "hello", 0, None, "liar")
+        assert transport.recv_frame(liar, 5.0)[0] == "welcome"
+        transport.send_frame(liar, "batch", 1, bad, "liar")
+        with pytest.raises((EOFError, ConnectionResetError)):
+            for _ in range(200):  # its heartbeats and snapshot, then the hang-up
+                transport.recv_frame(liar, 5.0)
+        liar.close()
         # kill -9 once a checkpoint past step 100 exists and more has been acknowledged since
         until(lambda: counters(run_dir).get("env_transitions", 0) >= 100 and len(client.acked) * 5 >
               counters(run_dir).get("env_transitions", 0) + 20, 120, "a checkpoint and acks after it")
+        assert learner.poll() is None  # (it served on after the bad batch)
         learner.send_signal(signal.SIGKILL)
         learner.wait(10)
         acked_before = set(client.acked)
@@ -147,6 +162,8 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
         return children[-1][1]
 
     monkeypatch.setattr(processes, "spawn", spawn)
+    key = "s" * 64  # the children's key, known here to look for it where it must not be
+    monkeypatch.setattr(processes.secrets, "token_hex", lambda n: key)
 
     def killer():
         until(lambda: counters(tmp_path / "run").get("env_transitions", 0) >= 100, 120, "a first checkpoint")
@@ -165,9 +182,20 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
     assert "actor-1 ended with signal SIGKILL; restarting it" in out
     assert sum("actor-1" in args for args, _ in children) == 2
     assert all(p.poll() is not None for _, p in children)  # no child left running
-    assert counters(tmp_path / "run")["env_transitions"] == 250
+    final = counters(tmp_path / "run")
+    assert final["env_transitions"] == 250
+    # --utd caps the learner (0.5 after --learning-starts 50): it takes a batch in only once the
+    # updates owed for the earlier ones are made, so it ends at most one batch (10) short of the cap
+    cap = roles.allowed_updates(0.5, 250, 50)
+    assert cap - 0.5 * 10 <= final["updates"] <= cap, (final["updates"], cap)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["train"]["processes"] is True and config["train"]["actors"] == 2
+    # the key went to the children in their environment only: not on a command line, not in a file
+    assert not [args for args, _ in children if any(key in a for a in args)]
+    for folder, _, files in os.walk(tmp_path / "run"):
+        for name in files:
+            with open(os.path.join(folder, name), "rb") as f:
+                assert key.encode() not in f.read(), name
 
 
 def test_a_learner_that_cannot_listen_or_reach_is_a_clear_error(tmp_path, capsys):

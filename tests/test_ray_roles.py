@@ -199,6 +199,9 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
            "skipped batches": make_frame("batch", 5, message, "hand@1"),
            "no session": make_frame("batch", 2, message, "hand"),
            "an old session": make_frame("batch", 2, message, "hand@0")}
+    key = next(k for k in message if k.startswith("obs/"))  # a batch the learner cannot take in
+    bad["an observation of another shape"] = make_frame("batch", 2, {**message, key: np.zeros((T, 3, 3), np.float32)},
+                                                        "hand@1")
     arrays = dict(np.load(io.BytesIO(frame), allow_pickle=False))
     arrays["frame/protocol"] = np.array(PROTOCOL + 1, np.int64)
     buf = io.BytesIO()

@@ -421,8 +421,8 @@ def test_a_learner_that_lost_batches_the_actor_forgot_gets_the_next_ones_numbere
             "transport/actor": np.array(["a"]), "transport/last_seq": np.array([2])}, **FAST) as server:
         client.send(batches[4])
         assert client.flush(3.0), lines[-3:]
+        assert not [r for _, r in server.refused if "skipped" in r]   # not refused as a gap
         client.close()
-        assert not server.refused
     assert second.seqs() == [3] and same(second.got[0][2], batches[4])
     assert any("batches 3..4 are no longer here" in line for line in lines)
 
@@ -459,8 +459,8 @@ def test_a_second_actor_with_an_id_in_use_waits_and_no_acknowledged_batch_is_dro
     batches, _ = real_batches(5)
     sink = Sink()
     with tp.Server(sink, authkey=KEY, log=quiet, **FAST) as server:
-        one = tp.ActorClient(server.address, "a", authkey=KEY, log=quiet, backoff=(0.02, 0.1), **FAST)
-        lines = []
+        one = tp.ActorClient(server.address, "a", authkey=KEY, log=quiet, backoff=(0.02, 0.1), **FAST).start()
+        lines = []                                  # (one heartbeats from its thread: never dropped as silent)
         two = tp.ActorClient(server.address, "a", authkey=KEY, log=lines.append, backoff=(0.02, 0.1), **FAST)
         for b in batches[:2]:
             one.send(b)
