@@ -186,8 +186,10 @@ def serve(run, address, authkey, heartbeat: float = 0.5, timeout: float = 5.0) -
         if counters.get("env_transitions") != learner.received:
             checkpoint(run)
         server.mark_saved(ingested)
-        server.stop()        # every actor gets a stop frame
-        time.sleep(2 * heartbeat)
+        server.stop()        # every actor gets a stop frame, and hangs up
+        deadline = time.monotonic() + 2 * heartbeat
+        while server.connected and time.monotonic() < deadline:
+            time.sleep(0.02)
     finally:
         server.close()
 

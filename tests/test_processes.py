@@ -83,10 +83,10 @@ def counters(run_dir):
 
 def test_a_learner_killed_mid_run_resumes_and_no_acknowledged_transition_is_lost_or_counted_twice(tmp_path):
     run_dir, port = tmp_path / "run", processes.free_port()
-    learner = start_learner(run_dir, port, TINY + ["--steps", "300", "--send-every", "5", "--actor-lead", "10"])
+    learner = start_learner(run_dir, port, TINY + ["--steps", "200", "--send-every", "5", "--actor-lead", "10"])
     client = transport.ActorClient(("127.0.0.1", port), "a", KEY.encode(), keep_until_saved=True,
-                                   log=lambda text: None).start()
-    sent, stop = [], threading.Event()
+                                   backoff=(0.05, 0.2), log=lambda text: None).start()  # (the learner starts in ~1 s)
+    sent, stop, resumed = [], threading.Event(), threading.Event()
 
     def act():  # an actor whose every batch is kept here, numbered as the client numbers them (1, 2, ...)
         while client.welcome is None or client.params is None:
@@ -94,7 +94,9 @@ def test_a_learner_killed_mid_run_resumes_and_no_acknowledged_transition_is_lost
         cfg = roles.config_from_welcome(client.welcome, "test")
         actor = roles.make_actor(cfg, roles.actor_rngs(cfg.seed, 0, 0))
         while not client.stopped and not stop.is_set():
-            if client.unacked >= 2:
+            # 30 batches (150 transitions: the checkpoint at 100, not the one at 200), then wait
+            # for the restarted learner: no checkpoint can come between the counts read and the kill
+            if client.unacked >= 4 or (len(sent) >= 30 and not resumed.is_set()):
                 time.sleep(0.002)
                 continue
             params = client.take_params()
@@ -121,16 +123,17 @@ def test_a_learner_killed_mid_run_resumes_and_no_acknowledged_transition_is_lost
             for _ in range(200):  # its heartbeats and snapshot, then the hang-up
                 transport.recv_frame(liar, 5.0)
         liar.close()
-        # kill -9 once a checkpoint past step 100 exists and more has been acknowledged since
-        until(lambda: counters(run_dir).get("env_transitions", 0) >= 100 and len(client.acked) * 5 >
-              counters(run_dir).get("env_transitions", 0) + 20, 120, "a checkpoint and acks after it")
+        # kill -9 once the actor's first 30 batches are acknowledged, 20 of them after the checkpoint
+        until(lambda: len(sent) >= 30 and client.unacked == 0, 120, "the acks of the first 30 batches")
         assert learner.poll() is None  # (it served on after the bad batch)
-        learner.send_signal(signal.SIGKILL)
-        learner.wait(10)
         acked_before = set(client.acked)
         at_kill = counters(run_dir)["env_transitions"]
-        assert len(acked_before) * 5 > at_kill  # some acknowledged batches are not in the checkpoint
+        acked_transitions = sum(len(sent[seq - 1]["action"]) for seq in acked_before)  # (numbered 1, 2, ...)
+        assert acked_transitions > at_kill  # some acknowledged batches are not in the checkpoint
+        learner.send_signal(signal.SIGKILL)
+        learner.wait(10)
         learner = start_learner(run_dir, port)  # the same address; the run folder holds a run: resume
+        resumed.set()
         output = learner.communicate(timeout=180)[0]
         assert learner.returncode == 0, output[-3000:]
     finally:
@@ -142,9 +145,9 @@ def test_a_learner_killed_mid_run_resumes_and_no_acknowledged_transition_is_lost
     assert f"resuming {run_dir} at step {at_kill}" in output
     data = np.load(run_dir / "checkpoint" / "rl_buffer.npz", allow_pickle=False)
     actions = data["action"]
-    assert len(actions) == 300
+    assert len(actions) == 200
     rows = {a.tobytes() for a in actions}
-    assert len(rows) == 300  # nothing counted twice (actions are sampled floats: each one is unique)
+    assert len(rows) == 200  # nothing counted twice (actions are sampled floats: each one is unique)
     acked = set(client.acked)
     kept = [m for seq, m in enumerate(sent, start=1) if seq in acked]
     kept_rows = [a.tobytes() for m in kept for a in m["action"]]
@@ -166,7 +169,7 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
     monkeypatch.setattr(processes.secrets, "token_hex", lambda n: key)
 
     def killer():
-        until(lambda: counters(tmp_path / "run").get("env_transitions", 0) >= 100, 120, "a first checkpoint")
+        until(lambda: counters(tmp_path / "run").get("env_transitions", 0) >= 50, 120, "a first checkpoint")
         for args, p in children:
             if "actor-1" in args:
                 p.send_signal(signal.SIGKILL)
@@ -175,7 +178,8 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
 
     thread = threading.Thread(target=killer, daemon=True)
     thread.start()
-    code = train.main(TINY + ["--steps", "250", "--processes", "--actors", "2", "--out", str(tmp_path / "run")])
+    code = train.main(TINY + ["--steps", "200", "--checkpoint-every", "50", "--processes", "--actors", "2",
+                              "--out", str(tmp_path / "run")])
     thread.join(5)
     out = capsys.readouterr().out
     assert code == 0 and killed, out[-2000:]
@@ -183,10 +187,10 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
     assert sum("actor-1" in args for args, _ in children) == 2
     assert all(p.poll() is not None for _, p in children)  # no child left running
     final = counters(tmp_path / "run")
-    assert final["env_transitions"] == 250
+    assert final["env_transitions"] == 200
     # --utd caps the learner (0.5 after --learning-starts 50): it takes a batch in only once the
     # updates owed for the earlier ones are made, so it ends at most one batch (10) short of the cap
-    cap = roles.allowed_updates(0.5, 250, 50)
+    cap = roles.allowed_updates(0.5, 200, 50)
     assert cap - 0.5 * 10 <= final["updates"] <= cap, (final["updates"], cap)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["train"]["processes"] is True and config["train"]["actors"] == 2

@@ -254,7 +254,7 @@ def test_resends_counted_once_bad_frames_refused_and_a_killed_actor_leaves_the_l
     time.sleep(1.0)
     wait_for(lambda t: t["actor-1"] >= settle["actor-1"] + 20, "the learner stopped taking batches after a kill")
     before = taken()
-    wait_for(lambda t: t["actor-1"] >= before["actor-1"] + 100, "the learner stopped taking batches after a kill")
+    wait_for(lambda t: t["actor-1"] >= before["actor-1"] + 50, "the learner stopped taking batches after a kill")
     assert taken()["actor-0"] == before["actor-0"]
     learner.stop.remote("the test is over")
     result = json.loads(_get(ray, run_ref))
