@@ -142,7 +142,12 @@ def connect(address, authkey=None, timeout: float = 5.0):
     try:
         set_timeouts(conn, timeout)
         if authkey is not None:
-            answer_challenge(conn, authkey)   # the order of multiprocessing.connection.Client
+            try:
+                answer_challenge(conn, authkey)   # the order of multiprocessing.connection.Client
+            except (BlockingIOError, EOFError):   # SO_RCVTIMEO, or a hang-up: no challenge came
+                raise TimeoutError(f"no HMAC challenge from {address[0]}:{address[1]} within {timeout} s: "
+                                   f"a learner without a key (give both sides the same key, or neither), "
+                                   f"or one too busy to answer") from None
             deliver_challenge(conn, authkey)
     except BaseException:
         conn.close()

@@ -155,6 +155,16 @@ def test_wrong_or_missing_key_is_refused_and_others_still_served():
     assert sink.seqs() == [1] and sink.seqs("bad") == [] and sink.seqs("nokey") == []
 
 
+def test_a_keyed_actor_and_a_learner_without_a_key_say_what_is_wrong():
+    lines = []
+    with tp.Server(Sink(), log=lines.append, **FAST) as server:   # loopback, no key
+        client = tp.ActorClient(server.address, "a", authkey=KEY, log=lines.append, **FAST)
+        client.send(real_batches(1)[0][0])
+        assert not client.connected and client.outbox
+        assert any("no HMAC challenge" in line and "without a key" in line for line in lines), lines
+        client.close()
+
+
 def _frame_bytes(kind="batch", seq=1, protocol=tp.PROTOCOL):
     message = real_batches(1, steps=2)[0][0]
     frame = tp.make_frame(kind, seq, message, "raw")
