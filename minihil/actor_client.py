@@ -67,6 +67,7 @@ class ActorClient:
                                       # checkpoint acknowledges some batches a second time)
         self._conn = None
         self._retry_at, self._delay = 0.0, backoff[0]
+        self._failures = 0            # connection attempts failed in a row (logged 1st, 2nd, 4th, 8th, ...)
         self._last_sent = self._last_heard = 0.0
         self._thread, self._closing = None, threading.Event()
 
@@ -215,13 +216,16 @@ class ActorClient:
                 why = (f"it hung up after our hello; its log says why, e.g. an actor with the id "
                        f"{self.actor_id!r} is connected already")
             self._retry_at = time.monotonic() + self._delay
-            self.log(f"cannot reach the learner at {self.address[0]}:{self.address[1]} "
-                     f"({why}); retrying in {self._delay:.2f} s")
+            self._failures += 1
+            if self._failures & (self._failures - 1) == 0:  # a power of two: a few lines, however long
+                self.log(f"cannot reach the learner at {self.address[0]}:{self.address[1]} ({why}); "
+                         f"retrying every {self.backoff[1]:g} s at most (attempt {self._failures})")
             self._delay = min(2 * self._delay, self.backoff[1])
             return
         saved = int(welcome.pop("saved", counted))
         first_welcome = self.connects == 0
         self._conn, self._delay, self.welcome = conn, self.backoff[0], welcome
+        self._failures = 0
         self._last_heard = self._last_sent = time.monotonic()
         self.connects += 1
         self._line_up(counted, saved, first_welcome)

@@ -44,6 +44,7 @@ from minihil.runner import run_training
 from minihil.settings import TrainConfig, build_parser, config_for_resume, resolve
 
 DEFAULT_PORT = 5555
+ACTOR_BACKOFF = (0.05, 0.5)  # an actor's first and largest delay between connection attempts, s
 
 
 def parse_address(text: str, flag: str) -> tuple:
@@ -284,7 +285,8 @@ def run_actor(address, actor_id: str, authkey=None, index=None, life: int = 0, l
     """Feed the learner at ``address`` until it ends the run; returns the transitions sent."""
     where = f"{address[0]}:{address[1]}"
     index = zlib.crc32(actor_id.encode()) if index is None else index
-    client = transport.ActorClient(address, actor_id, authkey, keep_until_saved=True).start()
+    # a short largest backoff: a learner that starts or restarts (about a second) is found at once
+    client = transport.ActorClient(address, actor_id, authkey, keep_until_saved=True, backoff=ACTOR_BACKOFF).start()
     try:
         log(f"{actor_id}: waiting for the learner at {where}")
         while client.welcome is None or client.params is None:  # the settings, then the first snapshot
@@ -311,7 +313,8 @@ def run_actor(address, actor_id: str, authkey=None, index=None, life: int = 0, l
                 continue
             waiting = False
             client.send(actor.collect(cfg.send_every))
-        client.flush(2.0)
+        # (nothing to flush: the learner sends its last "saved" before "stop", and what is still
+        # in the outbox lies beyond the budget, which the learner will never take)
         log(f"{actor_id}: the learner ended the run; {actor.steps} transitions, {actor.episodes} episodes")
         actor.env.close()
         return actor.steps

@@ -187,7 +187,10 @@ class Server:
         except TimeoutError as e:
             self._refuse(peer, f"silent: {e}")
         except (EOFError, OSError) as e:
-            self._refuse(peer, f"connection lost ({type(e).__name__}: {e})")
+            if self._stopping.is_set() and isinstance(e, EOFError):  # a goodbye after the stop frame
+                self.log(f"peer {peer[0]}:{peer[1]}: left after the stop")
+            else:
+                self._refuse(peer, f"connection lost ({type(e).__name__}: {e})")
         finally:
             conn.close()
 
