@@ -123,7 +123,9 @@ def supervise(cfg: TrainConfig, poll_s: float = 0.2) -> dict:
         return ["minihil.actor", "--learner", address, "--id", f"actor-{i}", "--index", str(i), "--life", str(life)]
 
     print(f"train: --processes: a learner and {cfg.actors} actor(s) on {address}", flush=True)
-    learner = spawn(learner_args(True), env)
+    # the learner's BLAS threads: the cores its actors leave idle (--learner-threads)
+    learner_env = dict(env, **{var: str(cfg.learner_threads) for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")})
+    learner = spawn(learner_args(True), learner_env)
     actors = {i: spawn(actor_args(i, 0), env) for i in range(cfg.actors)}
     lives, learner_restarts = {i: 0 for i in actors}, 0
     try:
@@ -142,7 +144,7 @@ def supervise(cfg: TrainConfig, poll_s: float = 0.2) -> dict:
                 learner_restarts += 1
                 print(f"train: the learner process ended with {describe(code)}; restarting it from its checkpoint "
                     f"({learner_restarts}/{MAX_RESTARTS}); the actors reconnect", flush=True)
-                learner = spawn(learner_args(False), env)
+                learner = spawn(learner_args(False), learner_env)
             for i, p in actors.items():
                 code = p.poll()
                 if code is None or code == 0:  # (0: the learner ended the run for it)

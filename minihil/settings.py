@@ -138,6 +138,8 @@ class TrainConfig:
     """run the learner and --actors actor processes (Section 3.2, Fig. 2), spawned and supervised by this command, talking over minihil.transport on 127.0.0.1: the actors step their envs while the learner updates, and --utd caps the learner (see --actor-lead). Default: actor and learner take turns in one process (repeatable from the seed, easy to step through in a debugger)"""
     actors: int = cli.field(1, low=1, high=64)
     """--processes: how many actor processes feed the learner"""
+    learner_threads: int = cli.field(1, low=1, high=64)
+    """--processes: BLAS threads of the learner process. 1 when other jobs share the cores; on a quiet machine whose cores the actors leave idle, 2 made the pixel update about a fifth faster (README, "Actor and learner as processes")"""
     actor_lead: int = cli.field(30, low=1)
     """--processes: transitions an actor may collect beyond what the learner has taken in; the learner takes a batch in only once it has made the updates --utd allows for the earlier ones, so a run keeps --utd updates per transition while actor and learner work at the same time (a large value: the actors never wait, and the learner falls behind --utd)"""
 

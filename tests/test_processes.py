@@ -139,11 +139,12 @@ def test_a_learner_killed_mid_run_resumes_and_no_acknowledged_transition_is_lost
 
 
 def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_path, monkeypatch, capsys):
-    children, killed = [], {}
+    children, killed, threads = [], {}, {}
     real_spawn = processes.spawn
 
     def spawn(args, env):
         children.append((args, real_spawn(args, env)))
+        threads[args[0]] = env["OPENBLAS_NUM_THREADS"]
         return children[-1][1]
 
     monkeypatch.setattr(processes, "spawn", spawn)
@@ -158,7 +159,8 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
 
     thread = threading.Thread(target=killer, daemon=True)
     thread.start()
-    code = train.main(TINY + ["--steps", "250", "--processes", "--actors", "2", "--out", str(tmp_path / "run")])
+    code = train.main(TINY + ["--steps", "250", "--processes", "--actors", "2", "--learner-threads", "2",
+                       "--out", str(tmp_path / "run")])
     thread.join(5)
     out = capsys.readouterr().out
     assert code == 0 and killed, out[-2000:]
@@ -168,6 +170,7 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
     assert counters(tmp_path / "run")["env_transitions"] == 250
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["train"]["processes"] is True and config["train"]["actors"] == 2
+    assert threads == {"minihil.learner": "2", "minihil.actor": "1"}  # --learner-threads: the learner's only
 
 
 def test_a_learner_that_cannot_listen_or_reach_is_a_clear_error(tmp_path, capsys):
