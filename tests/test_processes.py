@@ -157,11 +157,12 @@ def test_a_learner_killed_mid_run_resumes_and_no_acknowledged_transition_is_lost
 
 
 def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_path, monkeypatch, capsys):
-    children, killed = [], {}
+    children, killed, threads = [], {}, {}
     real_spawn = processes.spawn
 
     def spawn(args, env):
         children.append((args, real_spawn(args, env)))
+        threads[args[0]] = env["OPENBLAS_NUM_THREADS"]
         return children[-1][1]
 
     monkeypatch.setattr(processes, "spawn", spawn)
@@ -179,7 +180,7 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
     thread = threading.Thread(target=killer, daemon=True)
     thread.start()
     code = train.main(TINY + ["--steps", "200", "--checkpoint-every", "50", "--processes", "--actors", "2",
-                              "--out", str(tmp_path / "run")])
+                              "--learner-threads", "2", "--out", str(tmp_path / "run")])
     thread.join(5)
     out = capsys.readouterr().out
     assert code == 0 and killed, out[-2000:]
@@ -194,6 +195,7 @@ def test_an_actor_killed_with_sigkill_is_restarted_and_the_learner_goes_on(tmp_p
     assert cap - 0.5 * 10 <= final["updates"] <= cap, (final["updates"], cap)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["train"]["processes"] is True and config["train"]["actors"] == 2
+    assert threads == {"minihil.learner": "2", "minihil.actor": "1"}  # --learner-threads: the learner's only
     # the key went to the children in their environment only: not on a command line, not in a file
     assert not [args for args, _ in children if any(key in a for a in args)]
     for folder, _, files in os.walk(tmp_path / "run"):
