@@ -209,7 +209,9 @@ class Driver:
         """Until the learner's ``run`` returns: its summary (eval.json's dict or the counters)."""
         ray = self.ray
         while True:
-            ready, _ = ray.wait([self.run_ref] + list(self.refs), num_returns=1, timeout=1.0)
+            # short slices until every actor's run is started (they start once the learner serves)
+            ready, _ = ray.wait([self.run_ref] + list(self.refs), num_returns=1,
+                                timeout=1.0 if all(self.started) else 0.1)
             if self.run_ref in ready:
                 break
             for ref in ready:
