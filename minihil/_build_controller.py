@@ -27,30 +27,31 @@ How it is put together, and why:
 """
 import hashlib
 import os
+import re
 import sys
 
 from cffi import FFI
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
-CDEF = """
-typedef struct mjModel_ mjModel;
-typedef struct mjData_ mjData;
-int mh_header_version(void);
-const char* mh_source_hash(void);
-void mh_pose_error(const double pos[3], const double mat[9], const double target[7], double e[6]);
-void mh_impedance_wrench(const double e[6], const double de[6], const double gains[20],
-                         const double wrench_ff[6], double F[6]);
-int mh_wrench_to_torque(int n, const double* J, const double F[6], const double* bias,
-                        const double* q, const double* dq, const double* posture, double damping,
-                        double* tau);
-int mh_run(const mjModel* m, mjData* d, int site, int n_arm, int mode, int n_substeps,
-           const double* gains, const double* posture, const double* target,
-           const double* wrench_ff, double* out_wrench, double* out_tau);
-int mh_run_arms(const mjModel* m, mjData* d, int K, const int* arms, int n_substeps,
-                const double* gains, const double* posture, const double* target,
-                const double* wrench_ff, double* out_wrench, double* out_tau);
-"""
+
+def header_cdef(name: str, prelude: str = "") -> str:
+    """cffi's declarations of ``minihil/<name>``, read from the header itself, so that each
+    prototype is written once: the header without its comments, its include guard and its
+    ``#include`` lines (cffi's cdef takes declarations and integer ``#define``s only), after
+    ``prelude`` (declarations the header gets from the files it includes)."""
+    with open(os.path.join(HERE, name)) as f:
+        text = f.read()
+    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+    text = re.sub(r"//[^\n]*", "", text)
+    keep = [line for line in text.splitlines()
+            if not line.lstrip().startswith("#") or re.match(r"\s*#define\s+\w+\s+\d+\s*$", line)]
+    return prelude + "\n".join(keep)
+
+
+# controller.h includes mujoco.h; the prototypes need only the two structs' names from it.
+CDEF = header_cdef("controller.h", "typedef struct mjModel_ mjModel;\ntypedef struct mjData_ mjData;\n"
+                                   "const char* mh_source_hash(void);\n")
 
 
 def source_hash(folder: str = HERE, names=("controller.h", "controller.c")) -> str:
@@ -89,23 +90,7 @@ ffibuilder.set_source(
     libraries=[] if sys.platform == "win32" else ["m"],  # sqrt, atan2
 )
 
-KERNELS_CDEF = """
-void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
-                           const float* gamma, const float* beta, float eps, int act, float* xhat,
-                           float* rstd, float* z, const float* head_w, float* head_out);
-void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const float* g,
-                            const float* head_g, const float* head_w, float* dhead_w,
-                            const float* y, const float* xhat, const float* rstd,
-                            const float* gamma, float* dx, float* dgamma, float* dbeta,
-                            float* dbias);
-void mh_adam_step(long lo, long hi, float* w, const float* g, float* m, float* v, float k1,
-                  float k2, double c2, float eps, float neg_lr1);
-void mh_polyak(long lo, long hi, float* target, const float* source, float keep, float tau);
-void mh_crop_decode(int B, int C, int h, int w, long lo, long hi, const unsigned char* codes,
-                    long sb, const long long* dy, const long long* dx, const float* scale,
-                    float* out);
-const char* mh_kernels_source_hash(void);
-"""
+KERNELS_CDEF = header_cdef("kernels.h")
 KERNEL_SOURCES = ("kernels.h", "kernels.c")
 
 kernels_builder = FFI()

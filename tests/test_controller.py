@@ -409,6 +409,23 @@ def test_extension_was_built_from_these_sources():
     assert built == C._source_hash(folder) == _build_controller.source_hash(folder)
 
 
+def test_the_cffi_declarations_are_the_headers_prototypes():
+    import os
+    import re
+    from cffi import FFI
+    from minihil import _build_controller as B
+
+    for name, cdef in (("controller.h", B.CDEF), ("kernels.h", B.KERNELS_CDEF)):
+        assert "/*" not in cdef and "#include" not in cdef and "#ifndef" not in cdef
+        with open(os.path.join(os.path.dirname(C.__file__), name)) as f:
+            header = f.read()
+        declared = set(re.findall(r"\b(mh_\w+)\(", re.sub(r"/\*.*?\*/", "", header, flags=re.S)))
+        assert declared and declared <= set(re.findall(r"\b(mh_\w+)\(", cdef)), name
+        ffi = FFI()
+        ffi.cdef(cdef)  # cffi parses it (integer #defines such as MH_N_GAINS included)
+    assert "#define MH_N_GAINS 20" in B.CDEF
+
+
 def test_missing_or_stale_extension_says_how_to_rebuild(monkeypatch):
     monkeypatch.setattr(C, "_extension", None)
     monkeypatch.setattr(C, "_source_hash", lambda folder: "edited")
