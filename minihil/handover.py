@@ -15,8 +15,8 @@ both laws, one ``mj_step2`` per tick).
 
 Action (14,): ``[left twist (6), right twist (6), left gripper, right gripper]``. Each twist is
 a body twist (v, w) in that arm's current tcp frame, scaled and integrated into its impedance
-reference exactly as ``insert``'s (``Env._apply_insert``: 0.1 m/s, 0.3 rad/s, a leash and a
-safety box per arm). Each gripper entry: <= -0.5 opens, >= 0.5 closes, between leaves it
+reference as ``insert``'s (``Env._apply_insert``: a leash and a safety box per arm), but at twice
+insert's linear speed: 0.2 m/s and 0.3 rad/s at action 1 (``TWIST_SCALE``; see there why). Each gripper entry: <= -0.5 opens, >= 0.5 closes, between leaves it
 (``minihil.dqn``'s -1 / 0 / +1). The grasp critic's one discrete action of 9 is the product:
 ``index = 3 * left + right`` with per-gripper 0 open, 1 stay, 2 close (``dqn.index_to_commands(k,
 2)`` gives the two entries, first gripper = left most significant); ``action(...)`` builds the
@@ -67,6 +67,18 @@ BASKET_WALL = (0.005, 0.015)        # wall half thickness and half height, m
 HANDOVER_POS = (0.5, 0.0, 0.14)     # where the expert hands over: bar centre, m
 START_TCP = {"left": (0.5, 0.10, 0.16), "right": (0.5, -0.22 - GRIP_OFFSET, 0.10)}   # m
 START_XY, START_YAW = 0.01, np.deg2rad(5.0)   # bar start randomisation (+-)
+# The action's twist over insert's (0.1 m/s, 0.3 rad/s at action 1), per (v, w) entry. insert's
+# 1 cm per step is for millimetre work; here the hands travel some 70 cm between them, which at
+# 1 cm per step took the expert ~107 of the 200 steps, so that the success reward reached the
+# first steps discounted by 0.97^107 = 0.04 (paper's gamma), below the critics' errors (measured:
+# seed 0 evaluated 0.00 with its deterministic policy stuck before the first grasp, README).
+# At 2 cm per step the expert takes about 60 steps.
+TWIST_SCALE = np.array([2.0, 2.0, 2.0, 1.0, 1.0, 1.0])
+V_MAX = E.INSERT_V_MAX * TWIST_SCALE[0]        # m/s at action 1
+# ... which the arm can follow only with a longer reference limit than the controller's default
+# 1 cm (free motion settles near kp * delta / kd: measured 0.11 m/s with 1 cm, whatever the
+# action asked for); 2 cm doubles that, and the push in contact to at most 20 N.
+DELTA_POS = 0.02                                # m, ControllerParams.delta_pos of both arms
 FLAT_SIN = math.sin(np.deg2rad(10.0))          # success: long axis within 10 deg of horizontal
 # Safety boxes of each arm's tcp reference (x, y, z), m; they overlap around the handover point.
 BOX = {"left": ((0.40, -0.07, 0.004), (0.60, 0.35, 0.26)),
@@ -331,7 +343,7 @@ class HandoverEnv(E.Env):
             for f in arm.fingers_qpos:
                 d.qpos[f] = P.FINGER_TRAVEL
             self.set_gripper(arm.side, False)
-            arm.controller.set_params(ControllerParams(q_null=q))
+            arm.controller.set_params(ControllerParams(q_null=q, delta_pos=DELTA_POS))
         dx, dy = self._rng.uniform(-START_XY, START_XY, size=2)
         yaw = self._rng.uniform(-START_YAW, START_YAW)
         b, (x, y) = self._bar_qpos, BASKET["right"]
@@ -361,7 +373,7 @@ class HandoverEnv(E.Env):
         a = self._checked_action(action)
         per = [0 if g <= -dqn.COMMAND_THRESHOLD else (2 if g >= dqn.COMMAND_THRESHOLD else 1) for g in a[12:]]
         for k, arm in enumerate(self.arms):
-            arm.apply_twist(a[6 * k:6 * k + 6])
+            arm.apply_twist(a[6 * k:6 * k + 6] * TWIST_SCALE)
             was = arm.closed
             if per[k] != 1:
                 self.set_gripper(arm.side, per[k] == 2)

@@ -71,12 +71,32 @@ class InterventionSchedule:
     """RMS distance between policy and expert actions (normalised units) that counts as off course"""
     window: int = 20
     """episodes in the running success rate the human watches (the paper's curves use 20)"""
+    fade_steps: int = 0
+    """steps watched over which the takeover chance falls linearly to 0 (0: it never fades; opt-in per task, settings.TASK_ITV)"""
+    count: str = "all"
+    """which successes the running rate counts: all (the human's help included) or own (only episodes without a takeover)"""
+
+    def __post_init__(self):
+        if self.count not in ("all", "own"):
+            raise ValueError(f"InterventionSchedule: count must be 'all' or 'own', got {self.count!r}")
+        if self.fade_steps < 0:
+            raise ValueError(f"InterventionSchedule: fade_steps must be >= 0, got {self.fade_steps}")
 
 
-def takeover_probability(success_rate: float, schedule: InterventionSchedule) -> float:
+def fade(steps_watched: int, schedule: InterventionSchedule) -> float:
+    # HIL-SERL Section 3.4: the operators intervene less as training goes on.
+    """Factor (1 .. 0) on the takeover chance after ``steps_watched`` training steps: 1 - steps /
+    fade_steps, at least 0; always 1 when ``fade_steps`` is 0."""
+    if schedule.fade_steps == 0:
+        return 1.0
+    return max(0.0, 1.0 - steps_watched / schedule.fade_steps)
+
+
+def takeover_probability(success_rate: float, schedule: InterventionSchedule, steps_watched: int = 0) -> float:
     # HIL-SERL Section 3.4: intervene often early, less as the policy improves.
-    """Chance that a takeover starts at an off-course step, given the running success rate (0..1)."""
-    return schedule.p_start * (1.0 - success_rate)
+    """Chance that a takeover starts at an off-course step, given the running success rate (0..1)
+    and (with ``fade_steps``) the training steps watched so far."""
+    return schedule.p_start * (1.0 - success_rate) * fade(steps_watched, schedule)
 
 
 def takeover_length(success_rate: float, schedule: InterventionSchedule) -> int:
@@ -110,6 +130,7 @@ class ScriptedHuman:
         self.rng = None
         self._left = 0  # steps left in the current takeover
         self._used = 0  # intervened steps so far this episode
+        self.watched = 0  # training steps seen (every call of intervene), for the schedule's fade
         self.takeovers = []  # lengths granted to this episode's takeovers (for inspection)
 
     @property
@@ -128,9 +149,10 @@ class ScriptedHuman:
         # The expert watches every step, so a stateful expert keeps its own clock.
         expert_action = np.asarray(self.expert.act(env, obs), dtype=np.float32)
         s = self.schedule
+        self.watched += 1
         if self._left == 0 and self._used < s.max_per_episode:
             if (is_off_course(policy_action, expert_action, s.off_course)
-                    and self.rng.random() < takeover_probability(self.success_rate, s)):
+                    and self.rng.random() < takeover_probability(self.success_rate, s, self.watched - 1)):
                 self._left = min(takeover_length(self.success_rate, s), s.max_per_episode - self._used)
                 self.takeovers.append(self._left)
         if self._left == 0:
@@ -140,16 +162,18 @@ class ScriptedHuman:
         return expert_action
 
     def end_episode(self, success):
-        self.outcomes.append(bool(success))
+        # count "own": a person judges the robot, so an episode it helped in is not a success
+        self.outcomes.append(bool(success) and (self.schedule.count == "all" or self._used == 0))
         self._left = 0
 
     def state_dict(self) -> dict:
         """The human's memory, as arrays (for checkpoints)."""
-        return {"outcomes": np.array(self.outcomes, dtype=bool)}
+        return {"outcomes": np.array(self.outcomes, dtype=bool), "watched": np.array(self.watched, np.int64)}
 
     def load_state_dict(self, state: dict) -> None:
         self.outcomes.clear()
         self.outcomes.extend(bool(x) for x in state["outcomes"])
+        self.watched = int(state["watched"]) if "watched" in state else 0  # (older checkpoints: 0)
 
 
 # ----------------------------------------------------------------------------------------------

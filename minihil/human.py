@@ -299,6 +299,8 @@ class HandoverExpert:
     GRIP_BELOW = 0.008    # m: the fingertips (tcp) this far below the bar's centre when gripping
     RELEASE = 0.004       # m: left opens when the bar's bottom is this close to the basket floor
     YAW_REACH = 0.18      # rad: the tool turns at most this far from its nominal yaw (box: 0.2)
+    ALIGNED = 0.006       # m: over the grip point this close, it descends (3 mm made the left arm
+                          # bob up and down over a bar held by the other arm at handover's speed)
 
     def __init__(self, skill, rng):
         self.skill, self.rng = skill, rng
@@ -397,7 +399,7 @@ class HandoverExpert:
         rot = self._yaw_err(s, side, axis)
         lateral = np.linalg.norm(target[:2] - p[:2])
         grip = 0.0
-        if lateral > 0.003 or abs(rot) > np.deg2rad(3.0):
+        if lateral > self.ALIGNED or abs(rot) > np.deg2rad(3.0):
             target = target.copy()
             target[2] = max(target[2] + self.HOVER, p[2] if lateral > 0.01 else 0.0)
         elif abs(target[2] - p[2]) < 0.002:
@@ -420,13 +422,15 @@ class HandoverExpert:
 
     def _servo(self, s, side, target, rot, grip):
         """A world-frame goal of the tcp and a yaw error -> (normalised twist (6,), grip)."""
+        from minihil import handover as H
         R = s[side]["tcp_R"]
-        v_max, w_max = E.INSERT_V_MAX * 0.1, E.INSERT_W_MAX * 0.1   # per step, m and rad
+        v_max, w_max = H.V_MAX * 0.1, E.INSERT_W_MAX * 0.1   # per step, m and rad
         a = np.zeros(6)
         a[:3] = 0.8 * (R.T @ (np.asarray(target) - s[side]["tcp_pos"])) / v_max
         a[5] = 0.8 * rot / w_max
         a = np.clip(a, -1, 1) * self.speed
-        a += self.noise * self.rng.standard_normal(6) * (np.abs(a) > 0)
+        # the noise of a person's hand, in metres per step as with insert's scale (H.TWIST_SCALE)
+        a += self.noise * self.rng.standard_normal(6) * (np.abs(a) > 0) / H.TWIST_SCALE
         return np.clip(a, -1, 1), grip
 
 

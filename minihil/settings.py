@@ -37,6 +37,15 @@ OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (N
 #     A task without an entry gets the paper's budget.
 LAPTOP_STEPS = {"flip": (6_000, 6_000), "insert": (6_000, 10_000), "pick_insert": (50_000, 50_000)}
 LAPTOP_DEFAULTS = {"utd": (0.5, 0.5), "num_qs": (2, 2)}
+# The scripted human's schedule (hil.InterventionSchedule) per task, where it is not ITV_DEFAULTS.
+# handover: its expert needs ~80 of the 200 steps, so a cap of 20 intervened steps never carried
+# an episode to success (seed 0: 0 of 215 training episodes, README "Two arms and handover"); so
+# up to 80 steps in takeovers of at most 20, a running success rate that counts only episodes
+# without a takeover (with the human's successes counted it backed off while the policy alone
+# still evaluated 0.00), and a takeover chance that falls to 0 by 35,000 of the 43,000
+# transitions, as the paper's operators intervene less as training goes on.
+ITV_DEFAULTS = {"max_steps": 10, "max_per_episode": 20, "fade_steps": 0, "count": "all"}
+TASK_ITV = {"handover": {"max_steps": 20, "max_per_episode": 80, "fade_steps": 35_000, "count": "own"}}
 PRESETS = ("laptop", "paper")
 
 
@@ -110,10 +119,14 @@ class TrainConfig:
     """online transitions between parameter snapshots sent to the actor"""
     itv_p_start: float = cli.field(0.1, low=0, high=1)
     """scripted human: takeover chance per off-course step at running success 0"""
-    itv_max_steps: int = cli.field(10, low=1)
-    """scripted human: N, the longest takeover in steps"""
-    itv_max_per_episode: int = cli.field(20, low=0)
-    """scripted human: cap on intervened steps per episode"""
+    itv_max_steps: typing.Optional[int] = cli.field(None, low=1)
+    """scripted human: N, the longest takeover in steps; default 10 (handover 20: TASK_ITV)"""
+    itv_max_per_episode: typing.Optional[int] = cli.field(None, low=0)
+    """scripted human: cap on intervened steps per episode; default 20 (handover 80: TASK_ITV)"""
+    itv_fade_steps: typing.Optional[int] = cli.field(None, low=0)
+    """scripted human: training steps over which its takeover chance falls linearly to 0; 0 never; default 0 (handover 35000: TASK_ITV)"""
+    itv_count: typing.Optional[str] = None
+    """scripted human: the successes its running rate counts: all (its own help included) or own (episodes without a takeover); default all (handover own: TASK_ITV)"""
     itv_off_course: float = cli.field(0.25, low=0)
     """scripted human: RMS action gap to the expert that counts as off course"""
     bc_steps: int = cli.field(2000, low=1)
@@ -149,7 +162,8 @@ class TrainConfig:
 field_docs = cli.field_docs  # (the name train.field_docs is kept for older callers)
 
 CHOICES = {"task": ("flip", "insert", "pick_insert", "handover"), "obs": ("pixels", "state"), "algo": ("rlpd", "bc"), "preset": PRESETS,
-           "human": ("scripted", "keyboard", "spacemouse", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none")}
+           "human": ("scripted", "keyboard", "spacemouse", "none"), "reward": ("classifier", "env"), "augment": ("codes", "pixels", "none"),
+           "itv_count": ("all", "own")}
 
 
 
@@ -198,11 +212,15 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if by_obs["reward"] == "classifier" and not pixels:
         raise ValueError("--reward classifier needs --obs pixels (the classifier reads camera images); "
                          "with --obs state use --reward env")
+    if cfg.itv_count is not None and cfg.itv_count not in CHOICES["itv_count"]:
+        raise ValueError(f"--itv-count must be all or own, got {cfg.itv_count!r}")
+    itv = {**ITV_DEFAULTS, **TASK_ITV.get(cfg.task, {})}
+    itv = {f"itv_{k}": v if getattr(cfg, f"itv_{k}") is None else getattr(cfg, f"itv_{k}") for k, v in itv.items()}
     steps = defaults["steps"] if cfg.steps is None else cfg.steps
     human = PAPER_HUMAN[cfg.task] if cfg.human is None else cfg.human
     out = cfg.out or os.path.join(
         "runs", f"{cfg.task}-{cfg.obs}-{cfg.algo}-seed{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-    return dataclasses.replace(cfg, steps=steps, human=human, out=out, **by_obs)
+    return dataclasses.replace(cfg, steps=steps, human=human, out=out, **by_obs, **itv)
 
 
 

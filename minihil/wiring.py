@@ -72,7 +72,8 @@ def make_human(cfg: TrainConfig, rngs, env=None):
         return teleop.KeyboardHuman(env, cfg.task, speed=cfg.human_speed)
     schedule = InterventionSchedule(p_start=cfg.itv_p_start, max_steps=cfg.itv_max_steps,
                                     max_per_episode=cfg.itv_max_per_episode,
-                                    off_course=cfg.itv_off_course)
+                                    off_course=cfg.itv_off_course, fade_steps=cfg.itv_fade_steps,
+                                    count=cfg.itv_count)
     return ScriptedHuman(make_expert(cfg, rngs["human"]), schedule)
 
 
