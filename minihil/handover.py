@@ -380,7 +380,14 @@ class HandoverEnv(E.Env):
             arm.changed = arm.closed != was      # a "close" on a closed gripper changes nothing
         self._command = 3 * per[0] + per[1]       # dqn.gripper_actions_to_index(per), left first
         self.controllers.run(E.N_SUBSTEPS)
-        mujoco.mj_forward(self.model, self.data)
+        # The observations need the final state's poses and velocities only: positions, then
+        # velocities (no collision, no constraint solve: mj_forward would redo the whole last
+        # tick's physics, 1 % of a step). d.contact stays as the last tick's mj_step1 found it,
+        # 1 ms earlier (pads_on_bar: the success test's and the expert's contacts).
+        m, d = self.model, self.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
         self._t += 1
         success = self._success()
         truncated = self._t >= self.max_steps and not success
