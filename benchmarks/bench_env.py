@@ -21,7 +21,8 @@ is not cheaper for that reason.
 
 The two-arm task (handover) runs both arms' controllers in one C loop (``ControllerGroup``) and
 renders three cameras (left_wrist, right_wrist, side); its bare physics is the same 100
-``mj_step`` calls of the whole two-arm model plus those three renders.
+``mj_step`` calls of the whole two-arm model plus those three renders. Its ratio is printed on a
+line of its own (issue 15's target for it: <= 1.3).
 """
 import minihil.env as E  # first: sets MUJOCO_GL=egl before mujoco is imported
 
@@ -101,6 +102,9 @@ def main():
     for (task, mode), ratio in ratios.items():
         print(f"# env/physics {task} {mode}: {ratio:.2f} (median of per-step ratios "
               f"{medians[task, mode]:.2f})")
+    if "handover" in tasks:   # issue 15's target for the two-arm case: <= 1.3
+        print(f"two-arm env/physics cost ratio (handover, target <= 1.3): state "
+              f"{ratios['handover', 'state']:.2f}, pixels {ratios['handover', 'pixels']:.2f}")
     print(f"env/physics cost ratio: {max(ratios.values()):.2f}")
 
 

@@ -19,8 +19,8 @@ rng default_rng(0); December 2026)::
     pick_insert 0.5 1.00    4.17 s   (2026-12-16; a quarter of its first grasps are too low and
     pick_insert 1.0 1.00    2.96 s    are recovered by releasing over the slot; the same
                                       figures with the slot's chamfer, 07:01 UTC)
-    handover 0.5   1.00    10.72 s  (2026-12-16; a quarter of its first handover grasps are too
-    handover 1.0   1.00     8.90 s   high and taken again; skill 1.0 over 20 episodes)
+    handover 0.5   1.00     6.38 s  (2026-12-16 10:24 UTC, at handover's 0.2 m/s; a quarter of
+    handover 1.0   1.00     5.81 s   its first handover grasps are too high and taken again)
 
 ``tests/test_human.py`` checks that the default expert's success over 50 episodes stays in the
 band flip 0.55-0.90, insert 0.60-0.95, pick_insert 0.75-1.00; ``tests/test_handover.py`` that the
