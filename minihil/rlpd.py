@@ -211,6 +211,9 @@ def _ensemble_subset_forward(ensemble, x, members):
         return nn.Tensor(p.data if every else p.data[members])
 
     with nn.no_grad():
+        fused = ensemble.fused_layers(take)
+        if fused is not None:  # one node for the whole subset (minihil/fused.py)
+            return ensemble.final_act(nn.layer_norm_mlp(x, *fused, activation=ensemble.activation))  # (M, B, out)
         h = x
         for k, layer in enumerate(ensemble.layers):
             W = take(layer.W)
@@ -218,15 +221,19 @@ def _ensemble_subset_forward(ensemble, x, members):
             if k < len(ensemble.layers) - 1 and ensemble.norms:
                 norm = ensemble.norms[k]
                 gamma, beta = take(norm.gamma), take(norm.beta)
-                if ensemble.activation in ("tanh", "relu") and ensemble.fused:
-                    h = nn.linear_layer_norm(h, W, b, gamma, beta, norm.eps, ensemble.activation)  # (M, B, out)
-                else:
-                    h = ensemble.act(nn.layer_norm(nn.linear(h, W, b), gamma, beta, norm.eps))
+                h = ensemble.act(nn.layer_norm(nn.linear(h, W, b), gamma, beta, norm.eps))  # the plain path
             else:
                 h = nn.linear(h, W, b)                                      # (M, B, out)
                 if k < len(ensemble.layers) - 1:
                     h = ensemble.act(h)
         return ensemble.final_act(h)
+
+
+class _Span:
+    """A flat array as a parameter list's one entry, for nn.polyak_update (it reads .data)."""
+
+    def __init__(self, data):
+        self.data = data
 
 
 class _Frozen:
@@ -384,6 +391,15 @@ class RLPDAgent(Policy):
 
         encoder_params = [] if encoder is None else list(encoder.parameters())
         self.critic_opt = nn.Adam(self.critic.parameters() + encoder_params, lr=cfg.critic_lr)
+        # The same Parameter objects for the whole run (loading copies into them in place), listed
+        # once: walking the modules for them on every step cost more than the Polyak update itself.
+        self._critic_params, self._target_params = self.critic.parameters(), self.target_critic.parameters()
+        # ... and Polyak's two sides as the one flat span each fills in its buffer (the target's
+        # from pack_parameters, the critics' the head of critic_opt's): the update is then one C
+        # pass over the span, without the per-parameter checks on every critic step.
+        spans = [nn.flat_span(ps) for ps in (self._target_params, self._critic_params)]
+        self._polyak_sides = ([_Span(spans[0])], [_Span(spans[1])]) if all(a is not None for a in spans) else \
+            (self._target_params, self._critic_params)
         self.actor_opt = nn.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.temp_opt = nn.Adam([self.log_alpha], lr=cfg.temp_lr)
         self.num_updates = 0          # calls of update(): actor and temperature steps
@@ -495,7 +511,7 @@ class RLPDAgent(Policy):
         self.critic_opt.zero_grad()
         loss.backward()
         _step(self.critic_opt, "critic")
-        nn.polyak_update(self.target_critic, self.critic, cfg.tau)
+        nn.polyak_update(*self._polyak_sides, cfg.tau)  # the target critics move toward the critics
         self.num_critic_updates += 1
         return {"loss/critic": float(loss.data), "q/mean": float(q.data.mean()),
                 "q/std": float(q.data.std(axis=0).mean()), "q/target": float(y.mean())}
@@ -506,7 +522,7 @@ class RLPDAgent(Policy):
             f = self._features(mb["obs"])  # the encoder is trained by the critic loss only
         a, logp = self._sample(f, self.rng)
         # The critics are frozen through forward and backward: only dQ/da is needed, not dQ/dphi.
-        with _Frozen(self.critic.parameters()):
+        with _Frozen(self._critic_params):
             q = self._q(self.critic, f, a)                                  # (E, B)
             loss = actor_loss(q, logp, self.alpha)
             t_loss = temperature_loss(self.log_alpha, logp.data, self.target_entropy)
