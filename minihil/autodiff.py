@@ -25,6 +25,7 @@ Speed: the critic update is dominated by stacked matmuls, LayerNorm and Adam, so
 written straight into their (flat-buffer) gradient storage with ``out=`` where possible.
 """
 import contextlib
+import math
 import threading
 
 import numpy as np
@@ -33,12 +34,17 @@ from minihil import kernels  # the C loops of layer_norm (minihil/kernels.c)
 from minihil.optim import split_work  # cuts big elementwise work over two threads
 
 # Whether ops record a graph. Per thread, so that an actor thread acting under no_grad() cannot
-# switch off graph building in a learner thread of the same process.
-_mode = threading.local()
+# switch off graph building in a learner thread of the same process. The class attribute is every
+# thread's default (a plain attribute read: this is asked on every op).
+class _Mode(threading.local):
+    enabled = True
+
+
+_mode = _Mode()
 
 
 def _grad_enabled():
-    return getattr(_mode, "enabled", True)
+    return _mode.enabled
 
 
 @contextlib.contextmanager
@@ -95,7 +101,7 @@ class Tensor:
         if not isinstance(data, np.ndarray):  # NumPy turns 0-d results into scalars
             data = np.asarray(data)
         out.data, out.grad, out._owned, out.name, out._parts = data, None, False, None, None
-        tracked = tuple(p for p in parents if p.requires_grad) if _grad_enabled() else ()
+        tracked = [p for p in parents if p.requires_grad] if _mode.enabled else ()
         if tracked:
             # Which inputs get a gradient is decided here, when the graph is built (each op's
             # backward captured the same flags), even if requires_grad changes before backward().
@@ -219,24 +225,26 @@ class Parameter(Tensor):
 
 
 def _topological_order(root):
-    """Nodes reachable from root, each after all of its parents (iterative depth-first search)."""
+    """Nodes reachable from root, each after all of its parents (iterative depth-first search).
+    Tensors define no __eq__, so a set of them compares identities (as a set of id()s would)."""
     order, visited, stack = [], set(), [(root, False)]
+    append, push, pop, seen = order.append, stack.append, stack.pop, visited.add
     while stack:
-        node, parents_done = stack.pop()
+        node, parents_done = pop()
         if parents_done:
-            order.append(node)
+            append(node)
             continue
-        if id(node) in visited:
+        if node in visited:
             continue
-        visited.add(id(node))
-        stack.append((node, True))
+        seen(node)
+        push((node, True))
         for p in node._parents:
-            if id(p) not in visited:
+            if p not in visited:
                 if p._parents:
-                    stack.append((p, False))
+                    push((p, False))
                 else:  # a leaf (a parameter, an input): it comes first, nothing to visit under it
-                    visited.add(id(p))
-                    order.append(p)
+                    seen(p)
+                    append(p)
     return order
 
 
@@ -270,7 +278,11 @@ def _set_or_add(t, compute):
 # =========================== elementwise arithmetic with broadcasting ===========================
 
 def _binary(name, a, b, forward, grad_a, grad_b):
-    a, b = _tensor(a, b if isinstance(b, Tensor) else None), _tensor(b, a if isinstance(a, Tensor) else None)
+    a_t, b_t = isinstance(a, Tensor), isinstance(b, Tensor)
+    if not a_t:  # a constant: in the other side's dtype
+        a = Tensor(_as_array(a, like=b.data if b_t else None))
+    if not b_t:
+        b = Tensor(_as_array(b, like=a.data if a_t else None))
     try:
         data = forward(a.data, b.data)
     except ValueError:
@@ -390,8 +402,18 @@ def _sigmoid(v):
 def softplus(x):
     """log(1 + e^x), computed without overflow."""
     x = _tensor(x)
-    data = np.logaddexp(0, x.data).astype(x.dtype, copy=False)
-    return _unary(x, data, lambda xd, y: _sigmoid(xd))
+    return _unary(x, _softplus(x.data), lambda xd, y: _sigmoid(xd))
+
+
+def _softplus(v):
+    """log(1 + e^v) = max(v, 0) + log1p(e^-|v|), in v's dtype: the same values as
+    np.logaddexp(0, v) (tests/test_autodiff.py) in a third of its time."""
+    y = np.abs(v)
+    np.negative(y, out=y)
+    np.exp(y, out=y)
+    np.log1p(y, out=y)
+    y += np.maximum(v, 0)
+    return y
 
 
 def square(x):
@@ -412,7 +434,7 @@ def abs_(x):
 def clip(x, low, high):
     """Clamp to [low, high]; the gradient passes where low <= x <= high and is 0 outside."""
     x = _tensor(x)
-    return _unary(x, np.clip(x.data, low, high),
+    return _unary(x, np.minimum(np.maximum(x.data, low), high),  # np.clip's values, without its wrapper
                   lambda xd, y: ((xd >= low) & (xd <= high)).astype(xd.dtype))
 
 
@@ -428,22 +450,24 @@ def _norm_axis(axis, ndim):
 def _expand_reduced(g, shape, axis, keepdims):
     """Give a reduced gradient back the axes that the reduction removed (for broadcasting)."""
     if not keepdims:
+        if axis is None:  # everything was reduced (a loss): g is a scalar
+            return g.reshape((1,) * len(shape))
         g = np.expand_dims(g, _norm_axis(axis, len(shape)))
     return g
 
 
 def sum_(x, axis=None, keepdims=False):
     x = _tensor(x)
-    data = np.sum(x.data, axis=axis, keepdims=keepdims)
-    data = np.asarray(data)
+    data = np.asarray(np.add.reduce(x.data, axis=axis, keepdims=keepdims))  # np.sum without its wrapper
     return Tensor._make(data, (x,), lambda g: x._accum(
         np.broadcast_to(_expand_reduced(g, x.shape, axis, keepdims), x.shape)))
 
 
 def mean(x, axis=None, keepdims=False):
     x = _tensor(x)
-    n = int(np.prod([x.shape[a] for a in _norm_axis(axis, x.ndim)]))
-    data = np.asarray(np.mean(x.data, axis=axis, keepdims=keepdims))
+    n = math.prod([x.shape[a] for a in _norm_axis(axis, x.ndim)])
+    # np.mean's arithmetic (a sum, then one division by n) without its Python wrapper:
+    data = np.asarray(np.true_divide(np.add.reduce(x.data, axis=axis, keepdims=keepdims), n))
     return Tensor._make(data, (x,), lambda g: x._accum(
         np.broadcast_to(_expand_reduced(g * (1.0 / n), x.shape, axis, keepdims), x.shape)))
 
@@ -531,7 +555,9 @@ def concat(tensors, axis=0):
     except ValueError:
         shapes = [t.shape for t in tensors]
         raise ValueError(f"concat: shapes {shapes} do not match outside axis {axis}") from None
-    edges = np.cumsum([0] + [t.shape[axis] for t in tensors])
+    edges = [0]
+    for t in tensors:
+        edges.append(edges[-1] + t.shape[axis])
     needs = [t.requires_grad for t in tensors]
 
     def backward(g):
@@ -545,7 +571,7 @@ def concat(tensors, axis=0):
         # For a layer that reads this concatenation as its input (fused.layer_norm_mlp): it can
         # add into the parts that need a gradient directly, computing only their columns (the
         # actor step needs dQ/d action, not dQ/d features).
-        out._parts = (tuple(tensors), tuple(int(e) for e in edges), tuple(needs))
+        out._parts = (tuple(tensors), tuple(edges), tuple(needs))
     return out
 
 

@@ -26,6 +26,8 @@ against the composition of the unfused nodes, and the C path against the NumPy p
 
 Layer 0 (the engine): imports autodiff, kernels and optim only.
 """
+import math
+
 import numpy as np
 
 from minihil import kernels
@@ -38,7 +40,8 @@ def _pointers(*arrays):
     """float* of arrays already known to be C-contiguous float32 (None: NULL), for kernels.lib()
     (kernels.ptr checks each array again; here they are this node's own buffers, or checked)."""
     ffi = kernels.ffi()
-    return [ffi.NULL if a is None else ffi.from_buffer("float[]", a) for a in arrays]
+    NULL, from_buffer = ffi.NULL, ffi.from_buffer
+    return [NULL if a is None else from_buffer("float[]", a) for a in arrays]
 
 
 def _grad_buffer(p, shape, zero):
@@ -111,7 +114,7 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
     params += [W_out] + ([b_out] if b_out is not None else [])
     xshape = x.data.shape
     stacked = ensemble and len(xshape) == 3
-    R = xshape[-2] if ensemble else int(np.prod(xshape[:-1], dtype=np.int64))
+    R = xshape[-2] if ensemble else math.prod(xshape[:-1])
     xs = x.data if stacked else x.data.reshape(R, xshape[-1])           # (E, R, K) or (R, K)
     dtype = np.result_type(x.data, *[p.data for p in params])
     act, L = _ACT_CODES[activation], len(hidden)
@@ -127,8 +130,9 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
     q = np.empty((E, R, N), dtype)
     if use_c:
         lib, NULL = kernels.lib(), kernels.ffi().NULL
-        ph, py, pr, pb, pg, pbe = (_pointers(*a) for a in (h, y, rstd, b3, g3, be3))
-        pWo, pq = _pointers(Wo if head else None, q if head else None)
+        c = _pointers(*h, *y, *rstd, *b3, *g3, *be3, Wo if head else None, q if head else None)
+        ph, py, pr, pb, pg, pbe = (c[i * L:(i + 1) * L] for i in range(6))
+        pWo, pq = c[-2:]
 
     def forward(e_lo, e_hi):
         for e in range(e_lo, e_hi):

@@ -25,7 +25,7 @@ from minihil.autodiff import (  # noqa: F401
     matmul, max_pool2d, maximum, mean, minimum, mul, no_grad, power, relu, reshape, sigmoid,
     softplus, sqrt, square, stack, sub, sum_, tanh, transpose)
 from minihil.fused import layer_norm_mlp  # noqa: F401
-from minihil.optim import Adam, flat_span, pack_parameters, polyak_update, split_work  # noqa: F401
+from minihil.optim import Adam, flat_span, pack_parameters, polyak_arrays, polyak_update, split_work  # noqa: F401
 from minihil.npzfile import read_npz  # noqa: F401  (re-exported: every loader's checks)
 
 

@@ -258,9 +258,18 @@ def polyak_update(target, source, tau):
     pairs = [(t_flat, s_flat)] if t_flat is not None and s_flat is not None and t_flat.dtype == s_flat.dtype \
         else [(t.data, s_params[k].data) for k, t in t_params.items()]
     for t, s in pairs:
-        if kernels.available() and kernels.fits(t, s) and t.size >= MIN_PARALLEL_SIZE:
-            split_work(lambda lo, hi: kernels.lib().mh_polyak(lo, hi, kernels.ptr(t), kernels.ptr(s),
-                                                              1.0 - tau, tau), t.size)
-        else:  # the NumPy reference (the C loop does these two lines in one pass)
-            t *= 1.0 - tau
-            t += tau * s
+        polyak_arrays(t, s, tau)
+
+
+def polyak_arrays(t, s, tau):
+    """target <- (1 - tau) target + tau source for two arrays t, s of one shape and dtype, in
+    place on t: polyak_update's arithmetic without its per-parameter checks, for a caller that
+    made them once (RLPDAgent, on the flat spans of its target critics and critics)."""
+    if not 0.0 <= tau <= 1.0:
+        raise ValueError(f"polyak_arrays: tau must be in [0, 1], got {tau}")
+    if kernels.available() and kernels.fits(t, s) and t.size >= MIN_PARALLEL_SIZE:
+        split_work(lambda lo, hi: kernels.lib().mh_polyak(lo, hi, kernels.ptr(t), kernels.ptr(s),
+                                                          1.0 - tau, tau), t.size)
+    else:  # the NumPy reference (the C loop does these two lines in one pass)
+        t *= 1.0 - tau
+        t += tau * s

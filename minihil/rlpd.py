@@ -229,11 +229,17 @@ def _ensemble_subset_forward(ensemble, x, members):
         return ensemble.final_act(h)
 
 
-class _Span:
-    """A flat array as a parameter list's one entry, for nn.polyak_update (it reads .data)."""
-
-    def __init__(self, data):
-        self.data = data
+def _ensemble_stats(q):
+    """The metrics q/mean and q/std of an (E, B) array: its mean, and the mean over the rows of
+    its spread over the ensemble -- the values of ``q.mean()`` and ``q.std(axis=0).mean()``,
+    with the same arithmetic, in a few ufunc calls (NumPy's mean and std are Python functions
+    that cost more than the numbers here). Returns two floats."""
+    E, B = q.shape
+    mean_e = np.add.reduce(q, axis=0, keepdims=True) / E                   # (1, B)
+    d = q - mean_e
+    np.multiply(d, d, out=d)
+    std = np.sqrt(np.add.reduce(d, axis=0) / E)                              # (B,)
+    return float(np.add.reduce(q, axis=None) / q.size), float(np.add.reduce(std) / B)
 
 
 class _Frozen:
@@ -398,8 +404,8 @@ class RLPDAgent(Policy):
         # from pack_parameters, the critics' the head of critic_opt's): the update is then one C
         # pass over the span, without the per-parameter checks on every critic step.
         spans = [nn.flat_span(ps) for ps in (self._target_params, self._critic_params)]
-        self._polyak_sides = ([_Span(spans[0])], [_Span(spans[1])]) if all(a is not None for a in spans) else \
-            (self._target_params, self._critic_params)
+        self._polyak_spans = spans if all(a is not None for a in spans) and spans[0].shape == spans[1].shape \
+            and spans[0].dtype == spans[1].dtype else None
         self.actor_opt = nn.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.temp_opt = nn.Adam([self.log_alpha], lr=cfg.temp_lr)
         self.num_updates = 0          # calls of update(): actor and temperature steps
@@ -511,10 +517,15 @@ class RLPDAgent(Policy):
         self.critic_opt.zero_grad()
         loss.backward()
         _step(self.critic_opt, "critic")
-        nn.polyak_update(*self._polyak_sides, cfg.tau)  # the target critics move toward the critics
+        # the target critics move toward the critics:
+        if self._polyak_spans is not None:
+            nn.polyak_arrays(*self._polyak_spans, cfg.tau)
+        else:
+            nn.polyak_update(self._target_params, self._critic_params, cfg.tau)
         self.num_critic_updates += 1
-        return {"loss/critic": float(loss.data), "q/mean": float(q.data.mean()),
-                "q/std": float(q.data.std(axis=0).mean()), "q/target": float(y.mean())}
+        q_mean, q_std = _ensemble_stats(q.data)
+        return {"loss/critic": float(loss.data), "q/mean": q_mean, "q/std": q_std,
+                "q/target": float(np.add.reduce(y) / y.size)}
 
     def _actor_step(self, mb):
         # ---- ALGO LOGIC: Eq. (2), gradients reach the actor through a = tanh(mean + std * eps) ----
