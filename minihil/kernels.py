@@ -83,4 +83,7 @@ def ptr(a):
 
 def fits(*arrays):
     """Whether every array (None is skipped) is C-contiguous float32, as the C loops need."""
-    return all(a is None or (a.dtype == np.float32 and a.flags.c_contiguous) for a in arrays)
+    for a in arrays:  # a plain loop: this is asked on every fused node's call
+        if a is not None and (a.dtype != np.float32 or not a.flags.c_contiguous):
+            return False
+    return True

@@ -205,10 +205,11 @@ def _ensemble_subset_forward(ensemble, x, members):
     a full forward. x: (B, in) -> (len(members), B, out). Uses the MLP's layer lists directly
     (nn.EnsembleMLP has no member selection of its own).
     """
-    every = np.array_equal(members, np.arange(ensemble.E))  # all of them, in order: no copies of the weights
+    # All of them, in order: the parameters themselves (no copies; no graph is built below).
+    every = len(members) == ensemble.E and np.array_equal(members, np.arange(ensemble.E))
 
     def take(p):
-        return nn.Tensor(p.data if every else p.data[members])
+        return p if every else nn.Tensor(p.data[members])
 
     with nn.no_grad():
         fused = ensemble.fused_layers(take)
@@ -455,9 +456,12 @@ class RLPDAgent(Policy):
                 out[k] = v
         else:
             out["obs"], out["next_obs"] = batch["obs"], batch["next_obs"]
-        for k in ("action", "reward", "mask") + (("obs", "next_obs") if self.encoder is None else ()):
-            if not np.all(np.isfinite(out[k])):
-                raise ValueError(f"RLPDAgent.update: batch[{k!r}] contains NaN or inf")
+        with np.errstate(over="ignore", invalid="ignore"):  # huge finite values may overflow the sums
+            for k in ("action", "reward", "mask") + (("obs", "next_obs") if self.encoder is None else ()):
+                # A NaN or inf makes the sum non-finite; only then (or when finite values overflow
+                # the sum) is every element looked at.
+                if not math.isfinite(np.add.reduce(out[k], axis=None)) and not np.all(np.isfinite(out[k])):
+                    raise ValueError(f"RLPDAgent.update: batch[{k!r}] contains NaN or inf")
         R = self.config.critic_actor_ratio
         if B % R:
             raise ValueError(f"RLPDAgent.update: {B} rows cannot be split into critic_actor_ratio={R} "

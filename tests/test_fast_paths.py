@@ -119,3 +119,26 @@ def test_polyak_arrays_equals_polyak_update_and_checks_tau():
         with pytest.raises(ValueError, match="tau"):
             nn.polyak_arrays(a, p_s.data, tau)
     np.testing.assert_array_equal(a, p_t.data)  # nothing changed by the refused calls
+
+
+def test_the_batch_check_finds_one_non_finite_value_and_passes_huge_finite_ones():
+    """RLPDAgent._check_batch sums each array first (a NaN or inf makes the sum non-finite) and
+    looks at every element only then: a lone inf, +inf and -inf together, and a NaN are caught;
+    values whose sum overflows but which are all finite pass."""
+    D, A, n = 5, 2, 8
+    cfg = rlpd.RLPDConfig(num_qs=2, hidden_dims=(8, 8), batch_size=4)
+    agent = rlpd.RLPDAgent(D, A, cfg, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    batch = dict(obs=rng.standard_normal((n, D)), action=rng.uniform(-1, 1, (n, A)), reward=np.zeros(n),
+                 next_obs=rng.standard_normal((n, D)), mask=np.ones(n))
+    assert agent._check_batch(batch)["obs"].dtype == np.float32
+    for key, bad in (("obs", [np.inf]), ("next_obs", [np.inf, -np.inf]), ("action", [np.nan]), ("mask", [-np.inf])):
+        b = {k: v.copy() for k, v in batch.items()}
+        b[key].reshape(-1)[:len(bad)] = bad
+        with pytest.raises(ValueError, match=f"batch\\['{key}'\\] contains NaN or inf"):
+            agent._check_batch(b)
+    huge = {k: v.copy() for k, v in batch.items()}
+    huge["obs"][:] = 3e38  # finite in float32; their float32 sum is inf
+    with np.errstate(over="ignore"):
+        assert not np.isfinite(np.add.reduce(huge["obs"].astype(np.float32), axis=None))
+    assert agent._check_batch(huge)["obs"].max() == np.float32(3e38)
