@@ -408,7 +408,7 @@ def softplus(x):
 def _softplus(v):
     """log(1 + e^v) = max(v, 0) + log1p(e^-|v|), in v's dtype: the same values as
     np.logaddexp(0, v) (tests/test_fast_paths.py) in a third of its time."""
-    y = np.abs(v)
+    y = np.abs(v, out=np.empty_like(v))  # out=: an array even for a 0-d v (ufuncs return scalars)
     np.negative(y, out=y)
     np.exp(y, out=y)
     np.log1p(y, out=y)

@@ -25,6 +25,16 @@ def test_softplus_equals_logaddexp(dtype):
     assert np.all(np.isfinite(got))
 
 
+def test_softplus_of_a_scalar_and_of_an_empty_array():
+    x = ad.Tensor(np.array(-3.0), requires_grad=True)
+    y = ad.softplus(x)
+    assert y.shape == ()
+    np.testing.assert_allclose(y.data, np.logaddexp(0, -3.0), rtol=1e-15)
+    y.backward()
+    np.testing.assert_allclose(x.grad, 1 / (1 + np.exp(3.0)))
+    assert ad.softplus(ad.Tensor(np.zeros((0, 3), np.float32))).shape == (0, 3)
+
+
 def test_softplus_keeps_nan_and_infinities():
     got = ad.softplus(ad.Tensor(np.array([np.nan, np.inf, -np.inf], np.float32))).data
     assert np.isnan(got[0]) and got[1] == np.inf and got[2] == 0.0
