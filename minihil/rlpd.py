@@ -205,11 +205,11 @@ def _ensemble_subset_forward(ensemble, x, members):
     a full forward. x: (B, in) -> (len(members), B, out). Uses the MLP's layer lists directly
     (nn.EnsembleMLP has no member selection of its own).
     """
-    # All of them, in order: the parameters themselves (no copies; no graph is built below).
+    # All of them, in order: no copies of the weights.
     every = len(members) == ensemble.E and np.array_equal(members, np.arange(ensemble.E))
 
     def take(p):
-        return p if every else nn.Tensor(p.data[members])
+        return nn.Tensor(p.data if every else p.data[members])
 
     with nn.no_grad():
         fused = ensemble.fused_layers(take)
