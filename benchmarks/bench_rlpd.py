@@ -36,8 +36,8 @@ wrapping Tensor._make and np.matmul; 1 BLAS thread, MINIHIL_THREADS=1, obs 40, a
     8-wide layers). 0 page faults (optim.retain_freed_memory).
     2 critics, ratio 2 (~15 ms CPU): GEMMs ~60 %, LayerNorm forward ~16 % (26 passes) and
     backward ~5 %, Adam + Polyak ~3 %, Python and small NumPy ops ~16 % (the same ~1.7 ms).
-    Third round (11:15 UTC, load 8): Python function calls per update 2,998 with 2 critics and
-    3,212 with 10 (4,195 and 4,339 before; cProfile); with 8-wide layers a 2-critic update costs
+    Third round (11:15 UTC, load 8): Python function calls per update 3,081 with 2 critics and
+    3,215 with 10 (4,195 and 4,339 before; cProfile); with 8-wide layers a 2-critic update costs
     2.95 ms CPU against 3.39 ms before, most of the rest being the C LayerNorm's per-row work
     and ~75 graph nodes at a few microseconds each (see README, "Learner speed (issue 13)").
     History: main at 130dc99 had 20,800 page faults and 37 ms of system time per 10-critic
