@@ -23,7 +23,8 @@ Three figures (PNG, into ``RUN/analysis/`` or ``--out``) and ``analysis.json`` w
 The states are the run's own: HIL-SERL's RL buffer (``checkpoint/rl_buffer.npz``: every online
 transition, in order, when the buffer kept them all, the default) and HG-DAgger's ``visited.npz``.
 The critics of earlier points in training need ``train --keep-checkpoints`` (the table's hilserl
-cell has it); a run without them gets the funnel and the policy's std only. Workspaces: insert,
+cell has it); a run without them gets Eq. (4) for its last stage only, with the critics of its
+final checkpoint. Workspaces: insert,
 the end effector relative to the slot bottom (world y and z, cm; from ``target_pose``); flip, the
 object relative to the pan (its x and z, cm; from ``object_pose``); state runs only.
 """
@@ -48,24 +49,33 @@ BINS = 40       # heatmap cells per axis
 # HIL-SERL Eq. (4): critical states.
 
 # HIL-SERL Eq. (4): Var[Q(s, a)] = E_eps[(Q(s, a + eps) - E_eps Q(s, a + eps))^2], eps ~ U[-c, c].
-def q_variance(q_fn, obs, action, rng, c: float = NOISE, samples: int = SAMPLES, chunk: int = 128) -> tuple:
+def q_variance(q_fn, obs, action, rng, c: float = NOISE, samples: int = SAMPLES, chunk: int = 128,
+               noise_dims: int | None = None) -> tuple:
     """Monte Carlo estimate of Eq. (4) at N states.
 
     Args:
         q_fn: ``(obs (M, D), action (M, A)) -> (M,)`` Q-values (e.g. the mean over the critics).
         obs: (N, D) features; action: (N, A) the policy's actions, normalised to [-1, 1].
         rng: np.random.Generator for the noise; c: half-width of the uniform noise; samples: K.
+        noise_dims: the noise goes on the first ``noise_dims`` action entries only (None: all of
+            them). A gripper's entries (the last ones of pick_insert's action when the gripper is
+            a continuous RLPD dimension, ``--no-grasp-critic``) keep the policy's value: the
+            paper perturbs the arm's motion, and a gripper command is discrete.
     The noisy action is clipped to [-1, 1] (the env's action space: an action beyond it is the
     same as the bound). Returns ``(var (N,), mean (N,))``: the population variance (1/K) and the
     mean of the K sampled Q-values of each state.
     """
     obs, action = np.asarray(obs, np.float32), np.asarray(action, np.float32)
     N, A = action.shape
+    k = A if noise_dims is None else int(noise_dims)
+    if not 0 < k <= A:
+        raise ValueError(f"q_variance: noise_dims must be in 1..{A} (the action's size), got {noise_dims}")
     var, mean = np.empty(N), np.empty(N)
     for s in range(0, N, chunk):
         o, a = obs[s:s + chunk], action[s:s + chunk]                            # (n, D), (n, A)
         n = len(a)
-        eps = rng.uniform(-c, c, size=(samples, n, A)).astype(np.float32)       # (K, n, A)
+        eps = np.zeros((samples, n, A), np.float32)                             # (K, n, A)
+        eps[..., :k] = rng.uniform(-c, c, size=(samples, n, k))
         noisy = np.clip(a[None] + eps, -1.0, 1.0).reshape(samples * n, A)       # (K n, A)
         q = np.asarray(q_fn(np.tile(o, (samples, 1)), noisy), np.float64).reshape(samples, n)  # (K, n)
         var[s:s + n], mean[s:s + n] = q.var(axis=0), q.mean(axis=0)
@@ -95,9 +105,9 @@ def workspace(task: str, obs: dict) -> tuple:
     the tcp frame, t, and its rotation Q = R_tcp^T R_slot): tcp - slot = R_slot (-Q^T t), of which
     world y and z are plotted (the paper's Fig. 6 axes: the end effector's Y and Z). flip: the
     object in the pan's frame (``object_pose[:3]``): x and z."""
-    if task == "insert":
+    if task in ("insert", "pick_insert"):  # pick_insert: the same slot (its target_pose), 10 cm in +y of the part
         if "target_pose" not in obs:
-            raise ValueError("analysis of insert needs target_pose in the observations (an --obs state run)")
+            raise ValueError(f"analysis of {task} needs target_pose in the observations (an --obs state run)")
         t = np.asarray(obs["target_pose"], np.float64)                           # (N, 7)
         Q = _quat_to_R(t[:, 3:7])                                                # (N, 3, 3)
         p = -np.einsum("nji,nj->ni", Q, t[:, :3])                                # (N, 3) tcp in the slot frame
@@ -108,7 +118,7 @@ def workspace(task: str, obs: dict) -> tuple:
             raise ValueError("analysis of flip needs object_pose in the observations (an --obs state run)")
         o = np.asarray(obs["object_pose"], np.float64)
         return 100.0 * o[:, [0, 2]], ("object x in the pan frame (cm)", "object z above the pan (cm)")
-    raise ValueError(f"minihil.analysis knows the workspaces of insert and flip, not {task!r}")
+    raise ValueError(f"minihil.analysis knows the workspaces of insert, pick_insert and flip, not {task!r}")
 
 
 def heatmap_counts(coords, extent, bins: int = BINS) -> np.ndarray:
@@ -174,8 +184,9 @@ def stage_ends(kept: list, last_step: int, points: int) -> list:
 
 
 def load_agent(run_dir: str, learner_file: str):
-    """``(agent, cfg, featurize)``: the RLPD agent (critics and actor) saved in a kept checkpoint's
-    learner.npz, for the run's settings (the motion part when the task has a gripper)."""
+    """``(agent, cfg, featurize, noise_dims)``: the RLPD agent (critics and actor) saved in a kept
+    checkpoint's learner.npz, for the run's settings (the motion part when the task has a grasp
+    critic), and how many leading entries of its action are the arm's twist (Eq. 4's noise)."""
     from minihil import wiring as W
     from minihil.actor import unpack_obs
     cfg = W.load_run_config(run_dir)
@@ -183,18 +194,36 @@ def load_agent(run_dir: str, learner_file: str):
     keys = W.policy_keys(env.observation_space, cfg.obs)
     agent = W.make_agent(env, keys, cfg.obs, W.agent_config(cfg), np.random.default_rng(0),
                          grasp=W.grasp_config(cfg, env))
+    n_grippers = int(getattr(env, "n_grippers", 0))
     env.close()
     try:
         agent.load_state_dict(unpack_obs("agent", runfolder.load_npz(learner_file)))
     except (KeyError, ValueError) as e:
         raise ValueError(f"{learner_file}: does not fit the run's settings ({e})") from None
-    return getattr(agent, "motion", agent), cfg, W.make_featurize(cfg.obs, keys)
+    # The twist's share of the action: the whole of RLPD's with a grasp critic (its own agent), all
+    # but the gripper entries when the gripper is an RLPD dimension (--no-grasp-critic).
+    motion = getattr(agent, "motion", agent)
+    noise_dims = motion.act_dim - (0 if hasattr(agent, "motion") else n_grippers)
+    return motion, cfg, W.make_featurize(cfg.obs, keys), noise_dims
+
+
+def critics_at(run_dir: str) -> dict:
+    """``{step: learner file}``: the checkpoints ``train --keep-checkpoints`` kept, and the run's
+    last checkpoint (``checkpoint/learner.npz``, at its step), so that a run without kept
+    checkpoints still has its final critics."""
+    found = dict(runfolder.kept_checkpoints(run_dir))
+    last = os.path.join(runfolder.checkpoint_path(run_dir), "learner.npz")
+    if os.path.exists(last):
+        state = runfolder.read_json(os.path.join(runfolder.checkpoint_path(run_dir), runfolder.STATE))
+        found.setdefault(int(state["counters"]["env_transitions"]), last)
+    return found
 
 
 def critical_states(run_dir: str, ends: list, visited: dict, rng, states: int = 400) -> list:
     """Per stage: up to ``states`` visited states of the stage, their workspace coordinates, Q and
-    Eq. (4)'s variance under the critics of the kept checkpoint that closes it."""
-    kept = dict(runfolder.kept_checkpoints(run_dir))
+    Eq. (4)'s variance under the critics of the checkpoint that closes it (``critics_at``; None
+    for a stage without one)."""
+    kept = critics_at(run_dir)
     out, start = [], 0
     for end in ends:
         rows = np.nonzero((visited["step"] > start) & (visited["step"] <= end))[0]
@@ -203,14 +232,14 @@ def critical_states(run_dir: str, ends: list, visited: dict, rng, states: int = 
             out.append(None)
             continue
         rows = np.sort(rng.choice(rows, size=min(states, len(rows)), replace=False))
-        agent, cfg, featurize = load_agent(run_dir, kept[end])
+        agent, cfg, featurize, noise_dims = load_agent(run_dir, kept[end])
         obs = {k: v[rows] for k, v in visited["obs"].items()}
         f = featurize(obs)                                                       # (n, D)
         a = np.asarray(agent.act(f, None, True), np.float32)                     # (n, A) the policy's action
 
         def q_fn(o, act):
             return agent.q_values(o, act).mean(axis=0)                          # mean over the critics
-        var, q = q_variance(q_fn, f, a, rng)
+        var, q = q_variance(q_fn, f, a, rng, noise_dims=noise_dims)
         out.append({"step": int(end), "coords": workspace(cfg.task, obs)[0], "var": var, "q": q})
     return out
 
@@ -219,7 +248,9 @@ def policy_std(run_dir: str, episodes: int = 3, tries: int = 20) -> list:
     """The final policy (policy.npz) on evaluation seeds, acting with its mean: per step its
     Gaussian's std (before the tanh) and its action, for the first ``episodes`` successful
     episodes (failed ones when fewer succeed in ``tries``). Returns
-    ``[{"seed", "success", "std" (T, A), "mean" (T, A)}]``."""
+    ``[{"seed", "success", "std" (T, A), "mean" (T, A), "gripper" (T, G)}]``: A the twist's entries
+    (the whole action of a task without a gripper), G the gripper commands executed (0 columns
+    without a gripper)."""
     from minihil import nn, wiring as W
     from minihil.actor import EVAL_SEED_BASE, unpack_params
     cfg = W.load_run_config(run_dir)
@@ -229,22 +260,27 @@ def policy_std(run_dir: str, episodes: int = 3, tries: int = 20) -> list:
                           grasp=W.grasp_config(cfg, env))
     policy.load_actor_params(unpack_params(runfolder.load_npz(os.path.join(run_dir, runfolder.POLICY)))[1])
     motion, featurize = getattr(policy, "motion", policy), W.make_featurize(cfg.obs, keys)
+    n_grippers = int(getattr(env, "n_grippers", 0))
+    # The twist's entries of RLPD's Gaussian: all of them with a grasp critic, all but the gripper's
+    # when the gripper is an RLPD dimension (--no-grasp-critic).
+    cut = None if hasattr(policy, "motion") or not n_grippers else -n_grippers
     found, failed = [], []
     for i in range(tries):
         obs, _ = env.reset(seed=EVAL_SEED_BASE + i)
-        stds, means = [], []
+        stds, means, grips = [], [], []
         while True:
             f = featurize({k: np.asarray(obs[k])[None] for k in keys})
             with nn.no_grad():
                 mu, log_std = motion._policy(motion._features(f))
-            stds.append(np.exp(log_std.data[0]))
-            means.append(np.tanh(mu.data[0]))
+            stds.append(np.exp(log_std.data[0][:cut]))
+            means.append(np.tanh(mu.data[0][:cut]))
             action = np.asarray(policy.act(f, None, True), np.float32)[0]
+            grips.append(action[len(action) - n_grippers:])                     # (n_grippers,) executed
             obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated:
                 break
         ep = {"seed": EVAL_SEED_BASE + i, "success": bool(info.get("success", False)),
-              "std": np.array(stds), "mean": np.array(means)}
+              "std": np.array(stds), "mean": np.array(means), "gripper": np.array(grips).reshape(len(grips), n_grippers)}
         (found if ep["success"] else failed).append(ep)
         if len(found) == episodes:
             break
@@ -332,7 +368,8 @@ def std_figure(path, episodes: list, task: str) -> dict:
     fig = Figure(1200, 380, title=f"{task}: the final policy along evaluation episodes (reactive or predictive?)",
                  note="Left: the standard deviation of the policy's Gaussian (before the tanh), mean over the action "
                       "dimensions, at every step of each episode (mean action executed, no human). Right: the policy's "
-                      "action (tanh of the mean) per dimension along the first episode. The paper: RAM insertion's std "
+                      "action (tanh of the mean) per dimension along the first episode (dashed black: the gripper command "
+                      "executed, -1 open, +1 close, on tasks with a gripper). The paper: RAM insertion's std "
                       "starts near 0.6 and falls near the target; Jenga whipping's stays near 0.")
     left = fig.panel((0, 0.05, 0.5, 1), (0, T), (0, top), xlabel="step of the episode (0.1 s)", ylabel="policy std")
     for i, e in enumerate(episodes):
@@ -342,6 +379,8 @@ def std_figure(path, episodes: list, task: str) -> dict:
     first = episodes[0]
     for d in range(first["mean"].shape[1]):
         right.line(np.arange(len(first["mean"])), first["mean"][:, d], COLORS[d % len(COLORS)])
+    for g in range(first.get("gripper", np.zeros((0, 0))).shape[1]):  # a gripper's executed command, dashed
+        right.line(np.arange(len(first["gripper"])), first["gripper"][:, g], (0, 0, 0), dash=True)
     fig.legend([(f"evaluation episode {e['seed'] - EVAL_SEED_BASE} ({'success' if e['success'] else 'failure'})",
                  COLORS[i % len(COLORS)]) for i, e in enumerate(episodes)], x=80)
     fig.save(path)
@@ -391,13 +430,13 @@ def analyse(run_dir: str, out: str | None = None, compare: str | None = None, po
               "kept_checkpoints": kept, "stage_ends": ends}
     result["funnel"] = funnel_figure(os.path.join(out, "funnel.png"), visited, ends, cfg.task, labels, extent)
     tick.update(1, "funnel.png", force=True)
-    if kept:
-        crit = critical_states(run_dir, ends["HIL-SERL"], visited["HIL-SERL"], rng, states)
-        if any(c is not None for c in crit):
-            result["critical_states"] = critical_figure(os.path.join(out, "critical_states.png"), crit, cfg.task,
-                                                        labels, extent)
-    tick.update(2, "critical_states.png" if "critical_states" in result else
-                "no critical states: the run kept no checkpoints (train --keep-checkpoints)", force=True)
+    crit = critical_states(run_dir, ends["HIL-SERL"], visited["HIL-SERL"], rng, states)
+    if any(c is not None for c in crit):
+        result["critical_states"] = critical_figure(os.path.join(out, "critical_states.png"), crit, cfg.task,
+                                                    labels, extent)
+    tick.update(2, "critical_states.png" + ("" if kept else " (the last stage only: train --keep-checkpoints keeps "
+                                                            "the earlier critics)") if "critical_states" in result else
+                "no critical states: the run has no checkpoint", force=True)
     if os.path.exists(os.path.join(run_dir, runfolder.POLICY)):
         result["policy_std"] = std_figure(os.path.join(out, "policy_std.png"), policy_std(run_dir, tries=tries), cfg.task)
     tick.update(3, "policy_std.png", force=True)

@@ -2,6 +2,7 @@
 
     python -m minihil.experiments table --task insert --seeds 0 1 2          # the README's size
     python -m minihil.experiments table --task flip --seeds 0 --quick        # minutes, for a tutorial
+    python -m minihil.experiments table --task insert --seeds 1 --cells hilserl no_itv   # some cells only
 
 Table 1(b) compares HIL-SERL with baselines and with itself ablated. The cells run here, each one
 run folder per seed (``OUT/<cell>/seed<k>``):
@@ -20,7 +21,9 @@ cell DOES get the scripted human, and flip's HG-DAgger is matched to that run.
 A finished cell (its eval.json there, made with the same settings) is skipped; a half-finished
 RLPD cell is continued (``train --resume``: the run folder's checkpoint); a half-finished BC or
 HG-DAgger cell, which train in one go, is started again. A folder whose config.json holds other
-settings is refused, naming it. At the end: ``OUT/results.md`` (success over the evaluation trials
+settings is refused, naming it. ``--cells`` runs some cells only (so that two commands, e.g. on
+the two cores of a laptop, can share one ``--out``); the results are written once every cell of
+every seed is done. At the end: ``OUT/results.md`` (success over the evaluation trials
 and cycle time, mean and spread over seeds, next to the paper's numbers), ``OUT/results.json``
 (every number of it, with each run's) and ``OUT/learning_curves.png`` (mean over seeds with a
 band, ``minihil.plot``).
@@ -258,20 +261,39 @@ def write_results(cfg: TableConfig, seeds: list) -> dict:
     return results
 
 
-def run_table(cfg: TableConfig, seeds: list) -> dict:
-    """Every cell for every seed (skipping finished ones), then results.md / .json / the figure."""
+RUN_ORDER = ("hilserl", "hgdagger", "no_itv", "no_demo_no_itv", "bc")  # hgdagger needs its hilserl cell first
+
+
+def run_table(cfg: TableConfig, seeds: list, cells=None) -> dict | None:
+    """Every cell (or those in ``cells``) for every seed, skipping finished ones; then results.md /
+    .json / the figure once every cell of every seed is done (None when some are not: two
+    ``--cells`` commands may share one ``--out``, the table being written by the last)."""
     cfg = resolve(cfg)
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
         raise ValueError(f"--seeds: give distinct seeds >= 0, got {seeds}")
+    cells = list(RUN_ORDER) if cells is None else list(cells)
+    unknown = sorted(set(cells) - set(CELLS))
+    if unknown or not cells:
+        raise ValueError(f"--cells: give some of {', '.join(RUN_ORDER)}, got {cells}")
+    if "hgdagger" in cells and "hilserl" not in cells:
+        missing = [s for s in seeds if cell_status(cell_dir(cfg, "hilserl", s), cfg.eval_trials) != "done"]
+        if missing:
+            raise ValueError(f"--cells hgdagger is matched to the hilserl cell, which is not finished for seed(s) "
+                             f"{missing} in {cfg.out}; run --cells hilserl first (or both)")
     os.makedirs(cfg.out, exist_ok=True)
-    jobs = [(cell, seed) for seed in seeds for cell in ("hilserl", "hgdagger", "no_itv", "no_demo_no_itv", "bc")]
+    jobs = [(cell, seed) for seed in seeds for cell in RUN_ORDER if cell in cells]
     t0 = time.time()
     for i, (cell, seed) in enumerate(jobs, 1):
         print(f"table: cell {i}/{len(jobs)}: {cell} seed {seed} -> {cell_dir(cfg, cell, seed)} "
               f"(elapsed {time.time() - t0:.0f} s)", flush=True)
         done = run_cell(cfg, cell, seed)
         print(f"table: {cell} seed {seed}: {done}", flush=True)
+    todo = [(c, s) for s in seeds for c in CELLS if cell_status(cell_dir(cfg, c, s), cfg.eval_trials) != "done"]
+    if todo:
+        print(f"table: results.md not written: {len(todo)} cell(s) not finished yet, e.g. {todo[0][0]} seed "
+              f"{todo[0][1]} (run the same command without --cells to finish them)", flush=True)
+        return None
     results = write_results(cfg, seeds)
     print(f"table: results in {os.path.join(cfg.out, 'results.md')} ({time.time() - t0:.0f} s)", flush=True)
     return results
@@ -284,15 +306,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("command", choices=["table"], help="table: run Table 1(b)'s cells and write results.md")
     parser.add_argument("--seeds", type=cli.ranged(int, 0), nargs="+", default=[0],
                         help="seeds of every cell (one run folder each)")
+    parser.add_argument("--cells", nargs="+", choices=RUN_ORDER, default=None,
+                        help="run only these cells (default all); results.md is written once every cell is done")
     return parser
 
 
 def main(argv=None) -> int:
     args = vars(build_parser().parse_args(argv))
     args.pop("command")
-    seeds = args.pop("seeds")
+    seeds, cells = args.pop("seeds"), args.pop("cells")
     from minihil.loop import TrainingStopped
-    return cli.run_command("minihil.experiments", lambda: run_table(TableConfig(**args), seeds),
+    return cli.run_command("minihil.experiments", lambda: run_table(TableConfig(**args), seeds, cells),
                            errors=(ValueError, TrainingStopped))
 
 

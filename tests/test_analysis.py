@@ -47,6 +47,18 @@ def test_eq4_clips_the_noisy_action_to_the_action_space():
     assert a.min() >= -1.0 and a.max() <= 1.0 and a.max() == 1.0
 
 
+def test_eq4_noise_goes_on_the_twist_only_when_the_gripper_is_an_action_entry():
+    # Q depends on the last (gripper) entry only: no variance when the noise spares it, c^2/3 when not.
+    q_fn = lambda o, a: a[:, -1]  # noqa: E731
+    obs, action = np.zeros((3, 2)), np.zeros((3, 7))
+    spared = A.q_variance(q_fn, obs, action, np.random.default_rng(0), noise_dims=6)[0]
+    assert np.all(spared == 0)
+    hit = A.q_variance(q_fn, obs, action, np.random.default_rng(0), samples=20_000)[0]
+    np.testing.assert_allclose(hit, 0.2 ** 2 / 3, rtol=0.05)
+    with pytest.raises(ValueError, match="noise_dims"):
+        A.q_variance(q_fn, obs, action, np.random.default_rng(0), noise_dims=8)
+
+
 def test_heatmap_counts_sum_to_the_visited_states_and_rows_run_top_down():
     coords = np.array([[0.1, 0.9], [0.1, 0.95], [0.95, 0.05], [5.0, -3.0]])  # the last one outside
     counts = A.heatmap_counts(coords, ((0, 1), (0, 1)), bins=10)
@@ -116,5 +128,32 @@ def test_the_command_writes_the_three_figures_and_their_numbers(run, tmp_path):
 
 def test_a_run_that_is_not_a_state_hilserl_run_is_refused(tmp_path):
     assert A.main([str(tmp_path)]) == 1
-    with pytest.raises(ValueError, match="workspaces of insert and flip"):
+    with pytest.raises(ValueError, match="workspaces of insert, pick_insert and flip"):
+        A.workspace("handover", {})
+    with pytest.raises(ValueError, match="pick_insert needs target_pose"):
         A.workspace("pick_insert", {})
+
+
+@pytest.mark.parametrize("grasp_critic", [True, False])
+def test_the_command_on_a_pick_insert_run(tmp_path, grasp_critic):
+    # The gripper task: the twist's critics (the grasp critic's argmax for the gripper, or the
+    # gripper as RLPD's 7th entry, spared by the noise), the slot's workspace, the twist's std.
+    # The run without a grasp critic keeps no checkpoints: Eq. 4 on its final critics only.
+    run = tmp_path / "run"
+    T.train(T.TrainConfig(task="pick_insert", obs="state", steps=240, demos=1, hidden=16, batch_size=16, num_qs=2,
+                          utd=0.25, eval_trials=0, gif=False, out=str(run), keep_checkpoints=grasp_critic,
+                          checkpoint_every=120, learning_starts=40, grasp_critic=grasp_critic))  # (episodes of 120 steps)
+    out = tmp_path / "a"
+    assert A.main([str(run), "--out", str(out), "--states", "10", "--points", "2", "--tries", "1"]) == 0
+    result = json.loads((out / "analysis.json").read_text())
+    assert sum(s["states"] for s in result["funnel"]["runs"]["HIL-SERL"]) == 240
+    crit = result["critical_states"]["checkpoints"]
+    assert len(crit) == 2 and crit[1]["step"] == 240 and crit[1]["states"] == 10 and crit[1]["var_mean"] >= 0
+    assert (crit[0] is not None) == grasp_critic
+    assert result["funnel"]["axes"][0].startswith("tcp y - slot y")
+    motion, _, _, noise_dims = A.load_agent(str(run), A.critics_at(str(run))[240])
+    assert noise_dims == 6 and motion.act_dim == (6 if grasp_critic else 7)
+    ep = A.policy_std(str(run), episodes=1, tries=1)[0]
+    assert ep["std"].shape[1] == 6 and ep["gripper"].shape == (len(ep["std"]), 1)
+    if grasp_critic:  # the argmax, as -1 / 0 / +1 (without it: RLPD's continuous entry)
+        assert set(np.unique(ep["gripper"])) <= {-1.0, 0.0, 1.0}

@@ -96,3 +96,19 @@ def test_the_command_line_and_the_seed_band(tmp_path, capsys):
     assert mean[1] == pytest.approx(0.3) and mean[2] != mean[2]  # NaN after a seed's last episode (10)
     tail = plot.step_curve([{"step": 10, "c": 0.2}, {"step": 20, "c": 0.6}], "c", [15, 20, 25])
     assert tail[:2].tolist() == [0.2, 0.6] and tail[2] != tail[2]
+
+
+def test_cells_runs_some_cells_and_the_results_wait_for_the_rest(table, tmp_path, capsys):
+    out, _ = table
+    with pytest.raises(ValueError, match="hgdagger is matched to the hilserl cell"):
+        X.run_table(tiny(tmp_path / "t"), [0], cells=["hgdagger"])
+    with pytest.raises(ValueError, match="--cells"):
+        X.run_table(tiny(tmp_path / "t"), [0], cells=["dagger"])
+    assert X.run_table(tiny(tmp_path / "t"), [0], cells=["bc"]) is None
+    assert (tmp_path / "t" / "bc" / "seed0" / "eval.json").exists()
+    assert not (tmp_path / "t" / "no_itv").exists() and not (tmp_path / "t" / "results.md").exists()
+    assert "results.md not written" in capsys.readouterr().out
+    # Every cell done (the module's table): a --cells command skips and writes the results.
+    os.remove(out / "results.md")
+    assert X.run_table(tiny(out), [0], cells=["no_itv"])["seeds"] == [0]
+    assert (out / "results.md").exists()
