@@ -74,7 +74,7 @@ assert again == ["skipped"] * len(experiments.CELLS)
 #
 # Paper (Table 1(b), real robot, RAM insertion; success %): HG-DAgger 29, BC 12, HIL-SERL without
 # demos and interventions 0, without interventions 48, HIL-SERL 100. The README's measured table
-# (`python -m minihil.experiments table --task insert --obs state --seeds 0 1 2 --steps 4000`) is
+# (`python -m minihil.experiments table --task insert --obs state --seeds 0 1 2`: 6,000 transitions) is
 # read below when you have made it (`runs/table-insert-state/results.json` or
 # `$MINIHIL_TABLE`); this tiny table's numbers are printed beside it.
 
