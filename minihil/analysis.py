@@ -334,13 +334,13 @@ def critical_figure(path, crit: list, task: str, labels, extent) -> dict:
     n = len(crit)
     fig = Figure(360 * n + 120, 620, title=f"{task}: critical states, Eq. (4): Var of Q under U[-{NOISE}, {NOISE}] "
                                           f"action noise ({SAMPLES} samples), critics of the checkpoint closing each stage",
-                 note="Top: each dot a visited state of the stage at its place in the workspace, coloured by Var[Q] "
+                 note=f"Top: each dot a visited state of the stage at its place in the workspace (y: {labels[1]}), coloured by Var[Q] "
                       "(colour bar: 0 to the 99th percentile over all panels). Bottom: the same states, Var[Q] against "
                       "Q (the mean over the sampled actions and the critics). The paper: high variance in the funnel, with high Q.")
     numbers = []
     for j, c in enumerate(crit):
         top = fig.panel((j / (n + 0.35), 0.0, (j + 1) / (n + 0.35), 0.5), extent[0], extent[1], xlabel=labels[0],
-                        ylabel=("-" if c is None else f"critics at step {c['step']}") + (f"; y: {labels[1]}" if j == 0 else ""))
+                        ylabel="-" if c is None else f"critics at step {c['step']}")
         if c is None:
             top.text(extent[0][0], extent[1][1], " no kept checkpoint here (train --keep-checkpoints)")
             numbers.append(None)
