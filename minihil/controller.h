@@ -1,7 +1,7 @@
 /* minihil/controller.h: the 1 kHz controllers of HIL-SERL (appendix "Robot Controller").
  *
- * Implemented in controller.c; the NumPy reference is minihil/controller.py, and the cffi
- * declarations in minihil/_build_controller.py repeat these prototypes.
+ * Implemented in controller.c; the NumPy reference is minihil/controller.py, and
+ * minihil/_build_controller.py gives cffi these prototypes, read from this file.
  *
  * Conventions: world frame; metres, radians, newtons, N m, seconds, Hz. Twists and wrenches are
  * ordered (linear, angular). Quaternions are w-x-y-z. Matrices are flat row-major doubles.

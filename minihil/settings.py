@@ -152,7 +152,7 @@ class TrainConfig:
     actors: int = cli.field(1, low=1, high=64)
     """--processes: how many actor processes feed the learner"""
     learner_threads: int = cli.field(1, low=1, high=64)
-    """--processes: BLAS threads of the learner process. 1 when other jobs share the cores; on a quiet machine whose cores the actors leave idle, 2 made the pixel update about a fifth faster (README, "Actor and learner as processes")"""
+    """--processes: BLAS threads of the learner process, for machines with cores to spare beyond the actors'. On the 2-core reference machine with one actor, 2 did not pay (the actor's rendering needs the second core; README, "Actor and learner as processes")"""
     actor_lead: int = cli.field(30, low=1)
     """--processes: transitions an actor may collect beyond what the learner has taken in; the learner takes a batch in only once it has made the updates --utd allows for the earlier ones, so a run keeps --utd updates per transition while actor and learner work at the same time (a large value: the actors never wait, and the learner falls behind --utd)"""
 
