@@ -63,6 +63,18 @@ def use_c(enabled):
     return previous
 
 
+def with_c_and_reference(fn):
+    """(fn() with the C loops, fn() with the NumPy references): how a test holds one against the
+    other. The previous setting is restored."""
+    previous = use_c(True)
+    try:
+        fast = fn()
+        use_c(False)
+        return fast, fn()
+    finally:
+        use_c(previous)
+
+
 def lib():
     """The cffi lib of minihil._kernels (call only when ``available()``)."""
     return _state["lib"]

@@ -138,14 +138,7 @@ def test_shape_errors_name_the_layer_and_the_shapes():
 needs_c = pytest.mark.skipif(not kernels.available(), reason="minihil._kernels is not built (pip install -e .)")
 
 
-def _c_and_numpy(fn):
-    previous = kernels.use_c(True)
-    try:
-        fast = fn()
-        kernels.use_c(False)
-        return fast, fn()
-    finally:
-        kernels.use_c(previous)
+_c_and_numpy = kernels.with_c_and_reference  # (fn() with the C loops, then with the NumPy references)
 
 
 @needs_c

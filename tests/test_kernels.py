@@ -19,15 +19,7 @@ def numpy_only():
     kernels.use_c(previous)
 
 
-def _both(fn):
-    """fn() with the C loops, then with the NumPy references."""
-    previous = kernels.use_c(True)
-    try:
-        fast = fn()
-        kernels.use_c(False)
-        return fast, fn()
-    finally:
-        kernels.use_c(previous)
+_both = kernels.with_c_and_reference  # (fn() with the C loops, then with the NumPy references)
 
 
 def _f32(rng, shape, low=None, high=None):
