@@ -71,6 +71,11 @@ def run_episode(env, expert, seed=None, max_steps=None):
     return steps
 
 
+def fold_half_turn(yaw):
+    """A yaw error (rad) into [-pi/2, pi/2): for a part or bar that looks the same turned 180 deg."""
+    return (yaw + np.pi / 2) % np.pi - np.pi / 2
+
+
 class FlipExpert:
     """Toss the object up while turning the pan, stop the pan so the object flies, catch it.
 
@@ -210,10 +215,6 @@ class PickInsertExpert:
         self._stuck = 0
         self._last = None       # part bottom height above the slot bottom at the last step
 
-    @staticmethod
-    def _fold(yaw):
-        return (yaw + np.pi / 2) % np.pi - np.pi / 2       # the part is symmetric under 180 deg
-
     def act(self, env, obs):
         from minihil import pick_insert as P
         s = env.expert_state()
@@ -239,7 +240,7 @@ class PickInsertExpert:
             above = P.SLOT_TOP - P.SLOT_DEPTH + 0.008        # carry height of the part's bottom
             slot_bottom = s["slot_bottom"]
             lateral = np.linalg.norm(e_slot[:2])
-            rot = self._fold(yaw(s["slot_R_in_tcp"]) - yaw(s["part_R_in_tcp"]))   # part -> slot yaw
+            rot = fold_half_turn(yaw(s["slot_R_in_tcp"]) - yaw(s["part_R_in_tcp"]))   # part -> slot yaw
             if lateral < 0.0012 and abs(rot) < np.deg2rad(1.5) or (in_slot_xy and depth < P.SLOT_DEPTH):
                 goal_bottom = slot_bottom + np.array([0.0, 0.0, -0.003])           # press in
                 stalled = self._last is not None and depth > self._last - 2e-4
@@ -261,7 +262,7 @@ class PickInsertExpert:
             self._last, self._stuck = None, 0
             top = part[2] + P.PART_HALF[2]
             grasp = np.array([part[0] + self._bias[0], part[1] + self._bias[1], top - self._depth])
-            rot = self._fold(yaw(s["part_R_in_tcp"]))        # fingers across the part's width
+            rot = fold_half_turn(yaw(s["part_R_in_tcp"]))        # fingers across the part's width
             lateral = np.linalg.norm(grasp[:2] - p[:2])
             if lateral > 0.003 or abs(rot) > np.deg2rad(3.0):
                 grasp[2] = max(grasp[2] + 0.03, p[2] if lateral > 0.01 else 0.0)  # hover above first
@@ -314,10 +315,6 @@ class HandoverExpert:
         self._bias = {side: self.rng.normal(0.0, self.bias_std, size=3) for side in ("left", "right")}
         self._high = 0.02 if self.rng.random() < self.p_high else 0.0   # left's first grasp too high
         self._wait = {"left": 0, "right": 0}
-
-    @staticmethod
-    def _fold(yaw):
-        return (yaw + np.pi / 2) % np.pi - np.pi / 2       # the bar is symmetric under 180 deg
 
     def act(self, env, obs):
         from minihil import handover as H
@@ -385,8 +382,8 @@ class HandoverExpert:
         further round is gripped as square as it can be: closing pads turn it the rest)."""
         R = s[side]["tcp_R"]
         v = R.T @ axis
-        rot = self._fold(np.arctan2(v[1], v[0]))
-        now = self._fold(np.arctan2(R[1, 0], R[0, 0]) + np.pi / 2)   # nominal: tool x along -y
+        rot = fold_half_turn(np.arctan2(v[1], v[0]))
+        now = fold_half_turn(np.arctan2(R[1, 0], R[0, 0]) + np.pi / 2)   # nominal: tool x along -y
         return float(np.clip(now - rot, -self.YAW_REACH, self.YAW_REACH) - now) * -1.0
 
     def _grasp(self, s, side, point, axis):

@@ -78,3 +78,12 @@ def test_make_expert_rejects_bad_input():
         human.make_expert("flip", skill=0.0)
     with pytest.raises(ValueError, match="Generator"):
         human.make_expert("flip", rng=np.random.RandomState(0))
+
+
+def test_fold_half_turn_maps_a_yaw_error_into_a_half_turn():
+    from minihil.human import fold_half_turn
+    assert fold_half_turn(np.pi) == pytest.approx(0.0, abs=1e-12)           # turned 180 deg: the same
+    assert fold_half_turn(np.pi / 2 + 0.1) == pytest.approx(-np.pi / 2 + 0.1)
+    assert fold_half_turn(-0.3) == pytest.approx(-0.3)
+    x = np.linspace(-10, 10, 101)
+    assert np.all((fold_half_turn(x) >= -np.pi / 2) & (fold_half_turn(x) < np.pi / 2))
