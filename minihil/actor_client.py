@@ -15,7 +15,13 @@ from collections import OrderedDict
 from multiprocessing.connection import AuthenticationError
 
 from minihil.channel import _log, check_address, connect, recv_frame, send_frame
-from minihil.frames import MAX_FRAME_BYTES, FrameError, make_frame
+from minihil.frames import MAX_ACTOR_ID, MAX_FRAME_BYTES, MAX_REASON, FrameError, make_frame
+
+REFUSED_EXIT = 3   # python -m minihil.actor's exit code when the learner refused it (a restart would not help)
+
+
+class RefusedByLearner(ValueError):
+    """The learner refused this actor (its key, or one of its batches): retrying would not help."""
 
 
 class ActorClient:
@@ -47,8 +53,8 @@ class ActorClient:
     def __init__(self, address, actor_id: str, authkey=None, heartbeat=0.5, timeout=5.0, backoff=(0.05, 2.0),
                  max_frame_bytes=MAX_FRAME_BYTES, log=_log, keep_until_saved=False):
         check_address(address, authkey)
-        if not actor_id or len(actor_id) > 64 or not actor_id.isprintable():
-            raise ValueError(f"actor_id must be 1..64 printable characters, got {actor_id!r}")
+        if not actor_id or len(actor_id) > MAX_ACTOR_ID or not actor_id.isprintable():
+            raise ValueError(f"actor_id must be 1..{MAX_ACTOR_ID} printable characters, got {actor_id[:100]!r}")
         self.address, self.actor_id, self.authkey = address, actor_id, authkey
         self.heartbeat, self.timeout, self.backoff = heartbeat, timeout, backoff
         self.max_frame_bytes, self.log, self.keep_until_saved = max_frame_bytes, log, keep_until_saved
@@ -57,7 +63,8 @@ class ActorClient:
         self.acked = []               # sequence numbers acknowledged, in order (each once per numbering)
         self.welcome = None           # the entries of the last welcome frame (the learner's)
         self.stopped = False          # the learner said the run is over
-        self.refused = None           # why the learner refused our key (retrying would not help)
+        self.refused = None           # why the learner refused our key or a batch (retrying would not help)
+        self.batch_refused = False    # a batch was refused: the client stops (no reconnect)
         self.connects = 0
         self._queue = queue.SimpleQueue()   # batches handed to send(), not yet in the outbox
         self.params = None            # the newest ParamSnapshot not yet taken by take_params
@@ -128,7 +135,8 @@ class ActorClient:
         """Connect if due, send what was queued, read what has arrived (waiting up to ``wait`` s),
         send a heartbeat if due."""
         self._take_queued()
-        if self._conn is None and time.monotonic() >= self._retry_at and not self.stopped:
+        if (self._conn is None and time.monotonic() >= self._retry_at and not self.stopped
+                and not self.batch_refused):
             self._connect()
         if self._conn is None:
             time.sleep(min(wait, max(0.0, self._retry_at - time.monotonic())))
@@ -175,6 +183,11 @@ class ActorClient:
                 self.params = message
         elif kind == "stop":
             self.stopped = True
+        elif kind == "refused":  # the learner will hang up; the same batch again would be refused again
+            reason = str(message.get("reason", ""))[:MAX_REASON]
+            self.refused = f"the learner at {self.address[0]}:{self.address[1]} refused batch {seq}: {reason}"
+            self.batch_refused = True
+            self.log(self.refused)
         elif kind != "heartbeat":
             raise FrameError(f"unexpected {kind!r} frame from the learner")
 
@@ -274,7 +287,7 @@ class ActorClient:
         if self._conn is not None:
             self._conn.close()
             self._conn = None
-            if not self.stopped:  # (after a stop frame the learner hangs up: nothing is lost)
+            if not self.stopped and not self.batch_refused:  # (after a stop or refused frame the learner hangs up)
                 self.log(f"lost the learner ({reason}); {len(self.outbox)} batches kept, reconnecting")
         self._retry_at = time.monotonic() + self._delay
 

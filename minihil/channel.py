@@ -26,6 +26,7 @@ from minihil.frames import MAX_FRAME_BYTES, FrameError, make_frame, read_frame
 
 AUTHKEY_ENV = "MINIHIL_AUTHKEY"     # the environment variable that may hold the key
 MIN_AUTHKEY_BYTES = 16
+MAX_AUTHKEY_FILE_BYTES = 4096
 DEFAULT_HOST = "127.0.0.1"
 
 def _log(text: str) -> None:
@@ -44,26 +45,46 @@ def load_authkey(path=None, environ=None):
     """
     environ = os.environ if environ is None else environ
     if path is not None:
-        path = os.fspath(path)
-        try:
-            mode = os.stat(path).st_mode
-            with open(path, "rb") as f:
-                key = f.read().rstrip(b"\r\n")
-        except OSError as e:
-            raise ValueError(f"--authkey-file {path}: cannot read it ({e.strerror}); expected a file "
-                             f"holding the shared key") from None
-        if mode & (stat.S_IRWXG | stat.S_IRWXO):
-            raise ValueError(f"--authkey-file {path}: readable by others (mode {stat.filemode(mode)}); "
-                             f"expected a file only its owner can read: chmod 600 {path}")
-        where = f"--authkey-file {path}"
+        key, where = _read_key_file(os.fspath(path)), f"--authkey-file {path}"
     elif environ.get(AUTHKEY_ENV):
-        key, where = environ[AUTHKEY_ENV].encode(), f"${AUTHKEY_ENV}"
+        where = f"${AUTHKEY_ENV}"
+        try:
+            key = environ[AUTHKEY_ENV].encode()
+        except UnicodeEncodeError:  # (os.environ keeps undecodable bytes as surrogates)
+            raise ValueError(f"{where} is not UTF-8 text; expected a key of printable characters, e.g. "
+                             f"python -c 'import secrets; print(secrets.token_hex(32))'") from None
     else:
         return None
     if len(key) < MIN_AUTHKEY_BYTES:
         raise ValueError(f"{where}: the key has {len(key)} bytes, expected at least {MIN_AUTHKEY_BYTES} "
                          f"(e.g. python -c 'import secrets; print(secrets.token_hex(32))')")
     return key
+
+
+def _read_key_file(path: str) -> bytes:
+    """The bytes of the key file ``path``: a regular file (a FIFO or a device would block or
+    never end), readable by its owner only, of at most ``MAX_AUTHKEY_FILE_BYTES``."""
+    try:
+        # O_NONBLOCK: opening a FIFO does not wait for a writer; fstat then refuses it
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as e:
+        raise ValueError(f"--authkey-file {path}: cannot read it ({e.strerror}); expected a file "
+                         f"holding the shared key") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise ValueError(f"--authkey-file {path}: not a regular file ({stat.filemode(mode)}); expected "
+                             f"a file holding the shared key")
+        if mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise ValueError(f"--authkey-file {path}: readable by others (mode {stat.filemode(mode)}); "
+                             f"expected a file only its owner can read: chmod 600 {path}")
+        key = os.read(fd, MAX_AUTHKEY_FILE_BYTES + 1)  # (a regular file: one read holds it all)
+    finally:
+        os.close(fd)
+    if len(key) > MAX_AUTHKEY_FILE_BYTES:
+        raise ValueError(f"--authkey-file {path}: longer than {MAX_AUTHKEY_FILE_BYTES} bytes; expected a file "
+                         f"holding the shared key")
+    return key.rstrip(b"\r\n")
 
 
 def is_loopback(host: str) -> bool:
@@ -76,13 +97,24 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def check_address(address, authkey) -> tuple:
-    """``(host, port)`` checked: a port in 0..65535, and a key for any non-loopback host."""
+def is_ipv6(host: str) -> bool:
+    """True for an IPv6 literal (``::1``, ``[::1]``, ``fe80::1%eth0``): ``multiprocessing.connection``
+    speaks IPv4 only (its TCP sockets are AF_INET), so such an address is refused up front."""
+    return ":" in host
+
+
+def check_address(address, authkey, flag: str = "address") -> tuple:
+    """``(host, port)`` checked: an IPv4 address or a host name, a port in 0..65535, and a key for
+    any non-loopback host. ``flag`` names the address in the errors (``--listen``, say)."""
     if not (isinstance(address, tuple) and len(address) == 2 and isinstance(address[0], str)
             and isinstance(address[1], int) and 0 <= address[1] <= 65535):
-        raise ValueError(f"address must be (host str, port int in 0..65535), got {address!r}")
+        raise ValueError(f"{flag} must be (host str, port int in 0..65535), got {str(address)[:100]}")
+    if is_ipv6(address[0]):
+        raise ValueError(f"{flag} {address[0][:100]}:{address[1]}: an IPv6 address, which minihil's transport "
+                         f"(multiprocessing.connection, IPv4 only) cannot use; give an IPv4 address or a "
+                         f"host name, e.g. {DEFAULT_HOST}:{address[1]}")
     if authkey is None and not is_loopback(address[0]):
-        raise ValueError(f"address {address[0]}:{address[1]} is not a loopback address and no key is "
+        raise ValueError(f"{flag} {address[0][:100]}:{address[1]} is not a loopback address and no key is "
                          f"set: anyone on the network could feed the learner; give a key with "
                          f"--authkey-file or ${AUTHKEY_ENV}, or listen on {DEFAULT_HOST}")
     if authkey is not None and (not isinstance(authkey, bytes) or len(authkey) < MIN_AUTHKEY_BYTES):

@@ -16,11 +16,75 @@ import math  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from minihil import dqn
 from minihil.actor import message_batch, pack_params, unpack_obs
 from minihil.hil import route_batch
 from minihil.rlpd import NonFiniteLossError
 
 EPISODE_KEYS = ("episode/success", "episode/length", "episode/intervened_steps")  # (E,) each
+MAX_ABS_REWARD = 1e3  # a peer's reward beyond this is refused (the tasks' rewards are 0/1 plus small penalties)
+
+
+def check_transition_ranges(action, reward, mask, done) -> None:
+    """ValueError unless every value of a batch's transitions is one an env can produce: actions
+    in [-1, 1] (every task's action space), ``mask`` and ``done`` 0 or 1, rewards finite with
+    ``|reward| <= MAX_ABS_REWARD`` (1e30 would make the critic's loss inf many updates later).
+
+    Shapes: action (T, A), reward/mask/done (T,)."""
+    action = np.asarray(action, np.float64)
+    bad = ~(np.abs(action) <= 1.0)                                    # (NaN fails too)
+    if bad.any():
+        row = int(np.argwhere(bad)[0][0])
+        raise ValueError(f"action (row {row}) is {action[row].tolist()}, expected values in [-1, 1]")
+    for name, v in (("mask", mask), ("done", done)):
+        v = np.asarray(v, np.float64)
+        if not np.all((v == 0) | (v == 1)):
+            raise ValueError(f"{name} must be 0 or 1, got {v[~((v == 0) | (v == 1))][0]}")
+    reward = np.asarray(reward, np.float64)
+    if not np.all(np.abs(reward) <= MAX_ABS_REWARD):
+        raise ValueError(f"reward {reward[~(np.abs(reward) <= MAX_ABS_REWARD)][0]} is not a finite number "
+                         f"in [-{MAX_ABS_REWARD:g}, {MAX_ABS_REWARD:g}]")
+
+
+def check_grasp_actions(action, grasp_action, n_grippers: int) -> None:
+    """ValueError unless ``grasp_action`` (T,) integers is, row by row, the discrete action the
+    executed ``action`` (T, A)'s last ``n_grippers`` entries stand for (``dqn.commands_to_index``,
+    as ``Actor.collect`` records it): the grasp critic learns from these labels."""
+    g = np.asarray(grasp_action)
+    K = dqn.n_actions(n_grippers)
+    if g.dtype.kind not in "iu" or not np.all((g >= 0) & (g < K)):
+        raise ValueError(f"grasp_action must be integers in 0..{K - 1}, got {g.dtype} "
+                         f"{g[:8].tolist()}{' ...' if g.size > 8 else ''}")
+    want = dqn.commands_to_index(np.asarray(action, np.float64)[:, -n_grippers:])   # (T,)
+    if not np.array_equal(g, want):
+        row = int(np.flatnonzero(g != want)[0])
+        raise ValueError(f"grasp_action (row {row}) is {int(g[row])}, but the action's gripper entries "
+                         f"{np.asarray(action)[row, -n_grippers:].tolist()} are index {int(want[row])}")
+
+
+def check_episodes(message: dict, max_steps) -> None:
+    """ValueError unless the ``episode/*`` entries (one row per episode the batch ends) are ones
+    the batch can have: as many as its done rows, a length in 1..``max_steps`` (the env's time
+    limit; None: unbounded) and at least the batch's T (the batch holds that episode's last T
+    steps), intervened steps in 0..length, success 0 or 1."""
+    length = np.asarray(message["episode/length"])
+    itv = np.asarray(message["episode/intervened_steps"])
+    success = np.asarray(message["episode/success"])
+    done = int(np.count_nonzero(message["done"]))
+    if len(length) != done:
+        raise ValueError(f"the batch ends {len(length)} episode(s) (episode/*) but has {done} done row(s)")
+    top = np.iinfo(np.int64).max if max_steps is None else int(max_steps)
+    T = len(message["action"])
+    bad = ~((length >= min(T, top)) & (length <= top))
+    if bad.any():
+        raise ValueError(f"episode/length {length[bad][0]} outside {min(T, top)}..{top} (the batch's "
+                         f"{T} steps .. the env's time limit)")
+    bad = ~((itv >= 0) & (itv <= length))
+    if bad.any():
+        raise ValueError(f"episode/intervened_steps {itv[bad][0]} outside 0..length ({length[bad][0]})")
+    bad = ~((success == 0) | (success == 1))
+    if bad.any():
+        raise ValueError(f"episode/success {success[bad][0]} must be 0 or 1")
 
 
 class Learner:
@@ -35,10 +99,15 @@ class Learner:
         rng: ``np.random.Generator`` for batch sampling.
         batch_size: rows per ``agent.update`` call (half from each buffer); default
             ``agent.rows_per_update`` (critic_actor_ratio minibatches of the configured size).
+        max_episode_steps: the env's time limit (``check`` refuses longer episodes); None: none.
+        n_grippers: G, the env's grippers (the last G action entries; ``check`` compares them
+            with ``grasp_action``); 0 for a task without one.
     """
 
-    def __init__(self, agent, demo_buffer, rl_buffer, featurize, sample, rng, batch_size=None):
+    def __init__(self, agent, demo_buffer, rl_buffer, featurize, sample, rng, batch_size=None,
+                 max_episode_steps=None, n_grippers=0):
         self.agent = agent
+        self.max_episode_steps, self.n_grippers = max_episode_steps, int(n_grippers)
         self.buffers = {"demo": demo_buffer, "rl": rl_buffer}
         self.featurize, self.sample = featurize, sample
         self.rng = rng
@@ -52,7 +121,9 @@ class Learner:
         episodes can take this TransitionBatch: the ``episode/*`` entries, one row per finished
         episode, and transitions the RL buffer (which gets every one) accepts. Reads only the
         buffers' layout, so a server thread may call it for a batch from another process before
-        it counts it: a bad batch is then its sender's fault, not the learner's crash."""
+        it counts it: a bad batch is then its sender's fault, not the learner's crash. Beyond the
+        buffers' own checks: ``check_transition_ranges``, ``check_grasp_actions`` (a gripper task)
+        and ``check_episodes``."""
         shapes = {k: np.shape(message.get(k)) for k in EPISODE_KEYS}
         if any(k not in message for k in EPISODE_KEYS) or len({s for s in shapes.values()}) != 1 or any(
                 len(s) != 1 or message[k].dtype.kind not in "biu" for k, s in shapes.items()):
@@ -66,6 +137,10 @@ class Learner:
             raise ValueError(f"a TransitionBatch of this task needs the columns {missing}")
         rl.check_batch(batch["obs"], batch["action"], batch["reward"], batch["next_obs"], batch["mask"],
                        batch["done"], **{k: batch[k] for k in rl.extras})
+        check_transition_ranges(batch["action"], batch["reward"], batch["mask"], batch["done"])
+        if self.n_grippers:
+            check_grasp_actions(batch["action"], batch["grasp_action"], self.n_grippers)
+        check_episodes(message, self.max_episode_steps)
 
     def ingest(self, message: dict) -> dict:
         """Route a TransitionBatch into the buffers; returns ``{buffer name: added}``."""

@@ -7,6 +7,8 @@ never on a command line), watches them, and
 * restarts a learner that dies (a crash, a kill -9) from its last checkpoint, buffers included,
   on the same port: the actors reconnect and send again what that checkpoint does not hold;
 * restarts an actor that dies, with new random streams (``--life``); the learner goes on meanwhile;
+  but an actor the learner refused (a batch it cannot take, exit code ``transport.REFUSED_EXIT``)
+  ends the run, saying so: a restarted one would send the same;
 * gives up, saying so, after ``MAX_RESTARTS`` restarts of one process, or when the learner dies
   before its first checkpoint;
 * on Ctrl-C, on an error, and when the run is over, ends every child (SIGTERM, then SIGKILL after
@@ -149,6 +151,10 @@ def supervise(cfg: TrainConfig, poll_s: float = 0.2) -> dict:
                 code = p.poll()
                 if code is None or code == 0:  # (0: the learner ended the run for it)
                     continue
+                if code == transport.REFUSED_EXIT:  # its restart would send the learner the same again
+                    raise TrainingStopped(f"actor-{i} ended with exit code {code}: the learner refused it (its "
+                                          f"last lines above say why); not restarted. {run_dir} keeps its last "
+                                          f"checkpoint, if any (continue with --resume {run_dir})")
                 if lives[i] >= MAX_RESTARTS:
                     if all(q.poll() is not None for q in actors.values()):
                         raise TrainingStopped(f"every actor process has died (actor-{i}: {describe(code)}, "

@@ -46,7 +46,7 @@ import time
 import numpy as np
 
 from minihil import loop, runfolder, settings, wiring
-from minihil.frames import FrameError, make_frame, read_frame
+from minihil.frames import FrameError, make_frame, read_frame, short
 
 EXTRA = "pip install -e '.[ray]'"
 QUEUE_MESSAGES = 256     # batches waiting for the learner; a push beyond this is answered "busy"
@@ -139,7 +139,7 @@ def receive(data, kinds: tuple, what: str) -> tuple:
 
 def check_actor_id(actor: str) -> str:
     if not actor or len(actor) > 64 or not actor.isprintable():
-        raise FrameError(f"an actor id must be 1..64 printable characters, got {actor!r}")
+        raise FrameError(f"an actor id must be 1..64 printable characters, got {short(actor)}")
     return actor
 
 

@@ -27,6 +27,7 @@ learner stops collecting once its lead is used up, keeps what it has, and reconn
 """
 import argparse
 import dataclasses
+import ipaddress
 import json
 import os
 import queue
@@ -48,22 +49,34 @@ ACTOR_BACKOFF = (0.05, 0.5)  # an actor's first and largest delay between connec
 
 
 def parse_address(text: str, flag: str) -> tuple:
-    """``"HOST:PORT"`` -> ``(host, port)``; ValueError naming ``flag`` otherwise."""
-    host, sep, port = str(text).rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"{flag} {text!r}: expected HOST:PORT with a port in 0..65535, e.g. 127.0.0.1:{DEFAULT_PORT}")
-    return host.strip("[]"), int(port)
+    """``"HOST:PORT"`` -> ``(host, port)``; ValueError naming ``flag`` otherwise (an IPv6 address
+    too: ``transport`` speaks IPv4 only, see ``channel.check_address``)."""
+    text = str(text)
+    host, sep, port = text.rpartition(":")
+    example = f"e.g. 127.0.0.1:{DEFAULT_PORT}"
+    if not sep or not host or not (port.isascii() and port.isdigit()) or not 0 <= int(port) <= 65535:
+        raise ValueError(f"{flag} {text[:100]!r}: expected HOST:PORT with a port in 0..65535, {example}")
+    if ":" in host or host.startswith("["):
+        try:
+            ipaddress.IPv6Address(host.strip("[]").partition("%")[0])
+        except ValueError:
+            raise ValueError(f"{flag} {text[:100]!r}: expected HOST:PORT (one colon, before the port), "
+                             f"{example}") from None
+        transport.check_address((host.strip("[]"), int(port)), None, flag)  # (refuses it, saying why)
+    return host, int(port)
 
 
 def check_port_free(address) -> None:
     """Refuse, before any work, an address where another process listens (or that is not ours)."""
     try:
-        with socket.socket(socket.AF_INET6 if ":" in address[0] else socket.AF_INET) as s:
+        with socket.socket(socket.AF_INET) as s:  # (IPv4 only, as multiprocessing.connection's Listener)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the Listener does
             s.bind(address)
     except OSError as e:
-        raise ValueError(f"--listen {address[0]}:{address[1]}: cannot listen there ({e.strerror}); "
+        raise ValueError(f"--listen {address[0]}:{address[1]}: cannot listen there ({e.strerror or e}); "
                          f"another learner running? choose another port") from None
+    except (ValueError, UnicodeError) as e:  # a NUL byte, a name IDNA cannot encode
+        raise ValueError(f"--listen {address[0][:100]!r}:{address[1]}: not a host name ({e})") from None
 
 
 def allowed_updates(utd: float, received: int, learning_starts: int) -> int:
@@ -224,7 +237,7 @@ def learner_main(argv=None) -> int:
     def body():
         address = parse_address(own.listen, "--listen")
         authkey = transport.load_authkey(own.authkey_file)
-        transport.check_address(address, authkey)
+        transport.check_address(address, authkey, "--listen")
         cfg = TrainConfig(**values)
         if given & {"out", "resume"}:
             raise ValueError("give the run folder with --run DIR, not --out or --resume")
@@ -282,7 +295,8 @@ def make_actor(cfg: TrainConfig, rngs: dict) -> Actor:
 
 
 def run_actor(address, actor_id: str, authkey=None, index=None, life: int = 0, log=print) -> int:
-    """Feed the learner at ``address`` until it ends the run; returns the transitions sent."""
+    """Feed the learner at ``address`` until it ends the run; returns the transitions sent.
+    ``transport.RefusedByLearner`` when the learner refused its key or one of its batches."""
     where = f"{address[0]}:{address[1]}"
     index = zlib.crc32(actor_id.encode()) if index is None else index
     # a short largest backoff: a learner that starts or restarts (about a second) is found at once
@@ -293,8 +307,9 @@ def run_actor(address, actor_id: str, authkey=None, index=None, life: int = 0, l
             if client.stopped:
                 return 0
             if client.refused:
-                raise ValueError(f"{client.refused}; give both the same key (--authkey-file or "
-                                 f"${transport.AUTHKEY_ENV})")
+                raise transport.RefusedByLearner(f"{client.refused}; give both the same key (--authkey-file or "
+                                                 f"${transport.AUTHKEY_ENV})" if not client.batch_refused else
+                                                 client.refused)
             time.sleep(0.05)
         cfg = config_from_welcome(client.welcome, where)
         actor = make_actor(cfg, actor_rngs(cfg.seed, index, life))
@@ -302,6 +317,8 @@ def run_actor(address, actor_id: str, authkey=None, index=None, life: int = 0, l
         log(f"{actor_id}: acting in {cfg.task} ({cfg.obs}) for the learner at {where}")
         waiting = False
         while not client.stopped:
+            if client.batch_refused:  # (the learner said why; the same actor would send the same again)
+                raise transport.RefusedByLearner(f"{client.refused}; this actor stops")
             params = client.take_params()
             if params is not None:
                 actor.load_params(params)  # the newest snapshot; the actor never waits for one
@@ -340,10 +357,16 @@ def actor_main(argv=None) -> int:
     def body():
         address = parse_address(args.learner, "--learner")
         authkey = transport.load_authkey(args.authkey_file)
-        transport.check_address(address, authkey)
-        run_actor(address, args.id, authkey, args.index, args.life, log=lambda text: print(text, flush=True))
+        transport.check_address(address, authkey, "--learner")
+        try:
+            run_actor(address, args.id, authkey, args.index, args.life, log=lambda text: print(text, flush=True))
+        except transport.RefusedByLearner:
+            refused.append(True)
+            raise
+    refused = []
     try:
-        return cli.run_command("minihil.actor", body, errors=(ValueError,))
+        code = cli.run_command("minihil.actor", body, errors=(ValueError,))
+        return transport.REFUSED_EXIT if refused else code
     except KeyboardInterrupt:
         print(f"minihil.actor: interrupted ({args.id})", file=sys.stderr, flush=True)
         return 130

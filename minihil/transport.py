@@ -22,6 +22,7 @@ learner still counts every batch once. Losing nothing: an actor that keeps each 
 ``saved`` (``ActorClient(keep_until_saved=True)``) resends, after a learner restarted from its
 checkpoint, every batch that the checkpoint does not hold, however many were acknowledged.
 """
+import collections
 import socket
 import threading
 import time
@@ -31,13 +32,20 @@ from multiprocessing.connection import (AuthenticationError, Connection, Listene
 import numpy as np
 
 from minihil.actor import decode, encode  # noqa: F401  (transport.encode/decode, as before the split)
-from minihil.actor_client import ActorClient  # noqa: F401
-from minihil.channel import (AUTHKEY_ENV, DEFAULT_HOST, MIN_AUTHKEY_BYTES, _log, check_address,  # noqa: F401
+from minihil.actor_client import REFUSED_EXIT, ActorClient, RefusedByLearner  # noqa: F401
+from minihil.channel import (AUTHKEY_ENV, DEFAULT_HOST, MAX_AUTHKEY_FILE_BYTES, MIN_AUTHKEY_BYTES, _log,  # noqa: F401
+                             check_address,
                              connect, is_loopback, load_authkey, recv_frame, send_frame, set_timeouts)
-from minihil.frames import (BATCH_KEYS, MAX_FRAME_BYTES, PROTOCOL, TYPES, FrameError,  # noqa: F401
-                            make_frame, read_frame)
+from minihil.frames import (BATCH_KEYS, MAX_ACTOR_ID, MAX_FRAME_BYTES, MAX_HELLO_BYTES, MAX_REASON,  # noqa: F401
+                            PROTOCOL, TYPES, FrameError, make_frame, read_frame, short)
 
 BACKLOG = 16                        # connections waiting to be accepted
+MAX_GREETING = 8                    # connections at once that have not yet said hello (the rest: hung up on)
+KEEP_REFUSED = 1000                 # the latest refusals kept in ``Server.refused``
+
+
+class BatchRefused(FrameError):
+    """A well-formed batch that ``on_batch`` refused (its sender is told why: a ``refused`` frame)."""
 
 
 class Server:
@@ -47,10 +55,14 @@ class Server:
     the handshake and a frame's body are blocking reads: with a thread each, a slow or hostile
     peer holds up only its own thread for at most ``timeout`` seconds, and the code reads top to
     bottom. Batches reach ``on_batch`` one at a time (a lock), so the learner needs no locking.
+    Before a peer has said hello (the key's challenge, then its hello frame) it may send at most
+    ``MAX_HELLO_BYTES`` (not the ``max_frame_bytes`` of a batch), and at most ``MAX_GREETING``
+    such peers are served at once: a connection beyond them is closed at once (and logged).
 
     Args:
         on_batch: ``(actor_id, seq, message) -> None``, called once per counted batch; a
-            ValueError from it refuses the frame (logged, the peer disconnected, no ack).
+            ValueError from it refuses the frame (logged, no ack, a ``refused`` frame with the
+            reason to the peer, which is then disconnected).
         address: ``(host, port)``; port 0 picks a free port (see ``self.address``).
         authkey: bytes or None (only on a loopback host); see ``load_authkey``.
         heartbeat: seconds of quiet after which a heartbeat frame is sent.
@@ -81,7 +93,9 @@ class Server:
         self.saved = {}           # actor id -> last batch in the learner's checkpoint (durable)
         self.counted = 0          # batches handed to on_batch
         self.duplicates = 0       # resent batches acknowledged but not counted
-        self.refused = []         # (peer, reason) of every dropped connection
+        self.refused = collections.deque(maxlen=KEEP_REFUSED)  # (peer, reason) of the latest dropped connections
+        self.turned_away = 0      # connections closed at once: MAX_GREETING others were saying hello
+        self._greeting = 0        # connections in the handshake now (not yet past their hello)
         self.connected = {}       # actor id -> 1 while it is connected (one connection per id)
         self._params = (0, None)  # (snapshot number, frame bytes) of the newest snapshot
         self._lock = threading.Lock()
@@ -142,16 +156,36 @@ class Server:
                 conn.close()
                 break
             peer = self._listener.last_accepted
+            with self._lock:
+                full = self._greeting >= MAX_GREETING
+                self._greeting += not full
+                self.turned_away += full
+                n = self.turned_away
+            if full:  # (logged the 1st, 2nd, 4th, 8th, ... time: a flood makes a few lines)
+                conn.close()
+                if n & (n - 1) == 0:
+                    self.log(f"peer {peer[0]}:{peer[1]}: {MAX_GREETING} connections are saying hello already; "
+                             f"hung up ({n} so far)")
+                continue
             t = threading.Thread(target=self._serve, args=(conn, peer), daemon=True, name=f"transport-{peer}")
             self._threads = [x for x in self._threads if x.is_alive()] + [t]
             t.start()
 
     def _refuse(self, peer, reason: str) -> None:
+        reason = reason if len(reason) <= MAX_REASON else reason[:MAX_REASON] + " ..."
         with self._lock:
             self.refused.append((peer, reason))
         self.log(f"peer {peer[0]}:{peer[1]}: {reason}; disconnected")
 
+    def _greeted(self, greeting: list) -> None:
+        """The connection has said hello (or is gone): it no longer counts towards MAX_GREETING."""
+        if greeting:
+            greeting.clear()
+            with self._lock:
+                self._greeting -= 1
+
     def _serve(self, conn, peer):
+        greeting = [1]
         try:
             set_timeouts(conn, self.timeout)
             if self.authkey is not None:
@@ -162,9 +196,11 @@ class Server:
                     raise TimeoutError(f"no answer to the challenge within {self.timeout} s") from None
                 except (OSError, EOFError) as e:            # e.g. a frame where a digest belongs
                     raise AuthenticationError(f"{type(e).__name__}: {e}") from None
-            kind, _, actor, _ = recv_frame(conn, self.timeout, self.max_frame_bytes)
-            if kind != "hello" or not actor or len(actor) > 64 or not actor.isprintable():
-                raise FrameError(f"first frame must be a hello with an actor id, got {kind!r} {actor!r}")
+            kind, _, actor, _ = recv_frame(conn, self.timeout, min(MAX_HELLO_BYTES, self.max_frame_bytes))
+            if kind != "hello" or not actor or len(actor) > MAX_ACTOR_ID:  # (read_frame: printable)
+                raise FrameError(f"first frame must be a hello with an actor id of 1..{MAX_ACTOR_ID} characters, "
+                                 f"got {kind!r} {short(actor)}")
+            self._greeted(greeting)
             with self._lock:
                 if actor in self.connected:
                     # Two processes with one id would share its numbering: a batch of one would
@@ -192,6 +228,7 @@ class Server:
             else:
                 self._refuse(peer, f"connection lost ({type(e).__name__}: {e})")
         finally:
+            self._greeted(greeting)
             conn.close()
 
     def _exchange(self, conn, actor, sent_saved):
@@ -223,7 +260,15 @@ class Server:
             kind, seq, _, message = recv_frame(conn, self.timeout, self.max_frame_bytes)
             last_heard = time.monotonic()
             if kind == "batch":
-                if self._receive(actor, seq, message) or not self.manual_ack:
+                try:
+                    counted_already = self._receive(actor, seq, message)
+                except BatchRefused as e:  # tell the actor why: resending the same batch would not help
+                    try:
+                        send_frame(conn, "refused", seq, {"reason": np.array(str(e)[:MAX_REASON])})
+                    except OSError:
+                        pass
+                    raise
+                if counted_already or not self.manual_ack:
                     send_frame(conn, "ack", seq)
                     last_sent = time.monotonic()
             elif kind != "heartbeat":
@@ -240,7 +285,7 @@ class Server:
             try:
                 self.on_batch(actor, seq, message)
             except ValueError as e:
-                raise FrameError(f"batch {seq} refused by the learner: {e}") from None
+                raise BatchRefused(f"batch {seq} refused by the learner: {e}") from None
             self.last_seq[actor] = seq
             if not self.durable:
                 self.saved[actor] = seq
