@@ -45,7 +45,12 @@ KEEP_REFUSED = 1000                 # the latest refusals kept in ``Server.refus
 
 
 class BatchRefused(FrameError):
-    """A well-formed batch that ``on_batch`` refused (its sender is told why: a ``refused`` frame)."""
+    """A well-formed batch that ``on_batch`` refused (its sender is told why: a ``refused`` frame
+    with ``reason``, on_batch's words)."""
+
+    def __init__(self, seq: int, reason: str):
+        super().__init__(f"batch {seq} refused by the learner: {reason}")
+        self.reason = reason
 
 
 class Server:
@@ -264,7 +269,7 @@ class Server:
                     counted_already = self._receive(actor, seq, message)
                 except BatchRefused as e:  # tell the actor why: resending the same batch would not help
                     try:
-                        send_frame(conn, "refused", seq, {"reason": np.array(str(e)[:MAX_REASON])})
+                        send_frame(conn, "refused", seq, {"reason": np.array(e.reason[:MAX_REASON])})
                     except OSError:
                         pass
                     raise
@@ -285,7 +290,7 @@ class Server:
             try:
                 self.on_batch(actor, seq, message)
             except ValueError as e:
-                raise BatchRefused(f"batch {seq} refused by the learner: {e}") from None
+                raise BatchRefused(seq, str(e)) from None
             self.last_seq[actor] = seq
             if not self.durable:
                 self.saved[actor] = seq

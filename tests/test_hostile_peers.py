@@ -158,7 +158,7 @@ def test_the_actor_process_exits_with_the_learners_reason():
                                  env=dict(os.environ, **{tp.AUTHKEY_ENV: KEY.decode()}),
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
-            out = actor.communicate(timeout=120)[0]
+            out = actor.communicate(timeout=60)[0]
         finally:
             if actor.poll() is None:  # (before the fix: it resends the batch for ever)
                 actor.kill()
@@ -193,7 +193,7 @@ def test_processes_ends_the_run_when_the_learner_refuses_an_actor(tmp_path, monk
 # Addresses (finding 10)
 
 @pytest.mark.parametrize("address, why", [("[::1]:5555", "IPv6"), ("::1:5555", "IPv6"),
-                                          ("localhost:5555:1", "one colon"), ("127.0.0.1:５５５５", "HOST:PORT")])
+                                          ("localhost:5555:1", "one colon")])
 def test_odd_listen_addresses_are_refused_before_the_demos_naming_the_flag(tmp_path, capsys, address, why):
     run_dir = tmp_path / "r"
     code = roles.learner_main(["--listen", address, "--run", str(run_dir), "--task", "insert", "--obs", "state",
@@ -204,6 +204,13 @@ def test_odd_listen_addresses_are_refused_before_the_demos_naming_the_flag(tmp_p
     assert roles.actor_main(["--learner", address]) == 1
     err = capsys.readouterr().err
     assert "--learner" in err and why in err, err
+
+
+def test_a_port_must_be_ascii_digits():
+    assert roles.parse_address("127.0.0.1:5555", "--listen") == ("127.0.0.1", 5555)
+    for text in ("127.0.0.1:５５５５", "127.0.0.1: 5555", "127.0.0.1:"):
+        with pytest.raises(ValueError, match="--listen .*expected HOST:PORT"):
+            roles.parse_address(text, "--listen")
 
 
 def test_an_ipv6_address_is_refused_by_the_transport_itself():
@@ -228,7 +235,7 @@ def test_a_peer_that_has_not_said_hello_may_send_only_a_small_frame():
         s.sendall(struct.pack("!i", 200 * 2**20) + b"\0" * 4096)  # a 200 MB frame announced, 4 KB sent
         assert until(lambda: server.refused)
         (_, reason), = server.refused
-        assert f"longer than the {frames.MAX_HELLO_BYTES} bytes" in reason, reason
+        assert "frame longer than the 4096 bytes" in reason, reason  # (not read to its end: 200 MB)
         s.close()
 
 
