@@ -22,7 +22,7 @@ from minihil.hil import route_batch
 from minihil.rlpd import NonFiniteLossError
 
 EPISODE_KEYS = ("episode/success", "episode/length", "episode/intervened_steps")  # (E,) each
-MAX_ABS_REWARD = 1e3  # a peer's reward beyond this is refused (the tasks' rewards are 0/1 plus small penalties)
+MAX_ABS_REWARD = 1e6  # a peer's reward beyond this is refused (the tasks' rewards are 0/1 plus small penalties)
 
 
 def check_transition_ranges(action, reward, mask, done) -> None:

@@ -278,7 +278,8 @@ def config_from_welcome(welcome: dict, where: str) -> TrainConfig:
         cfg = TrainConfig(**settings)
         cli.check(cfg)
     except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"the learner at {where} sent settings this actor cannot use ({type(e).__name__}: {e}); "
+        raise ValueError(f"the learner at {where} sent settings this actor cannot use ({type(e).__name__}: "
+                         f"{str(e)[:300]}); "
                          f"are both the same version of minihil?") from None
     return cfg
 

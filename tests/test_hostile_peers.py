@@ -272,6 +272,9 @@ def test_a_long_actor_id_or_frame_type_makes_a_short_log_line():
     with pytest.raises(ValueError) as e:
         tp.ActorClient(("127.0.0.1", 5555), "B" * 10**6)
     assert len(str(e.value)) < 300
+    with pytest.raises(ValueError) as e:  # a learner's welcome with a 10,000-character setting name
+        roles.config_from_welcome({"config": np.array(json.dumps({"C" * 10**4: 1}))}, "127.0.0.1:5555")
+    assert len(str(e.value)) < 500
 
 
 # ---------------------------------------------------------------------------------------------
