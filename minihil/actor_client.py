@@ -148,6 +148,9 @@ class ActorClient:
                     break
                 self._handle(*recv_frame(self._conn, self.timeout, self.max_frame_bytes))
                 self._last_heard = time.monotonic()
+                if self.batch_refused:  # (hang up: the learner waits for it before it closes)
+                    self._drop("refused")
+                    return
             if self._conn is not None and time.monotonic() - self._last_heard > self.timeout:
                 raise TimeoutError(f"nothing heard from the learner for {self.timeout} s")
             if self._conn is not None and time.monotonic() - self._last_sent >= self.heartbeat:

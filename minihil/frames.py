@@ -39,7 +39,7 @@ import numpy as np
 from minihil import npzfile
 from minihil.actor import decode, encode
 
-PROTOCOL = 3                       # bump when a frame's meaning changes (2: saved, stop, the welcome's entries; 3: refused)
+PROTOCOL = 3                       # bump when a frame's meaning changes (2: saved, stop, welcome entries; 3: refused)
 MAX_FRAME_BYTES = 256 * 2**20       # a frame larger than this is refused before it is read
 MAX_HELLO_BYTES = 4096              # the first frame of a peer not yet known (a hello is about 1.3 KB)
 MAX_ACTOR_ID = 64                   # characters of an actor id

@@ -268,16 +268,26 @@ class Server:
                 try:
                     counted_already = self._receive(actor, seq, message)
                 except BatchRefused as e:  # tell the actor why: resending the same batch would not help
-                    try:
-                        send_frame(conn, "refused", seq, {"reason": np.array(e.reason[:MAX_REASON])})
-                    except OSError:
-                        pass
+                    self._tell_refused(conn, seq, e.reason)
                     raise
                 if counted_already or not self.manual_ack:
                     send_frame(conn, "ack", seq)
                     last_sent = time.monotonic()
             elif kind != "heartbeat":
                 raise FrameError(f"unexpected {kind!r} frame from an actor")
+
+    def _tell_refused(self, conn, seq: int, reason: str) -> None:
+        """A ``refused`` frame, then the actor's frames still on the way read and dropped until it
+        hangs up (at most ``timeout`` s): closing with unread bytes would reset the connection, and
+        a reset may discard the refused frame before the actor reads it."""
+        try:
+            send_frame(conn, "refused", seq, {"reason": np.array(reason[:MAX_REASON])})
+            end = time.monotonic() + self.timeout
+            while time.monotonic() < end:
+                if conn.poll(0.05):
+                    conn.recv_bytes(self.max_frame_bytes)
+        except (EOFError, OSError):
+            pass
 
     def _receive(self, actor, seq, message):
         with self._lock:
