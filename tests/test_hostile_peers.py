@@ -170,23 +170,50 @@ def test_the_actor_process_exits_with_the_learners_reason():
     assert refusals == 1   # sent once, not again and again
 
 
-def test_processes_ends_the_run_when_the_learner_refuses_an_actor(tmp_path, monkeypatch, capsys):
-    """The supervisor does not restart an actor the learner refused (exit code REFUSED_EXIT): a new
-    one would send the same. (The children here stand in for the roles: only their exit codes count.)"""
-    spawned = []
+LIAR = """
+import sys
+import numpy as np
+from minihil import actor, roles
+real = actor.Actor.collect
+def collect(self, n):  # lv_mask: every batch with mask 0.5
+    message = real(self, n)
+    return {**message, "mask": np.full_like(message["mask"], 0.5)}
+actor.Actor.collect = collect
+sys.exit(roles.actor_main(sys.argv[1:]))
+"""
 
-    def spawn(args, env):
-        code = "import time; time.sleep(60)" if args[0] == "minihil.learner" else \
-            f"import sys; sys.exit({tp.REFUSED_EXIT})"
-        spawned.append(args[0])
-        return subprocess.Popen([sys.executable, "-c", code])
+SUPERVISOR = """
+import subprocess, sys
+from minihil import processes, train
+real_spawn = processes.spawn
+def spawn(args, env):  # the actors lie (LIAR); the learner is the real one
+    print("spawned", args[0], flush=True)
+    if args[0] == "minihil.actor":
+        return subprocess.Popen([sys.executable, "-c", sys.argv[1], *args[1:]], env=env)
+    return real_spawn(args, env)
+processes.spawn = spawn
+sys.exit(train.main(sys.argv[2:]))
+"""
 
-    monkeypatch.setattr(processes, "spawn", spawn)
-    cfg = train.resolve(train.TrainConfig(task="insert", obs="state", steps=100, processes=True,
-                                          out=str(tmp_path / "run")))
-    with pytest.raises(TrainingStopped, match="actor-0 ended with exit code 3: the learner refused it"):
-        processes.supervise(cfg, poll_s=0.05)
-    assert spawned == ["minihil.learner", "minihil.actor"]   # not restarted
+
+def test_processes_ends_the_run_when_the_learner_refuses_an_actor(tmp_path):
+    """A real learner and supervisor, an actor that lies: the learner refuses its first batch, the
+    actor exits with REFUSED_EXIT saying why, and the supervisor ends the run instead of
+    restarting it (a new one would send the same). Before: the actor resent it for ever."""
+    p = subprocess.Popen([sys.executable, "-c", SUPERVISOR, LIAR, "--task", "insert", "--obs", "state", "--demos", "1",
+                          "--batch-size", "8", "--num-qs", "2", "--hidden", "16", "--steps", "100", "--eval-trials",
+                          "0", "--no-gif", "--processes", "--out", str(tmp_path / "run")],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        out = p.communicate(timeout=90)[0]
+    finally:
+        if p.poll() is None:  # (its children get SIGTERM when it dies: PR_SET_PDEATHSIG)
+            p.kill()
+            p.wait()
+    assert p.returncode == 1, out[-3000:]
+    assert "refused batch 1: ReplayBuffer.add: mask must be 0 or 1, got 0.5" in out, out[-3000:]
+    assert "actor-0 ended with exit code 3: the learner refused it" in out, out[-3000:]
+    assert out.count("spawned minihil.actor") == 1, out[-3000:]   # not restarted
 
 
 # ---------------------------------------------------------------------------------------------
