@@ -32,11 +32,13 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
     Each episode is ``dict(obs={k: (L, ...)}, action (L, A), reward (L,), next_obs, mask, done)``.
     """
     max_attempts = 10 * max(n, 1) if max_attempts is None else max_attempts
-    episodes, attempts = [], 0
+    episodes, attempts, early = [], 0, 0  # early: ended by a learned reward before the true success
     while len(episodes) < n:
         if attempts >= max_attempts:
+            why = (f"; the reward classifier ended {early} of them before the simulator's success "
+                   f"(it fires too early: retrain it, python -m minihil.classifier --task ...)" if early else "")
             raise TrainingStopped(f"the scripted expert succeeded in only {len(episodes)} of {attempts} "
-                               f"episodes; cannot collect {n} demonstrations")
+                                  f"episodes{why}; cannot collect {n} demonstrations")
         attempts += 1
         obs, _ = env.reset(seed=int(rng.integers(0, EVAL_SEED_BASE)))
         expert.reset()
@@ -51,6 +53,8 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
             obs = next_obs
             if terminated or truncated:
                 break
+        if terminated and reward > 0 and not info.get("success", False):
+            early += 1
         if info.get("success", False):
             o, a, r, o2, m, d, infos = zip(*steps)
             episodes.append({"obs": {k: np.stack([x[k] for x in o]) for k in keys},

@@ -292,3 +292,36 @@ def test_insert_pixel_env_gives_the_policy_its_cameras_and_the_classifier_both_w
     obs, _, _, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
     assert "wrist2" not in obs and 0.0 <= info["classifier_p"] <= 1.0
     env.close()
+
+
+def test_demo_collection_says_when_the_classifier_ends_the_expert_s_episodes_early():
+    """A classifier that fires before the simulator's success (found on handover: the bar set in the
+    basket, still gripped) makes every demo fail; the error must say that, not blame the expert."""
+    from minihil import loop
+    from minihil.spaces import Box as B
+
+    class EarlyRewardEnv:  # reward 1 and terminated at step 2, while the ground truth is no success
+        max_steps = 5
+        action_space = B((1,), np.float32, -1, 1)
+
+        def reset(self, seed=None):
+            self.t = 0
+            return {"x": np.zeros(1, np.float32)}, {}
+
+        def step(self, action):
+            self.t += 1
+            return {"x": np.zeros(1, np.float32)}, float(self.t == 2), self.t == 2, False, {"success": False}
+
+    class Expert:
+        def reset(self):
+            pass
+
+        def act(self, env, obs):
+            return np.zeros(1)
+
+    with pytest.raises(loop.TrainingStopped, match="reward classifier ended 4 of them before"):
+        loop.collect_demos(EarlyRewardEnv(), Expert(), 1, np.random.default_rng(0), ["x"], max_attempts=4)
+    EarlyRewardEnv.step = lambda self, a: ({"x": np.zeros(1, np.float32)}, 0.0, False, True, {"success": False})
+    with pytest.raises(loop.TrainingStopped) as err:  # a plain failure: no word of the classifier
+        loop.collect_demos(EarlyRewardEnv(), Expert(), 1, np.random.default_rng(0), ["x"], max_attempts=2)
+    assert "classifier" not in str(err.value)
