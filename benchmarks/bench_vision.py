@@ -113,11 +113,11 @@ def augmentation(task, seed):
                   f"FN {c['fn']} ({c['fn_rate']:.3f})  of {c['frames']} frames; training {dt:.0f} s")
 
 
-def shipped_classifiers(episodes, seed):
+def shipped_classifiers(episodes, seed, tasks=("flip", "insert", "pick_insert", "handover")):
     from minihil import human, reward
     from minihil import env as envs
     print(f"5. shipped classifiers on {episodes} fresh episodes per task (seed {seed})")
-    for task in ("flip", "insert", "pick_insert"):
+    for task in tasks:
         clf = reward.load_classifier(task)
         env = envs.make(task, obs="pixels", image_size=clf.backbone.image_size, cameras=clf.views)
         expert = human.make_expert(task, rng=np.random.default_rng(seed))
@@ -179,17 +179,23 @@ def main():
     p.add_argument("--augmentation", action="store_true", help="also compare the crops on the classifier")
     p.add_argument("--classifiers", action="store_true", help="also test the shipped classifiers on fresh episodes")
     p.add_argument("--episodes", type=int, default=30, help="fresh episodes per task for --classifiers")
+    p.add_argument("--classifier-tasks", default="flip,insert,pick_insert,handover",
+                   help="comma-separated tasks whose shipped classifier --classifiers tests")
     p.add_argument("--reward-env", action="store_true", help="also time insert's training env with each classifier")
     p.add_argument("--task", default="flip")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
+    tasks = tuple(t for t in args.classifier_tasks.split(",") if t)
+    unknown = sorted(set(tasks) - {"flip", "insert", "pick_insert", "handover"})
+    if unknown or not tasks:
+        p.error(f"--classifier-tasks: expected names among flip, insert, pick_insert, handover; got {args.classifier_tasks!r}")
     bb = vision.load_backbone()
     costs(bb, np.random.default_rng(args.seed))
     memory(bb)
     if args.augmentation:
         augmentation(args.task, args.seed)
     if args.classifiers:
-        shipped_classifiers(args.episodes, args.seed)
+        shipped_classifiers(args.episodes, args.seed, tasks)
     if args.reward_env:
         reward_env_cost()
 

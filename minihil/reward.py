@@ -33,7 +33,12 @@ from minihil.spaces import Box
 # slot: a wrist-only classifier called 541 of 823 frames a success, a wrist + wrist2 one 60 of
 # 1,002 (other rollouts of the same policy): the second view resolves the depth.
 DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("side",),  # pick_insert: "USB Grasp-Insertion" table, side_1
-                 "handover": ("side",)}                                                  # "Object Handover" table: side
+                 "handover": ("side", "left_wrist")}
+# handover: the paper's table names "side" only, but at 64x64 the side view cannot tell the left
+# gripper closed on the bar in the basket (not yet a success) from open (success): the finger gap
+# is about a pixel. A side-only classifier made at 08:21 UTC on 2026-12-16 fired on the expert's
+# "placed, still gripped" frames in 6 of 6 episodes, ending them before the release, so no demo
+# could be collected. The left wrist camera, which the policy sees too, shows the fingers open.
 POLICY_CAMERAS = ("wrist", "side")  # what the policy sees with pixels (the env's default cameras)
 TASK_POLICY_CAMERAS = {"handover": ("left_wrist", "right_wrist", "side")}   # two wrists (wrist_1, wrist_2)
 DEFAULT_THRESHOLD = 0.75

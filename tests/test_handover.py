@@ -167,3 +167,21 @@ def test_train_handover_from_state_smoke(tmp_path):
     import json
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["grasp"]["n_grippers"] == 2 and config["grasp"]["discount"] == 0.97
+
+
+def test_the_shipped_classifier_fires_at_the_release_not_before():
+    """The shipped handover classifier must not call "success" while the left gripper still holds the
+    bar in the basket (a side-only classifier did, in every episode, and no demo could be collected):
+    along the expert's episodes its first reward comes on the step of the simulator's first success."""
+    from minihil import reward
+    env = reward.make_pixel_env("handover", reward="classifier", log=lambda *a: None)
+    expert = human.make_expert("handover", rng=np.random.default_rng(0))
+    for seed in (100, 101):
+        obs, _ = env.reset(seed=seed)
+        expert.reset()
+        for t in range(1, env.max_steps + 1):
+            obs, r, terminated, truncated, info = env.step(np.clip(expert.act(env, obs), -1, 1))
+            if r > 0 or info["success"] or terminated or truncated:
+                break
+        assert (r, info["success"]) == (1.0, True), \
+            f"seed {seed}: at step {t} classifier reward {r}, simulator success {info['success']}"
