@@ -34,38 +34,39 @@
 #define MH_INLINE static inline
 #endif
 
-/* exp(x) for x <= 0 (x below -87 gives exp(-87)), within ~2 float ulps, without branches or
-   library calls so that loops calling it are vectorised: n = round(x / ln 2) by the 1.5 * 2^23
-   trick, r = x - n ln 2 in two parts (Cody-Waite), exp(r) by a degree-6 polynomial (Cephes'
-   expf coefficients), times 2^n built from its exponent bits. */
-MH_INLINE float mh_exp_nonpositive(float x) {
-    x = x < -87.0f ? -87.0f : x;
-    float n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
-    float r = x - n * 0.693359375f;
-    r = r - n * -2.12194440e-4f;
-    float p = 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    float e = p * r * r + r + 1.0f;
-    union { int i; float f; } two_n;
-    two_n.i = ((int)n + 127) << 23;
-    return e * two_n.f;
+/* tanh(x) within 4e-7 (7 float ulps) of NumPy's, as x P(x^2) / Q(x^2): a rational function with
+   positive coefficients (so no cancellation in either polynomial), fitted on [0, 9] to tanh's
+   relative error (benchmarks/fit_tanh.py: 2e-8 in exact arithmetic; the float32 roundings of
+   the two Horner chains and the division make the rest). Beyond |x| = 9, tanh rounds to +-1 in
+   float32 (1 - tanh(9) = 3e-8, half a float step below 1): x is clamped to [-9, 9] and the
+   result to [-1, 1], and the rational function at 9 rounds above 1, so every |x| >= 9 gives +-1
+   exactly. No branch, no library call, one division: the loops calling it are vectorised. Odd:
+   tanh(-0) = -0; NaN stays NaN (every comparison with it is false). */
+MH_INLINE float mh_tanh(float x) {
+    const float c = 9.0f;
+    float xc = x > c ? c : (x < -c ? -c : x);  /* so that s stays finite for huge |x| */
+    float s = xc * xc;
+    float p = 1.3354442e-08f;
+    p = p * s + 2.0609032e-05f;
+    p = p * s + 0.003495591f;
+    p = p * s + 0.1338103f;
+    p = p * s + 1.0f;
+    float q = 7.776498e-07f;
+    q = q * s + 0.0003285635f;
+    q = q * s + 0.025876999f;
+    q = q * s + 0.46714345f;
+    q = q * s + 1.0f;
+    float y = xc * p / q;  /* slightly above 1 in places near 9 (1.0000001 at 9 itself): clamp */
+    y = y > 1.0f ? 1.0f : y;
+    return y < -1.0f ? -1.0f : y;
 }
 
-/* tanh(x) within ~2 float ulps of NumPy's: the odd Taylor series to x^9 for |x| < 0.25 (the
-   next term is below 1e-8 relative), else sign(x) (1 - t) / (1 + t) with t = exp(-2 |x|). */
-MH_INLINE float mh_tanh(float x) {
-    float a = x < 0.0f ? -x : x;
-    float t = mh_exp_nonpositive(-2.0f * a);
-    float big = (1.0f - t) / (1.0f + t);
-    float a2 = a * a;
-    float small = a * (1.0f + a2 * (-1.0f / 3.0f + a2 * (2.0f / 15.0f + a2 * (-17.0f / 315.0f +
-                                                                               a2 * (62.0f / 2835.0f)))));
-    float y = a < 0.25f ? small : big;
-    return x < 0.0f ? -y : y;
+/* y[i] = mh_tanh(x[i]) for i in lo..hi-1 (x, y: float32 (n,), y may be x): the LayerNorm loop's
+   tanh on its own, so that tests/test_kernels.py can hold it against np.tanh everywhere. */
+MH_CLONES
+void mh_tanh_array(long lo, long hi, const float* x, float* y) {
+#pragma omp simd
+    for (long i = lo; i < hi; i++) y[i] = mh_tanh(x[i]);
 }
 
 /* z = gamma * (x - mean) / sqrt(var + eps) + beta for the flat rows lo..hi-1 of (E * R) rows;

@@ -10,6 +10,7 @@ void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const flo
                             const float* y, const float* xhat, const float* rstd,
                             const float* gamma, float* dx, float* dgamma, float* dbeta,
                             float* dbias);
+void mh_tanh_array(long lo, long hi, const float* x, float* y);
 void mh_adam_step(long lo, long hi, float* w, const float* g, float* m, float* v, float k1,
                   float k2, double c2, float eps, float neg_lr1);
 void mh_polyak(long lo, long hi, float* target, const float* source, float keep, float tau);

@@ -158,15 +158,45 @@ def test_use_c_switches_and_reports():
     assert kernels.fits(np.zeros(3, np.float32), None) and not kernels.fits(np.zeros(3))
 
 
+TANH_ABS, TANH_STEPS = 4e-7, 7  # kernels.c's mh_tanh against np.tanh (benchmarks/fit_tanh.py: 3.6e-7, 6 steps)
+
+
+def _c_tanh(x):
+    y = np.empty_like(x)
+    kernels.lib().mh_tanh_array(0, x.size, kernels.ptr(x), kernels.ptr(y))
+    return y
+
+
 @needs_c
-def test_c_tanh_inside_layer_norm_is_within_3_ulps_of_numpy():
-    """With gamma = 0 the LayerNorm's output is beta, so its tanh is the C tanh of beta itself."""
+def test_c_tanh_is_within_its_stated_error_of_numpy_everywhere():
+    """The rational tanh of kernels.c on a dense grid over [-12, 12] (past the +-9 where it turns
+    to +-1), tiny values down to 1e-30, and the special values: at most 4e-7 and 7 float steps
+    from np.tanh, odd, never beyond +-1, +-1 at the infinities, NaN for NaN."""
+    x = np.concatenate([np.linspace(-12, 12, 2_400_001), np.geomspace(1e-30, 1, 20_001),
+                        -np.geomspace(1e-30, 1, 20_001), [0.0, 8.999, 9.0, 9.001, 1e30, 3e38]]).astype(np.float32)
+    y, ref = _c_tanh(x), np.tanh(x)
+    err = np.abs(y.astype(np.float64) - ref)
+    assert err.max() <= TANH_ABS, (err.max(), x[np.argmax(err)])
+    assert np.all(err <= TANH_STEPS * np.spacing(np.abs(ref))), x[np.argmax(err / np.spacing(np.abs(ref)))]
+    np.testing.assert_array_equal(_c_tanh(-x), -y)                   # odd, to the bit
+    assert np.all(np.abs(y) <= 1) and np.all(y[x >= 9.0001] == 1)
+    special = _c_tanh(np.array([np.inf, -np.inf, np.nan, -0.0], np.float32))
+    assert special[0] == 1 and special[1] == -1 and np.isnan(special[2])
+    assert special[3] == 0 and np.signbit(special[3])
+    assert np.mean(err) < 1e-7  # typically about one float step, not the worst case everywhere
+
+
+@needs_c
+def test_c_tanh_inside_layer_norm_is_the_elementwise_c_tanh():
+    """With gamma = 0 the LayerNorm's output is beta, so its tanh is the C tanh of beta itself:
+    the same bits as mh_tanh_array, and so within the stated error of NumPy."""
     D = 200_001
     beta = np.concatenate([np.linspace(-20, 20, D - 50_001), np.linspace(-0.3, 0.3, 50_001)]).astype(np.float32)
     x = nn.Tensor(_f32(np.random.default_rng(0), (2, D)))
     y = ad.layer_norm(x, nn.Tensor(np.zeros(D, np.float32)), nn.Tensor(beta), activation="tanh").data
+    np.testing.assert_array_equal(y, np.broadcast_to(_c_tanh(beta), y.shape))
     ref = np.tanh(beta)
-    assert np.all(np.abs(y - ref) <= 3 * np.spacing(np.abs(ref))), np.abs(y - ref).max()
+    assert np.all(np.abs(y - ref) <= TANH_STEPS * np.spacing(np.abs(ref))), np.abs(y - ref).max()
     assert np.all(np.abs(y) <= 1) and np.all(y[:, beta == 0] == 0)
 
 
