@@ -182,8 +182,11 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
         gq = np.ascontiguousarray(g.reshape(E, R, N))
         if use_c and not kernels.fits(gq):
             gq = gq.astype(np.float32)
-        dz = [np.empty((E, R, D), dtype) for _, D in dims]  # dL/d(x W + b) of each layer
         dy = [np.empty((E, R, D), dtype) for _, D in dims]  # dL/dy of each layer (unused for the top with a head)
+        # dL/d(x W + b) of each layer: below the top, in dy's own buffer (the LayerNorm backward
+        # reads each dy value before it writes dz there, in C and in NumPy), which the matrix
+        # product just wrote and so is still in cache; a fresh array would be fetched first.
+        dz = dy[:-1] + [np.empty((E, R, dims[-1][1]), dtype)]
         dW = [_grad_buffer(W, (E, k, D), False) if n else (None, False) for (W, *_), (k, D), n in zip(hidden, dims, need_W)]
         zero = use_c  # the C loops add into dgamma, dbeta, dbias (and the head's dW)
         dg = [_grad_buffer(t, (E, D), zero) if n else (np.zeros((E, D), dtype), False) if nn else (None, False)

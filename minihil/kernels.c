@@ -147,7 +147,8 @@ void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float
    1-unit layer of mh_layer_norm_forward's head, g[e, r, i] = head_g[e, r] * head_w[e, i]
    (head_g: (E, R), head_w: (E, D)), first written into dx's row; and dhead_w (E, D) or NULL
    is accumulated: dhead_w[e, i] += sum_r head_g[e, r] * y[e, r, i], the head's weight gradient.
-   dx: (E, R, D) or NULL; written (not accumulated), may alias nothing else (g included).
+   dx: (E, R, D) or NULL; written (not accumulated); it may be g itself (each g[i] is read before
+   dx[i] is written, as with the head above), and may alias nothing else.
    dgamma, dbeta: (E, D) or NULL; accumulated (+=), so start them at 0.
    dbias: (E, D) or NULL (only with dx); accumulated: the sum over rows of dx, the gradient of the
    bias that mh_layer_norm_forward added.

@@ -59,6 +59,32 @@ def test_c_layer_norm_matches_the_numpy_reference(E, B, D, with_bias, activation
 
 
 @needs_c
+def test_c_layer_norm_backward_may_write_dx_over_its_input_gradient():
+    """fused.layer_norm_mlp passes the same buffer as g and dx (dz below the top layer is written
+    over dy): the same bits as with a separate dx."""
+    rng = np.random.default_rng(3)
+    E, R, D = 2, 5, 37
+    h = _f32(rng, (E, R, D))
+    gamma, beta = _f32(rng, (E, 1, D), 0.5, 1.5), _f32(rng, (E, 1, D))
+    y, xhat, rstd = np.empty_like(h), np.empty_like(h), np.empty((E, R, 1), np.float32)
+    p = kernels.ptr
+    kernels.lib().mh_layer_norm_forward(R, D, 0, E * R, p(h), p(None), p(gamma), p(beta), 1e-5, 1, p(xhat),
+                                        p(rstd), p(y), p(None), p(None))
+    g = _f32(rng, (E, R, D))
+    out = []
+    for same in (False, True):
+        g_in = g.copy()
+        dx = g_in if same else np.empty_like(g)
+        dgamma, dbeta, dbias = (np.zeros((E, D), np.float32) for _ in range(3))
+        kernels.lib().mh_layer_norm_backward(R, D, 0, E, 1, p(g_in), p(None), p(None), p(None), p(y), p(xhat),
+                                             p(rstd), p(gamma), p(dx), p(dgamma), p(dbeta), p(dbias))
+        out.append([dx.copy(), dgamma, dbeta, dbias])
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(out[0][0]).max() > 0
+
+
+@needs_c
 def test_c_adam_and_polyak_equal_the_numpy_reference_bit_for_bit():
     rng = np.random.default_rng(0)
     shapes = [(3, 70, 300), (300,), (1,)]
