@@ -20,30 +20,38 @@ Configurations: the RLPD defaults (10 critics, ratio 2), the official HIL-SERL c
 PixelEncoder over two 16x16x32 code maps (wrist, side; cropped on every call) and 13 proprio
 values, as ``python -m minihil.train --task flip`` trains it; batch 256 everywhere.
 
-Profile of one update (cProfile with process-time clock, 20 updates; node and product counts by
-wrapping Tensor._make and np.matmul; 1 BLAS thread, MINIHIL_THREADS=1, obs 40, act 3; 2026-12-16
-~10:30 UTC, load 3-12 from other helpers' runs; the counts do not depend on load):
-    Graph: 36 nodes with a backward and 38 without per update (ratio 2; 44 and 46 before
-    fused.layer_norm_mlp): each critic, target critic and actor network is one node.
-    BLAS calls per update: 162 np.matmul with 10 critics and 50 with 2 (216 and 64 before), one
-    2-D GEMM per member and layer, no matrix-vector products for the critics' 1-unit output
-    (computed in the C LayerNorm pass) and only 3 of 43 input columns in the actor step's
-    backward through the critics (the floor below still makes 216 and 64 calls).
-    10 critics, ratio 2 (~50 ms CPU): GEMMs ~70 %; the C LayerNorm forward ~15 % (74 member-layer
-    passes; about two thirds of each is the tanh: a pass without the activation costs a third
-    as much) and backward ~8 %; Adam ~4 % and Polyak ~1.5 % (one C pass each over the flat buffers); Python
-    bookkeeping and small NumPy ops the rest (~1.7 ms of fixed cost per update, measured with
-    8-wide layers). 0 page faults (optim.retain_freed_memory).
-    2 critics, ratio 2 (~15 ms CPU): GEMMs ~60 %, LayerNorm forward ~16 % (26 passes) and
-    backward ~5 %, Adam + Polyak ~3 %, Python and small NumPy ops ~16 % (the same ~1.7 ms).
-    Third round (11:15 UTC, load 8): Python function calls per update 3,081 with 2 critics and
-    3,215 with 10 (4,195 and 4,339 before; cProfile); with 8-wide layers a 2-critic update costs
-    2.95 ms CPU against 3.39 ms before, most of the rest being the C LayerNorm's per-row work
-    and ~75 graph nodes at a few microseconds each (see README, "Learner speed (issue 13)").
+Profile of one update, fourth round (2026-12-16 13:05 UTC, load 6 from other helpers' learning
+runs; 1 BLAS thread, MINIHIL_THREADS=1, obs 40, act 3; each part timed with time.thread_time
+around every call of it, median of 5 x 30 updates; these are CPU times, steadier than wall time
+under load, and the shares are what to read):
+    2 critics, ratio 2 (17.6 ms): GEMMs 9.5 ms (54 %), the C LayerNorm forward 2.0 (11 %; 26
+    member-layer passes) and backward 0.9 (5 %; 14), Adam 0.5, its finiteness check 0.2 and
+    Polyak 0.14 (5 % together), and everything else -- Python bookkeeping and the small NumPy
+    ops of the losses, the tanh-Gaussian, the target and the metrics -- 4.6 ms (26 %).
+    10 critics, ratio 2 (57.9 ms): GEMMs 35.6 (62 %), LayerNorm forward 5.8 (10 %; 74 passes) and
+    backward 5.1 (9 %; 62), Adam 2.2, its check 0.8 and Polyak 1.0 (7 %), the rest 8.3 (14 %).
+    The same 2-critic update with 8-wide layers costs 2.0 ms of "everything else": the fixed
+    Python cost more than doubles at 256-wide layers because the matrix products push the
+    interpreter's own data out of the caches. Measured directly: tanh_gaussian and its backward on
+    (256, 3) arrays take 88 us CPU alone, 125 us right after one (256, 256) GEMM and 414 us after
+    sixteen (8 MB touched) -- so each of the ~75 small nodes per update costs several times its
+    cost in a small benchmark, and on a loaded machine (whose other processes share the L3) more.
+    One C LayerNorm forward over a (256, 256) member-layer, alone in a C loop: 80 us with the
+    earlier exp-based tanh, 61 us with the rational tanh of this round, 34 us without activation;
+    the backward 30 us (35 with the critics' head) -- and about twice that inside an update, where
+    y and xhat come back from memory.
+    Graph: 36 nodes with a backward and 38 without per update (ratio 2); each critic, target critic
+    and actor network is one node (fused.layer_norm_mlp). BLAS calls per update: 162 np.matmul with
+    10 critics and 50 with 2 (the floor below makes 216 and 64: no matrix-vector products for the
+    critics' 1-unit output, computed in the C LayerNorm pass, and only 3 of 43 input columns in the
+    actor step's backward through the critics). 0 page faults (optim.retain_freed_memory).
     History: main at 130dc99 had 20,800 page faults and 37 ms of system time per 10-critic
     update and LayerNorm as 7 + 11 NumPy passes; the first round of issue 13 moved LayerNorm,
-    Adam, Polyak and the pixel crop to C. The pixel update before that: np.take of the code crop
-    12 %, the uint8 -> float decode 11 %, the embedding's 32-channel small GEMMs ~15 %.
+    Adam, Polyak and the pixel crop to C; the second fused each MLP into one node (162 instead of
+    216 GEMM calls with 10 critics); the third cut Python calls per update from 4,195 to 3,081 (2
+    critics; cProfile). The pixel update before the first round: np.take of the code crop 12 %,
+    the uint8 -> float decode 11 %, the embedding's 32-channel small GEMMs ~15 %. See README,
+    "Learner speed (issue 13)".
 """
 import argparse
 import os

@@ -862,8 +862,9 @@ def layer_norm(x, gamma, beta, eps=1e-5, activation=None):
     over it is a trip through memory (a separate tanh node measured about 1.6x slower for the
     pair). For float32 the row loops run in C (minihil/kernels.c: each row is read into cache
     once, about 3x faster than the NumPy passes), otherwise (float64 as in gradcheck, or
-    MINIHIL_KERNELS=numpy) in the NumPy reference above; tanh is NumPy's either way. Work is
-    split over two threads (rows forward, ensemble members backward)."""
+    MINIHIL_KERNELS=numpy) in the NumPy reference above. The C loop computes the tanh too, as a
+    rational function within 4e-7 of np.tanh (kernels.c's mh_tanh); the reference calls np.tanh.
+    Work is split over two threads (rows forward, ensemble members backward)."""
     x = _tensor(x)
     rows = _norm_rows("layer_norm", x.data, gamma, beta, activation)
     D = rows.shape[-1]
