@@ -59,6 +59,32 @@ def test_c_layer_norm_matches_the_numpy_reference(E, B, D, with_bias, activation
 
 
 @needs_c
+def test_c_layer_norm_backward_may_write_dx_over_its_input_gradient():
+    """fused.layer_norm_mlp passes the same buffer as g and dx (dz below the top layer is written
+    over dy): the same bits as with a separate dx."""
+    rng = np.random.default_rng(3)
+    E, R, D = 2, 5, 37
+    h = _f32(rng, (E, R, D))
+    gamma, beta = _f32(rng, (E, 1, D), 0.5, 1.5), _f32(rng, (E, 1, D))
+    y, xhat, rstd = np.empty_like(h), np.empty_like(h), np.empty((E, R, 1), np.float32)
+    p = kernels.ptr
+    kernels.lib().mh_layer_norm_forward(R, D, 0, E * R, p(h), p(None), p(gamma), p(beta), 1e-5, 1, p(xhat),
+                                        p(rstd), p(y), p(None), p(None))
+    g = _f32(rng, (E, R, D))
+    out = []
+    for same in (False, True):
+        g_in = g.copy()
+        dx = g_in if same else np.empty_like(g)
+        dgamma, dbeta, dbias = (np.zeros((E, D), np.float32) for _ in range(3))
+        kernels.lib().mh_layer_norm_backward(R, D, 0, E, 1, p(g_in), p(None), p(None), p(None), p(y), p(xhat),
+                                             p(rstd), p(gamma), p(dx), p(dgamma), p(dbeta), p(dbias))
+        out.append([dx.copy(), dgamma, dbeta, dbias])
+    for a, b in zip(*out):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(out[0][0]).max() > 0
+
+
+@needs_c
 def test_c_adam_and_polyak_equal_the_numpy_reference_bit_for_bit():
     rng = np.random.default_rng(0)
     shapes = [(3, 70, 300), (300,), (1,)]
@@ -158,15 +184,45 @@ def test_use_c_switches_and_reports():
     assert kernels.fits(np.zeros(3, np.float32), None) and not kernels.fits(np.zeros(3))
 
 
+TANH_ABS, TANH_STEPS = 4e-7, 7  # kernels.c's mh_tanh against np.tanh (benchmarks/fit_tanh.py: 3.6e-7, 6 steps)
+
+
+def _c_tanh(x):
+    y = np.empty_like(x)
+    kernels.lib().mh_tanh_array(0, x.size, kernels.ptr(x), kernels.ptr(y))
+    return y
+
+
 @needs_c
-def test_c_tanh_inside_layer_norm_is_within_3_ulps_of_numpy():
-    """With gamma = 0 the LayerNorm's output is beta, so its tanh is the C tanh of beta itself."""
+def test_c_tanh_is_within_its_stated_error_of_numpy_everywhere():
+    """The rational tanh of kernels.c on a dense grid over [-12, 12] (past the +-9 where it turns
+    to +-1), tiny values down to 1e-30, and the special values: at most 4e-7 and 7 float steps
+    from np.tanh, odd, never beyond +-1, +-1 at the infinities, NaN for NaN."""
+    x = np.concatenate([np.linspace(-12, 12, 2_400_001), np.geomspace(1e-30, 1, 20_001),
+                        -np.geomspace(1e-30, 1, 20_001), [0.0, 8.999, 9.0, 9.001, 1e30, 3e38]]).astype(np.float32)
+    y, ref = _c_tanh(x), np.tanh(x)
+    err = np.abs(y.astype(np.float64) - ref)
+    assert err.max() <= TANH_ABS, (err.max(), x[np.argmax(err)])
+    assert np.all(err <= TANH_STEPS * np.spacing(np.abs(ref))), x[np.argmax(err / np.spacing(np.abs(ref)))]
+    np.testing.assert_array_equal(_c_tanh(-x), -y)                   # odd, to the bit
+    assert np.all(np.abs(y) <= 1) and np.all(y[x >= 9.0001] == 1)
+    special = _c_tanh(np.array([np.inf, -np.inf, np.nan, -0.0], np.float32))
+    assert special[0] == 1 and special[1] == -1 and np.isnan(special[2])
+    assert special[3] == 0 and np.signbit(special[3])
+    assert np.mean(err) < 1e-7  # typically about one float step, not the worst case everywhere
+
+
+@needs_c
+def test_c_tanh_inside_layer_norm_is_the_elementwise_c_tanh():
+    """With gamma = 0 the LayerNorm's output is beta, so its tanh is the C tanh of beta itself:
+    the same bits as mh_tanh_array, and so within the stated error of NumPy."""
     D = 200_001
     beta = np.concatenate([np.linspace(-20, 20, D - 50_001), np.linspace(-0.3, 0.3, 50_001)]).astype(np.float32)
     x = nn.Tensor(_f32(np.random.default_rng(0), (2, D)))
     y = ad.layer_norm(x, nn.Tensor(np.zeros(D, np.float32)), nn.Tensor(beta), activation="tanh").data
+    np.testing.assert_array_equal(y, np.broadcast_to(_c_tanh(beta), y.shape))
     ref = np.tanh(beta)
-    assert np.all(np.abs(y - ref) <= 3 * np.spacing(np.abs(ref))), np.abs(y - ref).max()
+    assert np.all(np.abs(y - ref) <= TANH_STEPS * np.spacing(np.abs(ref))), np.abs(y - ref).max()
     assert np.all(np.abs(y) <= 1) and np.all(y[:, beta == 0] == 0)
 
 
