@@ -75,9 +75,10 @@ def check_episodes(message: dict, max_steps) -> None:
         raise ValueError(f"the batch ends {len(length)} episode(s) (episode/*) but has {done} done row(s)")
     top = np.iinfo(np.int64).max if max_steps is None else int(max_steps)
     T = len(message["action"])
-    bad = ~((length >= min(T, top)) & (length <= top))
+    low = max(1, min(T, top))
+    bad = ~((length >= low) & (length <= top))
     if bad.any():
-        raise ValueError(f"episode/length {length[bad][0]} outside {min(T, top)}..{top} (the batch's "
+        raise ValueError(f"episode/length {length[bad][0]} outside {low}..{top} (the batch's "
                          f"{T} steps .. the env's time limit)")
     bad = ~((itv >= 0) & (itv <= length))
     if bad.any():
