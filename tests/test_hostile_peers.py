@@ -72,8 +72,8 @@ def test_a_real_batch_passes_the_check(pick_run):
 def test_a_grasp_action_out_of_range_or_not_the_actions_gripper_entry_is_refused(pick_run):
     learner, ended, _, _ = pick_run
     g = ended["grasp_action"]
-    for bad, why in [(np.full_like(g, 7), "in 0..2"),                          # lv_grasp7 (killed the learner)
-                     (np.full(g.shape, 2**64 - 1, np.uint64), "in 0..2"),     # stored as -1 by add_batch
+    for bad, why in [(np.full_like(g, 7), "grasp_action.*0..2"),               # lv_grasp7 (killed the learner)
+                     (np.full(g.shape, 2**64 - 1, np.uint64), "grasp_action"),  # stored as -1 by add_batch
                      ((g + 1) % 3, "gripper entries"),                        # lv_grasp_mismatch (wrong labels)
                      (g.astype(np.float64), "integer")]:
         with pytest.raises(ValueError, match=why):
