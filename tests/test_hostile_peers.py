@@ -189,7 +189,8 @@ real_spawn = processes.spawn
 def spawn(args, env):  # the actors lie (LIAR); the learner is the real one
     print("spawned", args[0], flush=True)
     if args[0] == "minihil.actor":
-        return subprocess.Popen([sys.executable, "-c", sys.argv[1], *args[1:]], env=env)
+        return subprocess.Popen([sys.executable, "-c", sys.argv[1], *args[1:]], env=env,
+                                preexec_fn=processes._die_with_parent)  # (no orphan if this one is killed)
     return real_spawn(args, env)
 processes.spawn = spawn
 sys.exit(train.main(sys.argv[2:]))
