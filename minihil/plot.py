@@ -2,8 +2,10 @@
 
     python -m minihil.plot runs/a-seed0 runs/a-seed1 runs/b-seed0 --out curves.png
 
-Runs with the same settings but for the seed form one group (its label from config.json: HIL-SERL,
-"no itv", "no demo no itv", HG-DAgger, BC); a group is drawn as the mean over its seeds with a band
+Runs with the same settings but for the seed form one group (the whole config.json but the seed,
+the folder and the command line; its label: the method, HIL-SERL, "no itv", "no demo no itv",
+HG-DAgger, BC, with the settings that set it apart from another group of that method; a folder
+given twice, or two runs of one seed in a group, is refused); a group is drawn as the mean over its seeds with a band
 from the lowest to the highest seed, for the running averages of metrics.csv (success, cycle time,
 intervention rate, each over the last 20 training episodes, as the paper's Fig. 5). Each seed's
 curve is read as a step function of the online env steps (the value of the last finished episode),
@@ -13,6 +15,7 @@ level. ``python -m minihil.experiments table`` draws its figure with ``plot_runs
 next to the PNG (``<out>.json``).
 """
 import argparse
+import json
 import os
 import sys
 import warnings
@@ -29,7 +32,10 @@ GRID = 120  # points of the common step axis
 
 def run_label(run_dir: str) -> str:
     """A group label from a run's config.json: which Table 1(b) method it is."""
-    config = runfolder.read_config(run_dir)
+    return _method(runfolder.read_config(run_dir))
+
+
+def _method(config: dict) -> str:
     t = config["train"]
     if config.get("algo") == "hgdagger":
         return "HG-DAgger"
@@ -38,6 +44,30 @@ def run_label(run_dir: str) -> str:
     if not t.get("demos") and not t.get("demos_from") and t.get("human") == "none":
         return "HIL-SERL no demo no itv"
     return "HIL-SERL no itv" if t.get("human") == "none" else "HIL-SERL"
+
+
+# What names one run rather than its method: runs alike in everything else are seeds of one group.
+RUN_ONLY = {"train": ("seed", "out", "resume", "overwrite"), "hgdagger": ("reference", "out", "overwrite"),
+            "": ("command", "resumed", "reference")}
+
+
+def run_settings(config: dict) -> dict:
+    """A run's config.json as ``{"section.setting": value}`` (``train``'s settings without the
+    prefix) without ``RUN_ONLY``; ``steps`` is the budget of the last ``--resume``, if any."""
+    flat = {}
+    for section, value in config.items():
+        if section in RUN_ONLY[""]:
+            continue
+        if not isinstance(value, dict):
+            flat[section] = value
+            continue
+        for k, v in value.items():
+            if k not in RUN_ONLY.get(section, ()):
+                flat[k if section == "train" else f"{section}.{k}"] = v
+    resumed = config.get("resumed")
+    if isinstance(resumed, list) and resumed and isinstance(resumed[-1], dict) and "steps" in resumed[-1]:
+        flat["steps"] = resumed[-1]["steps"]
+    return flat
 
 
 def read_run(run_dir: str) -> dict:
@@ -135,11 +165,49 @@ def plot_runs(groups: dict, path: str, title: str = "", width: int = 1350, heigh
 
 
 def group_runs(run_dirs: list) -> dict:
-    """{label: [run folders]} from the labels of ``run_label`` (the same label: one group)."""
-    groups = {}
+    """{label: [run folders]}: one group per set of settings (``run_settings``: all of config.json
+    but the seed, the folder and the command line), labelled by its method (``run_label``) and, where
+    groups of one method differ, by the settings that differ (e.g. ``HIL-SERL (grasp_critic=False)``).
+    ValueError for a folder given twice, or two runs of the same settings and seed."""
+    seen, groups = {}, {}
     for d in run_dirs:
-        groups.setdefault(run_label(d), []).append(d)
-    return groups
+        real = os.path.realpath(d)
+        if real in seen:
+            raise ValueError(f"{d}: given twice (also as {seen[real]}); each run folder is one seed, give it once")
+        seen[real] = d
+        config = runfolder.read_config(d)
+        settings = run_settings(config)
+        key = json.dumps(settings, sort_keys=True, default=str)
+        g = groups.setdefault(key, {"method": _method(config), "settings": settings, "dirs": [], "seeds": {}})
+        seed = config["train"].get("seed")
+        if seed in g["seeds"]:
+            raise ValueError(f"{d} and {g['seeds'][seed]} are runs of the same settings and the same seed {seed}, "
+                             f"not two seeds of one method; give one of them")
+        g["seeds"][seed] = d
+        g["dirs"].append(d)
+    out = {}
+    for g in groups.values():
+        label = g["method"]
+        alike = [h for h in groups.values() if h["method"] == label and h is not g]
+        if alike:
+            label += f" ({_difference(g['settings'], [h['settings'] for h in alike])})"
+        while label in out:  # (two groups that differ only where the label is cut)
+            label += "'"
+        out[label] = g["dirs"]
+    return out
+
+
+LABEL_FIRST = ("task", "obs", "algo", "reward", "grasp_critic", "human", "demos", "demos_from", "steps", "utd")
+
+
+def _difference(mine: dict, others: list, most: int = 3) -> str:
+    """``k=v, ...`` of the settings where ``mine`` differs from any of ``others``: train's settings
+    first (the others only when train's are all alike), at most ``most`` of them."""
+    keys = sorted({k for o in others for k in set(o) | set(mine) if o.get(k, "?") != mine.get(k, "?")})
+    keys = [k for k in keys if "." not in k] or keys
+    keys.sort(key=lambda k: LABEL_FIRST.index(k) if k in LABEL_FIRST else len(LABEL_FIRST))
+    text = ", ".join(f"{k}={mine.get(k, '-')}" for k in keys[:most])
+    return text + (", ..." if len(keys) > most else "")
 
 
 def main(argv=None) -> int:

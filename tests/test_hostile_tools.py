@@ -1,0 +1,79 @@
+"""Hostile input to the tools around training (review 2, findings 5, 7, 9, 16, 17, 18, 20, 22, 23):
+minihil.plot's groups, minihil.analysis's refusals, load_policy's observation check, learner.csv's
+grasp columns, the grasp flags' ranges and where they apply, the probes' --run, minihil.human's name."""
+import csv
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+import pathlib
+import shutil
+import sys
+
+import numpy as np
+import pytest
+
+from minihil import analysis, dqn, human, metrics, plot, runfolder, settings
+from minihil import env as E
+from minihil import train as T
+from minihil import wiring as W
+
+BENCH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def write_run(folder, algo=None, resumed=None, **train):
+    """A run folder holding only config.json (what minihil.plot groups by)."""
+    os.makedirs(folder, exist_ok=True)
+    config = {"train": dataclasses.asdict(T.TrainConfig(out=str(folder), **train)), "command": f"python -m x {folder}"}
+    if algo:
+        config["algo"] = algo
+        config["hgdagger"] = {"reference": f"{folder}-ref", "out": str(folder), "retrain_every": 10}
+        config["reference"] = {"run": f"{folder}-ref", "episodes": 7 + train.get("seed", 0)}
+    if resumed:
+        config["resumed"] = resumed
+    (pathlib.Path(folder) / "config.json").write_text(json.dumps(config))
+    return str(folder)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """An insert run of 0 online steps, and a pick_insert run with a grasp critic and updates."""
+    root = tmp_path_factory.mktemp("tools")
+    T.train(T.TrainConfig(task="insert", obs="state", steps=0, demos=1, hidden=8, batch_size=4, num_qs=2,
+                          eval_trials=0, gif=False, out=str(root / "s0")))
+    T.train(T.TrainConfig(task="pick_insert", obs="state", steps=30, demos=1, hidden=8, batch_size=4, num_qs=2,
+                          learning_starts=0, log_every=10, checkpoint_every=30, eval_trials=0, gif=False,
+                          out=str(root / "pi")))
+    return {"s0": str(root / "s0"), "pi": str(root / "pi")}
+
+
+# ---------------------------------------------------------------------------- minihil.plot (5)
+
+def test_plot_groups_runs_by_all_their_settings_but_the_seed(tmp_path):
+    a0 = write_run(tmp_path / "a0", task="pick_insert", seed=0)  # (steps: the default; a1 and a2 end at 6000)
+    a1 = write_run(tmp_path / "a1", task="pick_insert", seed=1, steps=4000, resumed=[{"steps": 6000}])
+    a2 = write_run(tmp_path / "a2", task="pick_insert", seed=2, steps=6000)
+    b0 = write_run(tmp_path / "b0", task="pick_insert", seed=0, grasp_critic=False)
+    groups = plot.group_runs([a0, a1, a2, b0])
+    assert sorted(map(sorted, groups.values())) == [[a0], [a1, a2], [b0]]
+    assert all(label.startswith("HIL-SERL (") for label in groups)
+    assert [k for k, v in groups.items() if v == [b0]][0].startswith("HIL-SERL (grasp_critic=False")
+    h = write_run(tmp_path / "h0", task="handover", seed=0)
+    labels = list(plot.group_runs([a0, h]))
+    assert any("task=pick_insert" in k for k in labels) and any("task=handover" in k for k in labels)
+    # HG-DAgger seeds: their references (folder, episodes matched) differ, their settings do not
+    g = [write_run(tmp_path / f"g{s}", algo="hgdagger", task="insert", seed=s) for s in (0, 1)]
+    assert plot.group_runs(g) == {"HG-DAgger": g}
+
+
+def test_plot_refuses_a_folder_given_twice_and_two_runs_of_one_seed(tmp_path, capsys):
+    a = write_run(tmp_path / "a", task="insert", seed=0)
+    with pytest.raises(ValueError, match="given twice"):
+        plot.group_runs([a, a + os.sep])
+    out = tmp_path / "c.png"
+    assert plot.main([a, str(tmp_path / "." / "a"), "--out", str(out)]) == 1
+    assert "given twice" in capsys.readouterr().err and not out.exists()
+    copy = write_run(tmp_path / "copy", task="insert", seed=0)
+    with pytest.raises(ValueError, match="same seed 0"):
+        plot.group_runs([a, copy])
