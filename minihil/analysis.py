@@ -403,6 +403,40 @@ def find_hgdagger(run_dir: str) -> str | None:
     return None
 
 
+def check_compare(run_dir: str, compare: str, cfg) -> None:
+    """``--compare``: an HG-DAgger run folder (``minihil.hgdagger``) other than ``run_dir``, of its
+    task and observations; ValueError saying which is not so."""
+    if os.path.realpath(compare) == os.path.realpath(run_dir):
+        raise ValueError(f"--compare {compare} is the analysed run itself; give the HG-DAgger run matched to it "
+                         f"(python -m minihil.hgdagger --reference {run_dir})")
+    try:
+        config = runfolder.read_config(compare)
+    except ValueError as e:
+        raise ValueError(f"--compare: {e}") from None
+    t = config["train"]
+    if config.get("algo") != "hgdagger":
+        raise ValueError(f"--compare {compare}: a run of minihil.train (--algo {t.get('algo')}), not an HG-DAgger run; give a "
+                         f"folder of python -m minihil.hgdagger --reference {run_dir}")
+    if (t.get("task"), t.get("obs")) != (cfg.task, cfg.obs):
+        raise ValueError(f"--compare {compare}: an HG-DAgger run of --task {t.get('task')} --obs {t.get('obs')}, but "
+                         f"{run_dir} is one of --task {cfg.task} --obs {cfg.obs}; give the HG-DAgger run of the same task")
+
+
+def check_out(out: str) -> None:
+    """``--out`` must not lie inside a run folder's checkpoint folders, which training replaces
+    (the figures would be lost at its next checkpoint); ValueError."""
+    managed = (runfolder.CHECKPOINT, runfolder.CHECKPOINT + ".old", runfolder.CHECKPOINT + ".tmp", runfolder.KEPT)
+    path = os.path.realpath(out)
+    while True:
+        parent, name = os.path.split(path)
+        if name in managed and os.path.isfile(os.path.join(parent, runfolder.CONFIG)):
+            raise ValueError(f"--out {out}: inside the {name}/ folder of the run {parent}, which training rewrites "
+                             f"(the figures would be lost); give a folder outside it (default: RUN/analysis)")
+        if parent == path:
+            return
+        path = parent
+
+
 def analyse(run_dir: str, out: str | None = None, compare: str | None = None, points: int = 3,
             states: int = 400, seed: int = 0, tries: int = 20) -> dict:
     """All three figures and analysis.json for ``run_dir``; returns analysis.json's dict."""
@@ -414,14 +448,28 @@ def analyse(run_dir: str, out: str | None = None, compare: str | None = None, po
     if cfg.obs != "state":
         raise ValueError(f"{run_dir}: an --obs {cfg.obs} run; the analysis reads the workspace from state "
                          f"observations (train --obs state)")
+    if compare:
+        check_compare(run_dir, compare, cfg)
+    else:
+        compare = find_hgdagger(run_dir)
+        try:
+            compare and check_compare(run_dir, compare, cfg)
+        except ValueError as e:
+            print(f"analysis: not comparing with {compare}, found beside the run ({e})", flush=True)
+            compare = None
     out = out or os.path.join(run_dir, "analysis")
+    check_out(out)
+    visited = {"HIL-SERL": visited_states(run_dir)}
+    if compare:
+        visited["HG-DAgger"] = visited_states(compare)
+    for name, where in (("HIL-SERL", run_dir), ("HG-DAgger", compare)):
+        if name in visited and len(visited[name]["step"]) == 0:
+            raise ValueError(f"{where}: no online transitions yet (a --steps 0 run, or one before its first checkpoint "
+                             f"with online steps): nothing to analyse; train it further (train --resume "
+                             f"{where} --steps N) first")
     os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(seed)
     tick = Ticker("analysis", 4, "parts")
-    visited = {"HIL-SERL": visited_states(run_dir)}
-    compare = compare or find_hgdagger(run_dir)
-    if compare:
-        visited["HG-DAgger"] = visited_states(compare)
     kept = [s for s, _ in runfolder.kept_checkpoints(run_dir)]
     ends = {name: stage_ends(kept if name == "HIL-SERL" else [], int(v["step"][-1]), points) for name, v in visited.items()}
     labels = workspace(cfg.task, visited["HIL-SERL"]["obs"])[1]

@@ -77,3 +77,33 @@ def test_plot_refuses_a_folder_given_twice_and_two_runs_of_one_seed(tmp_path, ca
     copy = write_run(tmp_path / "copy", task="insert", seed=0)
     with pytest.raises(ValueError, match="same seed 0"):
         plot.group_runs([a, copy])
+
+
+# ---------------------------------------------------------------------------- minihil.analysis (7, 20)
+
+def test_analysis_refuses_a_run_without_online_transitions(runs, tmp_path, capsys):
+    out = tmp_path / "a"
+    assert analysis.main([runs["s0"], "--out", str(out)]) == 1
+    assert "no online transitions yet" in capsys.readouterr().err and not out.exists()
+
+
+def test_analysis_refuses_an_out_in_the_checkpoint_and_a_wrong_compare(runs, tmp_path, capsys):
+    run = runs["s0"]
+    before = sorted(os.listdir(os.path.join(run, "checkpoint")))
+    for out in ("checkpoint", os.path.join("checkpoint", "figs")):
+        assert analysis.main([run, "--out", os.path.join(run, out)]) == 1
+        assert "inside the checkpoint/ folder" in capsys.readouterr().err
+    assert sorted(os.listdir(os.path.join(run, "checkpoint"))) == before
+    cfg = settings.load_run_config(run)
+    with pytest.raises(ValueError, match="the analysed run itself"):
+        analysis.check_compare(run, run + os.sep, cfg)
+    rlpd = write_run(tmp_path / "rl", task="insert", obs="state")
+    with pytest.raises(ValueError, match="not an HG-DAgger run"):
+        analysis.check_compare(run, rlpd, cfg)
+    flip = write_run(tmp_path / "fl", algo="hgdagger", task="flip", obs="state")
+    with pytest.raises(ValueError, match="--task flip .* the same task"):
+        analysis.check_compare(run, flip, cfg)
+    os.makedirs(tmp_path / "empty")
+    assert analysis.main([run, "--compare", str(tmp_path / "empty"), "--out", str(tmp_path / "x")]) == 1
+    assert "--compare: " in capsys.readouterr().err and not (tmp_path / "x").exists()
+    analysis.check_compare(run, write_run(tmp_path / "ok", algo="hgdagger", task="insert", obs="state"), cfg)
