@@ -254,8 +254,8 @@ def load_policy(run_dir: str) -> tuple:
     the final one (``policy.npz``, the policy eval.json measured) when training has finished,
     else (still training, or a run from before policy.npz existed) the latest checkpoint's. Returns ``(act, cfg)``: ``act(obs, rng=None)`` maps one
     observation of ``make_env(cfg)``'s kind to an action (A,), sampled with ``rng``, the mean
-    without; ``cfg`` is the run's TrainConfig. Raises ValueError when run_dir is not a run folder
-    or its files cannot be read."""
+    without (the observation and rng checked first: ``check_observation``); ``cfg`` is the run's
+    TrainConfig. Raises ValueError when run_dir is not a run folder or its files cannot be read."""
     cfg = load_run_config(run_dir)
     if cfg.algo != "rlpd":
         raise ValueError(f"{run_dir}: a {cfg.algo} run has no RLPD policy checkpoint")
@@ -273,7 +273,8 @@ def load_policy(run_dir: str) -> tuple:
     if "version" not in snapshot:
         raise ValueError(f"{run_dir}: its policy file holds no policy snapshot (no 'version' entry)")
     env = make_env(cfg, evaluation=True)  # only for the spaces (and the backbone with pixels)
-    keys = policy_keys(env.observation_space, cfg.obs)
+    space = env.observation_space
+    keys = policy_keys(space, cfg.obs)
     agent = make_agent(env, keys, cfg.obs, agent_config(cfg), np.random.default_rng(0), policy_only=True,
                        grasp=grasp_config(cfg, env))
     env.close()
@@ -285,8 +286,37 @@ def load_policy(run_dir: str) -> tuple:
     featurize = make_featurize(cfg.obs, keys)
 
     def act(obs, rng=None):
-        batch = {k: np.asarray(obs[k])[None] for k in keys}
+        batch = {k: v[None] for k, v in check_observation(obs, space, keys, rng, f"the policy of {run_dir}").items()}
         return np.asarray(agent.act(featurize(batch), rng, rng is None), dtype=np.float32)[0]
 
     return act, cfg
+
+
+def check_observation(obs, space: dict, keys: list, rng=None, who: str = "act") -> dict:
+    """One observation of ``space`` (the env's observation_space), as the policy reads it:
+    ``{key: array}`` for ``keys``, each of its Box's shape, real numbers and finite (not against
+    the Box's bounds, which the simulator's own readings can leave: gripper_pos did in
+    benchmarks/bench_grasp.py's probe);
+    ``rng`` None or an np.random.Generator. TypeError for a wrong type, ValueError for a wrong
+    value, each naming the key and what is expected (``who``: the caller, for the messages)."""
+    if rng is not None and not isinstance(rng, np.random.Generator):
+        raise TypeError(f"{who}: rng must be None (the mean action) or an np.random.Generator, got {type(rng).__name__}")
+    if not hasattr(obs, "keys") or not hasattr(obs, "__getitem__"):
+        raise TypeError(f"{who}: obs must be a dict of arrays {{{', '.join(keys)}}} (one observation of the "
+                        f"run's env, as env.reset and env.step return it), got {type(obs).__name__}")
+    missing = [k for k in keys if k not in obs]
+    if missing:
+        raise ValueError(f"{who}: obs lacks {missing}; the policy reads {keys} (an observation of another task or --obs?)")
+    out = {}
+    for k in keys:
+        box, x = space[k], np.asarray(obs[k])
+        if x.dtype.kind not in "fiu":
+            raise TypeError(f"{who}: obs[{k!r}] must hold real numbers ({box.dtype.name}), got dtype {x.dtype}")
+        if x.shape != box.shape:
+            raise ValueError(f"{who}: obs[{k!r}] has shape {x.shape}, expected {box.shape} (one observation, "
+                             f"no batch axis)")
+        if not np.isfinite(x).all():
+            raise ValueError(f"{who}: obs[{k!r}] holds NaN or inf")
+        out[k] = x
+    return out
 

@@ -107,3 +107,29 @@ def test_analysis_refuses_an_out_in_the_checkpoint_and_a_wrong_compare(runs, tmp
     assert analysis.main([run, "--compare", str(tmp_path / "empty"), "--out", str(tmp_path / "x")]) == 1
     assert "--compare: " in capsys.readouterr().err and not (tmp_path / "x").exists()
     analysis.check_compare(run, write_run(tmp_path / "ok", algo="hgdagger", task="insert", obs="state"), cfg)
+
+
+# ---------------------------------------------------------------------------- load_policy's act (16)
+
+def test_load_policy_checks_the_observation(runs):
+    act, cfg = T.load_policy(runs["s0"])
+    obs, _ = E.make("insert", obs="state").reset(seed=0)
+    good = act(obs)
+    assert good.shape == (6,) and np.isfinite(good).all()
+    key = sorted(obs)[0]
+    with pytest.raises(ValueError, match=f"lacks \\['{key}'\\]"):
+        act({k: v for k, v in obs.items() if k != key})
+    with pytest.raises(TypeError, match="must be a dict"):
+        act(np.zeros(34, np.float32))
+    with pytest.raises(ValueError, match=f"obs\\['{key}'\\] has shape \\(99,\\)"):
+        act({**obs, key: np.zeros(99, np.float32)})
+    with pytest.raises(ValueError, match="NaN or inf"):
+        act({**obs, key: np.full_like(obs[key], np.nan)})
+    with pytest.raises(TypeError, match="real numbers"):
+        act({**obs, key: np.array(["a"] * len(obs[key]))})
+    with pytest.raises(TypeError, match="rng must be None"):
+        act(obs, 5)
+    with pytest.raises(ValueError, match="lacks"):  # another task's observation
+        act(E.make("flip", obs="state").reset(seed=0)[0])
+    assert np.array_equal(act(obs), good)  # (the mean action: the same again)
+    assert act(obs, np.random.default_rng(0)).shape == (6,)
