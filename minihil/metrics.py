@@ -27,6 +27,9 @@ mean over the agent updates of that interval (empty before the first update):
 - ``q/std``: spread of Q between the critics (ensemble disagreement), mean over rows.
 - ``q/target``: mean TD target y of Eq. (1).
 - ``policy/entropy``: -mean log pi of the sampled actions (nats).
+- ``loss/grasp``, ``grasp/q_mean`` (runs with a grasp critic only: pick_insert and handover
+  without ``--no-grasp-critic``): Eq. (3), the grasp critic's mean squared TD error, and its mean
+  Q of the batch's gripper actions. (A run folder from before these columns keeps its header.)
 """
 import csv
 import math
@@ -43,6 +46,24 @@ EPISODE_COLUMNS = ["episode", "step", "episode/success", "episode/cycle_time_s",
 LEARNER_STATS = ["loss/critic", "loss/actor", "loss/temperature", "alpha", "q/mean", "q/std",
                  "q/target", "policy/entropy"]
 LEARNER_COLUMNS = ["step", "updates", "updates_per_transition"] + LEARNER_STATS
+GRASP_STATS = ["loss/grasp", "grasp/q_mean"]  # dqn.GraspAgent.update's
+
+
+def learner_columns(grasp: bool) -> list:
+    """learner.csv's header: ``LEARNER_COLUMNS``, and ``GRASP_STATS`` for a run with a grasp critic."""
+    return LEARNER_COLUMNS + (GRASP_STATS if grasp else [])
+
+
+def learner_columns_of(path) -> list:
+    """The header an existing learner.csv was written with, when it is one of ``learner_columns``'
+    (a grasp critic's run from before ``GRASP_STATS`` has the short one); else ``LEARNER_COLUMNS``
+    (which the file's check then reports)."""
+    try:
+        with open(path, newline="") as f:
+            header = next(csv.reader([f.readline()]), [])
+    except (OSError, UnicodeDecodeError):
+        return LEARNER_COLUMNS
+    return learner_columns(True) if header == learner_columns(True) else LEARNER_COLUMNS
 
 
 def _mean_or_none(values):
@@ -117,8 +138,8 @@ class LearnerLog:
     """Turns the agent's update statistics into ``learner.csv`` rows, one per interval (see the
     module docstring): ``add`` after each batch of updates, ``row`` at the interval's end."""
 
-    def __init__(self, path):
-        self.path = path
+    def __init__(self, path, columns=LEARNER_COLUMNS):
+        self.path, self.columns = path, list(columns)  # (``learner_columns``)
         self.rows = []
         self.interval = {"sums": {}, "updates": 0, "transitions": 0}  # since the last row
 
@@ -136,14 +157,17 @@ class LearnerLog:
         n = acc["updates"]
         row = {"step": int(step), "updates": int(updates),
                "updates_per_transition": n / acc["transitions"] if acc["transitions"] else 0.0,
-               **{k: (acc["sums"][k] / n if n and k in acc["sums"] else None) for k in LEARNER_STATS}}
+               **{k: (acc["sums"][k] / n if n and k in acc["sums"] else None) for k in self.columns[3:]}}
         self.rows.append(row)
         self.interval = {"sums": {}, "updates": 0, "transitions": 0}
-        append_row(self.path, LEARNER_COLUMNS, row, new_file=len(self.rows) == 1)
+        append_row(self.path, self.columns, row, new_file=len(self.rows) == 1)
         return row
 
     def restore(self, rows: list, interval: dict | None) -> None:
-        """Continue from rows read back (``runfolder.read_rows``) and a saved open interval."""
+        """Continue from rows read back (``runfolder.read_rows``) and a saved open interval; the
+        file keeps the columns its rows were written with (``learner_columns_of``)."""
+        if rows:
+            self.columns = list(rows[0])
         self.rows = [dict(r, step=int(r["step"]), updates=int(r["updates"])) for r in rows]
         if interval:
             self.interval = {"sums": dict(interval["sums"]), "updates": int(interval["updates"]),
@@ -151,7 +175,7 @@ class LearnerLog:
         self.write()
 
     def write(self):
-        write_csv(self.path, LEARNER_COLUMNS, self.rows)
+        write_csv(self.path, self.columns, self.rows)
 
 
 def _fmt(value):

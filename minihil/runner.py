@@ -73,10 +73,11 @@ def run_training(cfg: TrainConfig, argv, clock: float, learn=learn, run_eval=run
                        list(sys.argv[1:] if argv is None else argv))
     point = None
     if cfg.resume:  # read and check the whole folder before anything in it changes
-        from minihil.metrics import EPISODE_COLUMNS, LEARNER_COLUMNS
+        from minihil.metrics import EPISODE_COLUMNS, learner_columns_of
         if cfg.algo != "rlpd":
             raise ValueError(f"--resume {run_dir}: a {cfg.algo} run trains in one go and has no checkpoint")
-        point = runfolder.check_resume(run_dir, STREAMS, EPISODE_COLUMNS, LEARNER_COLUMNS)
+        point = runfolder.check_resume(run_dir, STREAMS, EPISODE_COLUMNS,
+                                       learner_columns_of(os.path.join(run_dir, runfolder.LEARNER)))
         at = point["state"]["counters"]["env_transitions"]
         if cfg.steps < at:
             raise ValueError(f"--steps {cfg.steps}: the run {run_dir} is already at step {at}; "

@@ -189,7 +189,7 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     from minihil.actor import Actor
     from minihil.buffers import sample_symmetric
     from minihil.learner import Learner
-    from minihil.metrics import EpisodeLog, LearnerLog
+    from minihil.metrics import EpisodeLog, LearnerLog, learner_columns
 
     env = make_env(cfg)
     keys = policy_keys(env.observation_space, cfg.obs)
@@ -221,7 +221,7 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     run.actor = Actor(env, make_human(cfg, run.rngs, env), policy_copy, run.featurize, keys, run.rngs,
                       random_steps=cfg.random_steps)
     run.log = EpisodeLog(os.path.join(run.dir, runfolder.METRICS), dt=env.dt)
-    run.learner_log = LearnerLog(os.path.join(run.dir, runfolder.LEARNER))
+    run.learner_log = LearnerLog(os.path.join(run.dir, runfolder.LEARNER), learner_columns(grasp is not None))
     return run
 
 

@@ -133,3 +133,30 @@ def test_load_policy_checks_the_observation(runs):
         act(E.make("flip", obs="state").reset(seed=0)[0])
     assert np.array_equal(act(obs), good)  # (the mean action: the same again)
     assert act(obs, np.random.default_rng(0)).shape == (6,)
+
+
+# ---------------------------------------------------------------------------- learner.csv (17)
+
+def header(path):
+    with open(path, newline="") as f:
+        return next(csv.reader(f))
+
+
+def test_learner_csv_has_the_grasp_critics_columns_and_reads_old_folders(runs, tmp_path):
+    path = os.path.join(runs["pi"], "learner.csv")
+    assert header(path) == metrics.LEARNER_COLUMNS + ["loss/grasp", "grasp/q_mean"]
+    rows = runfolder.read_rows(path, metrics.learner_columns(True))
+    assert len(rows) == 3 and all(math.isfinite(r["loss/grasp"]) and r["grasp/q_mean"] is not None for r in rows)
+    # a run without a grasp critic keeps the plain header
+    cfg = settings.resolve(T.TrainConfig(task="pick_insert", obs="state", grasp_critic=False, steps=10, hidden=8,
+                                         out=str(tmp_path / "ng")))
+    assert W.build_run(cfg, 0.0).learner_log.columns == metrics.LEARNER_COLUMNS
+    # a grasp run written before the columns existed: resumed, it keeps its header and its rows
+    old = tmp_path / "old"
+    shutil.copytree(runs["pi"], old)
+    short = [{k: v for k, v in r.items() if k in metrics.LEARNER_COLUMNS} for r in rows]
+    metrics.write_csv(old / "learner.csv", metrics.LEARNER_COLUMNS, short)
+    assert T.main(["--resume", str(old), "--steps", "40"]) == 0
+    assert header(old / "learner.csv") == metrics.LEARNER_COLUMNS
+    again = runfolder.read_rows(old / "learner.csv", metrics.LEARNER_COLUMNS)
+    assert again[:3] == short and again[-1]["step"] == 40
