@@ -209,8 +209,14 @@ class GraspConfig:
         n_actions(self.n_grippers)
         if not 0.0 <= self.discount <= 1.0:
             raise ValueError(f"GraspConfig: discount must be in [0, 1], got {self.discount}")
-        if self.penalty > 0:
-            raise ValueError(f"GraspConfig: penalty must be <= 0 (a cost), got {self.penalty}")
+        if not -np.inf < self.penalty <= 0:
+            raise ValueError(f"GraspConfig: penalty must be finite and <= 0 (a cost), got {self.penalty}")
+        if not 0 < self.lr < np.inf:
+            raise ValueError(f"GraspConfig: lr must be positive and finite, got {self.lr}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"GraspConfig: tau (the Polyak rate) must be in (0, 1], got {self.tau}")
+        if not self.hidden_dims or min(self.hidden_dims) < 1:
+            raise ValueError(f"GraspConfig: hidden_dims must be positive widths, got {self.hidden_dims}")
         for name in ("epsilon_start", "epsilon_end"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"GraspConfig: {name} must be in [0, 1], got {getattr(self, name)}")

@@ -296,6 +296,8 @@ def main(argv=None) -> int:
     opts, cfg, given = parse(argv)
 
     def body():
+        if not cfg.resume:
+            settings.check_flags_apply(cfg, given)
         c = settings.config_for_resume(cfg.resume, cfg, given) if cfg.resume else cfg
         train_on_ray(c, argv, opts.ray, opts.actors, opts.ray_timeout, opts.ray_restarts, exit_after=opts.ray_timeout)
     return cli.run_command("minihil.train --ray", body, errors=(loop.TrainingStopped, ValueError, ImportError))

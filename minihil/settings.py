@@ -145,8 +145,8 @@ class TrainConfig:
     """tasks with grippers (pick_insert, handover): learn the gripper action with the grasp critic (DQN, Eq. 3, minihil/dqn.py); --no-grasp-critic makes it one more continuous RLPD dimension, thresholded at +-0.5 by the env"""
     grasp_epsilon: float = 0.0
     """grasp critic: epsilon-greedy rate of the gripper action at the first step, decaying linearly to min(0.01, this) over 10000 actor steps. Default 0: the plain argmax, as the official HIL-SERL code acts (exploration of the gripper comes from demos and interventions); a random "open" during a carry drops the part (at 0.1, two carries in three of 30 steps would)"""
-    grasp_penalty: float = -0.02
-    """grasp critic: reward added (to its own reward only) on every step whose gripper command changed the gripper's state"""
+    grasp_penalty: float = cli.field(-0.02, low=-1, high=0)
+    """grasp critic: reward added (to its own reward only) on every step whose gripper command changed the gripper's state (the task's reward is 0 or 1 per step)"""
     processes: bool = False
     """run the learner and --actors actor processes (Section 3.2, Fig. 2), spawned and supervised by this command, talking over minihil.transport on 127.0.0.1: the actors step their envs while the learner updates, and --utd caps the learner (see --actor-lead). Default: actor and learner take turns in one process (repeatable from the seed, easy to step through in a debugger)"""
     actors: int = cli.field(1, low=1, high=64)
@@ -176,6 +176,30 @@ def build_parser(suppress_defaults: bool = False) -> argparse.ArgumentParser:
                                 suppress_defaults=suppress_defaults)
 
 
+GRASP_FLAGS = ("grasp_critic", "grasp_penalty", "grasp_epsilon")  # the grasp critic's (minihil/dqn.py)
+GRIPPER_TASKS = ("pick_insert", "handover")
+
+
+def check_flags_apply(cfg: TrainConfig, given: set) -> None:
+    """Refuse the grasp critic's flags given (``given``: ``parse_args``'s) where they mean nothing,
+    as ``--augment`` without ``--obs pixels`` is refused: on a task without a gripper, with
+    ``--algo bc``, and ``--grasp-penalty``/``--grasp-epsilon`` with ``--no-grasp-critic``."""
+    grasp = [n for n in GRASP_FLAGS if n in given]
+    if not grasp:
+        return
+    names = " ".join(("--no-grasp-critic" if not cfg.grasp_critic else "--grasp-critic") if n == "grasp_critic"
+                     else cli.flag(n) for n in grasp)
+    if cfg.task not in GRIPPER_TASKS:
+        raise ValueError(f"{names}: --task {cfg.task} has no gripper; the grasp critic's flags are for "
+                         f"{' and '.join(GRIPPER_TASKS)} (leave them out)")
+    if cfg.algo != "rlpd":
+        raise ValueError(f"{names}: --algo {cfg.algo} learns no grasp critic (only --algo rlpd does; leave them out)")
+    tuned = [cli.flag(n) for n in grasp if n != "grasp_critic"]
+    if tuned and not cfg.grasp_critic:
+        raise ValueError(f"{' '.join(tuned)}: set(s) the grasp critic, which --no-grasp-critic turns off "
+                         f"(leave them out, or drop --no-grasp-critic)")
+
+
 def parse_args(argv=None) -> tuple:
     """``(TrainConfig, set of the field names given on the command line)``."""
     args = build_parser().parse_args(argv)
@@ -200,8 +224,6 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         raise ValueError(f"--demos-from {cfg.demos_from}: no such file (record one with python -m minihil.teleop)")
     if not 0.0 <= cfg.grasp_epsilon <= 1.0:
         raise ValueError(f"--grasp-epsilon is a probability, in [0, 1]; got {cfg.grasp_epsilon}")
-    if not cfg.grasp_penalty <= 0.0:
-        raise ValueError(f"--grasp-penalty is a cost added to the grasp critic's reward, <= 0; got {cfg.grasp_penalty}")
     pixels = cfg.obs == "pixels"
     defaults = preset_defaults(cfg.preset, cfg.task, pixels)
     by_obs = {name: (getattr(cfg, name) if getattr(cfg, name) is not None else defaults[name])

@@ -44,7 +44,7 @@ from minihil.loop import (TrainingStopped, checkpoint, collect_demos, demonstrat
 from minihil.runner import check_reward, reward_record, run_training, train_bc, write_config  # noqa: E402,F401
 from minihil.runfolder import CHECKPOINT, POLICY  # noqa: E402,F401  (names kept for callers)
 from minihil.settings import (CHOICES, OBS_DEFAULTS, PAPER_HUMAN, PAPER_STEPS, PEOPLE,  # noqa: E402,F401
-                              RESUMABLE, TrainConfig, build_parser, config_for_resume, field_docs,
+                              RESUMABLE, TrainConfig, build_parser, check_flags_apply, config_for_resume, field_docs,
                               load_run_config, parse_args, resolve, saved_config)
 from minihil.wiring import (STREAMS, Run, _load_npz, agent_config, buffer_extras, build_run,  # noqa: E402,F401
                             check_memory, grasp_config, load_policy, make_agent, make_buffer, make_env,
@@ -75,6 +75,8 @@ def main(argv=None) -> int:
     cfg, given = parse_args(argv)
 
     def body():
+        if not cfg.resume:  # (--resume refuses these flags itself: the run's settings are kept)
+            check_flags_apply(cfg, given)
         train(config_for_resume(cfg.resume, cfg, given) if cfg.resume else cfg, argv)
     return cli.run_command("minihil.train", body, errors=(TrainingStopped, ValueError))
 

@@ -147,8 +147,9 @@ def test_classifier_command_runs_for_pick_insert(tmp_path):
 
 
 def test_bad_grasp_flags_are_refused_with_a_clear_message(tmp_path, capsys):
-    assert train.main(TINY + ["--grasp-penalty", "0.5", "--out", str(tmp_path / "x")]) == 1
-    assert "--grasp-penalty" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # (its range, [-1, 0], is the flag's: argparse refuses it)
+        train.main(TINY + ["--grasp-penalty", "0.5", "--out", str(tmp_path / "x")])
+    assert exit_.value.code == 2 and "--grasp-penalty" in capsys.readouterr().err
     assert train.main(TINY + ["--grasp-epsilon", "1.5", "--out", str(tmp_path / "y")]) == 1
     assert "--grasp-epsilon" in capsys.readouterr().err
 

@@ -160,3 +160,48 @@ def test_learner_csv_has_the_grasp_critics_columns_and_reads_old_folders(runs, t
     assert header(old / "learner.csv") == metrics.LEARNER_COLUMNS
     again = runfolder.read_rows(old / "learner.csv", metrics.LEARNER_COLUMNS)
     assert again[:3] == short and again[-1]["step"] == 40
+
+
+# ---------------------------------------------------------------------------- grasp settings (9, 18)
+
+@pytest.mark.parametrize("value", ["-1e308", "-1.5", "0.1", "nan"])
+def test_grasp_penalty_is_limited_to_minus_one_to_zero(value, capsys):
+    with pytest.raises(SystemExit):
+        settings.parse_args(["--task", "pick_insert", "--grasp-penalty", value])
+    assert "--grasp-penalty" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--grasp-penalty"):  # (a config built in code, or a saved one)
+        settings.resolve(T.TrainConfig(task="pick_insert", grasp_penalty=float(value)))
+
+
+def test_grasp_penalty_in_range_passes():
+    cfg, given = settings.parse_args(["--task", "pick_insert", "--grasp-penalty", "-1"])
+    assert cfg.grasp_penalty == -1.0 and given == {"task", "grasp_penalty"}
+    settings.check_flags_apply(cfg, given)
+
+
+@pytest.mark.parametrize("bad", [dict(penalty=float("nan")), dict(penalty=-np.inf), dict(lr=float("nan")),
+                                 dict(lr=-1e-3), dict(lr=0.0), dict(tau=5.0), dict(tau=0.0), dict(hidden_dims=(0,)),
+                                 dict(hidden_dims=())])
+def test_grasp_config_refuses_bad_numbers(bad):
+    with pytest.raises(ValueError, match=f"GraspConfig: {next(iter(bad))}"):
+        dqn.GraspConfig(**bad)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--task", "flip", "--grasp-penalty", "-0.1"], "--grasp-penalty: --task flip has no gripper"),
+    (["--task", "insert", "--grasp-epsilon", "0.1"], "--grasp-epsilon: --task insert has no gripper"),
+    (["--task", "insert", "--no-grasp-critic"], "--no-grasp-critic: --task insert has no gripper"),
+    (["--task", "pick_insert", "--algo", "bc", "--grasp-penalty", "-0.1"], "--algo bc learns no grasp critic"),
+    (["--task", "handover", "--no-grasp-critic", "--grasp-epsilon", "0.1"], "--no-grasp-critic turns off"),
+])
+def test_grasp_flags_are_refused_where_they_mean_nothing(flags, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(T, "train", lambda *a, **k: pytest.fail("the flags were accepted: training started"))
+    out = tmp_path / "run"
+    assert T.main(flags + ["--obs", "state", "--out", str(out)]) == 1
+    assert message in capsys.readouterr().err and not out.exists()
+
+
+def test_grasp_flags_where_they_apply_pass():
+    for flags in (["--task", "pick_insert", "--no-grasp-critic"], ["--task", "handover", "--grasp-epsilon", "0.1"],
+                  ["--task", "flip", "--algo", "bc"]):
+        settings.check_flags_apply(*settings.parse_args(flags))
