@@ -87,7 +87,10 @@ def probe_command(argv, task: str, script: str, probe_fn, doc: str) -> int:
         who_ = "scripted expert (default skill)"
     else:
         from minihil import train
-        act, cfg = train.load_policy(args.run)
+        try:
+            act, cfg = train.load_policy(args.run)
+        except ValueError as e:  # (not a run folder, or one whose files cannot be read)
+            parser.error(f"--run: {e}")
         if cfg.task != task:
             parser.error(f"--run {args.run} is a {cfg.task} run; the probe needs {task}")
         env = train.make_env(cfg, evaluation=True)

@@ -447,12 +447,14 @@ def evaluate(task, episodes=50, skill=DEFAULT_SKILL, seed=0):
     return float(np.mean(wins)), float(np.mean(times)) if times else float("nan")
 
 
-if __name__ == "__main__":
+def main(argv=None) -> int:
+    """``python -m minihil.human``: the scripted experts' success and cycle time (state mode)."""
     import argparse
 
     from minihil import cli
 
-    parser = argparse.ArgumentParser(description="Measure the scripted experts (state mode).")
+    parser = argparse.ArgumentParser(prog="python -m minihil.human",
+                                     description="Measure the scripted experts (state mode).")
     parser.add_argument("--episodes", type=cli.ranged(int, 1), default=50, help="episodes per task, >= 1 (default 50)")
     parser.add_argument("--seed", type=cli.ranged(int, 0), default=0,
                         help="first reset seed and expert seed, >= 0 (default 0)")
@@ -460,9 +462,15 @@ if __name__ == "__main__":
                         default=[DEFAULT_SKILL, 1.0], help="skills to measure, each in (0, 1] (default 0.5 1.0)")
     parser.add_argument("--tasks", nargs="+", default=list(E.ALL_TASKS), choices=list(E.ALL_TASKS),
                         help="tasks to measure (default: all)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     for task in args.tasks:
         for skill in args.skill:
             rate, cycle = evaluate(task, args.episodes, skill, args.seed)
             print(f"{task} skill {skill}: success {rate:.2f}, mean cycle time {cycle:.2f} s "
                   f"over {args.episodes} episodes (seed {args.seed})")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())

@@ -205,3 +205,32 @@ def test_grasp_flags_where_they_apply_pass():
     for flags in (["--task", "pick_insert", "--no-grasp-critic"], ["--task", "handover", "--grasp-epsilon", "0.1"],
                   ["--task", "flip", "--algo", "bc"]):
         settings.check_flags_apply(*settings.parse_args(flags))
+
+
+# ---------------------------------------------------------------------------- the probes, minihil.human (22, 23)
+
+def bench(name, monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))  # (bench_handover imports bench_grasp)
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("name", ["bench_grasp", "bench_handover"])
+def test_the_probes_refuse_a_folder_that_is_not_a_run(name, tmp_path, monkeypatch, capsys):
+    probe = bench(name, monkeypatch)
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "config.json").write_text("{}")
+    for folder, what in ((tmp_path, "no config.json there"), (tmp_path / "foreign", "no 'train' settings")):
+        with pytest.raises(SystemExit) as exit_:
+            probe.main(["--run", str(folder), "--episodes", "1"])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and "--run: " in err and what in err and "Traceback" not in err
+    sys.modules.pop("bench_grasp", None)
+
+
+def test_human_names_itself_as_the_command(capsys):
+    with pytest.raises(SystemExit):
+        human.main(["--episodes", "0"])
+    assert "python -m minihil.human: error: argument --episodes" in capsys.readouterr().err
