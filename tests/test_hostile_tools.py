@@ -22,12 +22,13 @@ from minihil import wiring as W
 BENCH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def write_run(folder, algo=None, resumed=None, **train):
-    """A run folder holding only config.json (what minihil.plot groups by)."""
+def write_run(folder, hgdagger=False, resumed=None, **train):
+    """A run folder holding only config.json (what minihil.plot groups by): minihil.train's, or
+    with ``hgdagger`` minihil.hgdagger's."""
     os.makedirs(folder, exist_ok=True)
     config = {"train": dataclasses.asdict(T.TrainConfig(out=str(folder), **train)), "command": f"python -m x {folder}"}
-    if algo:
-        config["algo"] = algo
+    if hgdagger:
+        config["algo"] = "hgdagger"
         config["hgdagger"] = {"reference": f"{folder}-ref", "out": str(folder), "retrain_every": 10}
         config["reference"] = {"run": f"{folder}-ref", "episodes": 7 + train.get("seed", 0)}
     if resumed:
@@ -63,8 +64,22 @@ def test_plot_groups_runs_by_all_their_settings_but_the_seed(tmp_path):
     labels = list(plot.group_runs([a0, h]))
     assert any("task=pick_insert" in k for k in labels) and any("task=handover" in k for k in labels)
     # HG-DAgger seeds: their references (folder, episodes matched) differ, their settings do not
-    g = [write_run(tmp_path / f"g{s}", algo="hgdagger", task="insert", seed=s) for s in (0, 1)]
+    g = [write_run(tmp_path / f"g{s}", hgdagger=True, task="insert", seed=s) for s in (0, 1)]
     assert plot.group_runs(g) == {"HG-DAgger": g}
+
+
+def test_plot_finds_the_cells_of_an_experiments_table(tmp_path):
+    # ``python -m minihil.plot OUT/*/seed*``: each RLPD or BC cell's seeds are one group, of its label
+    from minihil import experiments as X
+    table = X.resolve(X.TableConfig(task="insert", out=str(tmp_path)))
+    dirs = []
+    for cell in ("hilserl", "no_itv", "no_demo_no_itv", "bc"):
+        for seed in (0, 1, 2):
+            cfg = settings.resolve(X.cell_train_config(table, cell, seed))
+            dirs.append(write_run(cfg.out, **{k: v for k, v in dataclasses.asdict(cfg).items() if k != "out"}))
+    groups = plot.group_runs(dirs)
+    assert set(groups) == {"BC (200 demos)", "HIL-SERL", "HIL-SERL no demo no itv", "HIL-SERL no itv"}
+    assert all(len(v) == 3 for v in groups.values())
 
 
 def test_plot_refuses_a_folder_given_twice_and_two_runs_of_one_seed(tmp_path, capsys):
@@ -100,13 +115,13 @@ def test_analysis_refuses_an_out_in_the_checkpoint_and_a_wrong_compare(runs, tmp
     rlpd = write_run(tmp_path / "rl", task="insert", obs="state")
     with pytest.raises(ValueError, match="not an HG-DAgger run"):
         analysis.check_compare(run, rlpd, cfg)
-    flip = write_run(tmp_path / "fl", algo="hgdagger", task="flip", obs="state")
+    flip = write_run(tmp_path / "fl", hgdagger=True, task="flip", obs="state")
     with pytest.raises(ValueError, match="--task flip .* the same task"):
         analysis.check_compare(run, flip, cfg)
     os.makedirs(tmp_path / "empty")
     assert analysis.main([run, "--compare", str(tmp_path / "empty"), "--out", str(tmp_path / "x")]) == 1
     assert "--compare: " in capsys.readouterr().err and not (tmp_path / "x").exists()
-    analysis.check_compare(run, write_run(tmp_path / "ok", algo="hgdagger", task="insert", obs="state"), cfg)
+    analysis.check_compare(run, write_run(tmp_path / "ok", hgdagger=True, task="insert", obs="state"), cfg)
 
 
 # ---------------------------------------------------------------------------- load_policy's act (16)
