@@ -462,11 +462,13 @@ def analyse(run_dir: str, out: str | None = None, compare: str | None = None, po
     visited = {"HIL-SERL": visited_states(run_dir)}
     if compare:
         visited["HG-DAgger"] = visited_states(compare)
-    for name, where in (("HIL-SERL", run_dir), ("HG-DAgger", compare)):
-        if name in visited and len(visited[name]["step"]) == 0:
-            raise ValueError(f"{where}: no online transitions yet (a --steps 0 run, or one before its first checkpoint "
-                             f"with online steps): nothing to analyse; train it further (train --resume "
-                             f"{where} --steps N) first")
+    if len(visited["HIL-SERL"]["step"]) == 0:
+        raise ValueError(f"{run_dir}: no online transitions yet (a --steps 0 run, or one before its first checkpoint "
+                         f"with online steps): nothing to analyse; train it further (python -m minihil.train "
+                         f"--resume {run_dir} --steps N) first")
+    if compare and len(visited["HG-DAgger"]["step"]) == 0:
+        raise ValueError(f"--compare {compare}: the HG-DAgger run visited no states (no training episode); "
+                         f"give a finished HG-DAgger run")
     os.makedirs(out, exist_ok=True)
     rng = np.random.default_rng(seed)
     tick = Ticker("analysis", 4, "parts")

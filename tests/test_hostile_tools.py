@@ -102,6 +102,14 @@ def test_analysis_refuses_a_run_without_online_transitions(runs, tmp_path, capsy
     assert "no online transitions yet" in capsys.readouterr().err and not out.exists()
 
 
+def test_analysis_refuses_an_hgdagger_run_that_visited_nothing(runs, tmp_path, capsys):
+    hg = write_run(tmp_path / "hg", hgdagger=True, task="pick_insert", obs="state")
+    np.savez(os.path.join(hg, "visited.npz"), step=np.zeros(0, np.int64), **{"obs/target_pose": np.zeros((0, 7))})
+    out = tmp_path / "a"
+    assert analysis.main([runs["pi"], "--compare", hg, "--out", str(out)]) == 1
+    assert "visited no states" in capsys.readouterr().err and not out.exists()
+
+
 def test_analysis_refuses_an_out_in_the_checkpoint_and_a_wrong_compare(runs, tmp_path, capsys):
     run = runs["s0"]
     before = sorted(os.listdir(os.path.join(run, "checkpoint")))
