@@ -415,11 +415,12 @@ def check_compare(run_dir: str, compare: str, cfg) -> None:
         raise ValueError(f"--compare: {e}") from None
     t = config["train"]
     if config.get("algo") != "hgdagger":
-        raise ValueError(f"--compare {compare}: a run of minihil.train (--algo {t.get('algo')}), not an HG-DAgger run; give a "
-                         f"folder of python -m minihil.hgdagger --reference {run_dir}")
+        raise ValueError(f"--compare {compare}: a run of minihil.train (--algo {t.get('algo')}), not an HG-DAgger "
+                         f"run; give a folder of python -m minihil.hgdagger --reference {run_dir}")
     if (t.get("task"), t.get("obs")) != (cfg.task, cfg.obs):
-        raise ValueError(f"--compare {compare}: an HG-DAgger run of --task {t.get('task')} --obs {t.get('obs')}, but "
-                         f"{run_dir} is one of --task {cfg.task} --obs {cfg.obs}; give the HG-DAgger run of the same task")
+        raise ValueError(f"--compare {compare}: an HG-DAgger run of --task {t.get('task')} --obs {t.get('obs')}, "
+                         f"but {run_dir} is one of --task {cfg.task} --obs {cfg.obs}; give the HG-DAgger run of "
+                         f"the same task")
 
 
 def check_out(out: str) -> None:

@@ -5,9 +5,10 @@
 Runs with the same settings but for the seed form one group (the whole config.json but the seed,
 the folder and the command line; its label: the method, HIL-SERL, "no itv", "no demo no itv",
 HG-DAgger, BC, with the settings that set it apart from another group of that method; a folder
-given twice, or two runs of one seed in a group, is refused); a group is drawn as the mean over its seeds with a band
-from the lowest to the highest seed, for the running averages of metrics.csv (success, cycle time,
-intervention rate, each over the last 20 training episodes, as the paper's Fig. 5). Each seed's
+given twice, or two runs of one seed in a group, is refused); a group is drawn as the mean over
+its seeds with a band from the lowest to the highest seed, for the running averages of metrics.csv
+(success, cycle time, intervention rate, each over the last 20 training episodes, as the paper's
+Fig. 5). Each seed's
 curve is read as a step function of the online env steps (the value of the last finished episode),
 and the mean is drawn where every seed has one. The evaluation (eval.json) is a diamond at the end:
 the mean over seeds. A run without training episodes (BC) is a dashed line at its evaluation's

@@ -300,13 +300,15 @@ def check_observation(obs, space: dict, keys: list, rng=None, who: str = "act") 
     ``rng`` None or an np.random.Generator. TypeError for a wrong type, ValueError for a wrong
     value, each naming the key and what is expected (``who``: the caller, for the messages)."""
     if rng is not None and not isinstance(rng, np.random.Generator):
-        raise TypeError(f"{who}: rng must be None (the mean action) or an np.random.Generator, got {type(rng).__name__}")
+        raise TypeError(f"{who}: rng must be None (the mean action) or an np.random.Generator, "
+                        f"got {type(rng).__name__}")
     if not hasattr(obs, "keys") or not hasattr(obs, "__getitem__"):
         raise TypeError(f"{who}: obs must be a dict of arrays {{{', '.join(keys)}}} (one observation of the "
                         f"run's env, as env.reset and env.step return it), got {type(obs).__name__}")
     missing = [k for k in keys if k not in obs]
     if missing:
-        raise ValueError(f"{who}: obs lacks {missing}; the policy reads {keys} (an observation of another task or --obs?)")
+        raise ValueError(f"{who}: obs lacks {missing}; the policy reads {keys} (an observation of another "
+                         f"task or --obs?)")
     out = {}
     for k in keys:
         box, x = space[k], np.asarray(obs[k])
