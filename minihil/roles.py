@@ -231,6 +231,8 @@ def learner_main(argv=None) -> int:
         if os.path.isfile(os.path.join(own.run, runfolder.CONFIG)) and not cfg.overwrite:
             cfg = config_for_resume(own.run, cfg, given)  # a restart: continue from the checkpoint
         else:
+            from minihil.settings import check_flags_apply  # (grasp flags where they mean nothing, as train's)
+            check_flags_apply(cfg, given)
             cfg = dataclasses.replace(cfg, out=own.run)
         clock = time.time()
         cfg = dataclasses.replace(resolve(cfg), processes=True)

@@ -224,6 +224,14 @@ def test_grasp_flags_are_refused_where_they_mean_nothing(flags, message, tmp_pat
     assert message in capsys.readouterr().err and not out.exists()
 
 
+def test_the_learner_role_refuses_them_too(tmp_path, capsys, monkeypatch):
+    from minihil import roles
+    monkeypatch.setattr(roles, "run_training", lambda *a, **k: pytest.fail("the flags were accepted: training started"))
+    run = tmp_path / "run"
+    assert roles.learner_main(["--run", str(run), "--task", "insert", "--no-grasp-critic"]) == 1
+    assert "--no-grasp-critic: --task insert has no gripper" in capsys.readouterr().err and not run.exists()
+
+
 def test_grasp_flags_where_they_apply_pass():
     for flags in (["--task", "pick_insert", "--no-grasp-critic"], ["--task", "handover", "--grasp-epsilon", "0.1"],
                   ["--task", "flip", "--algo", "bc"]):
