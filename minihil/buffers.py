@@ -45,6 +45,9 @@ import numpy as np
 from minihil.npzfile import read_npz
 
 FORMAT_VERSION = 1
+ACTION_LIMIT = 1.0   # every task's action space is [-1, 1]^A: what the env executes (it clips)
+REWARD_LIMIT = 1e6   # |reward| above this is a bug or an attack (the tasks' rewards are 0/1, the
+                     # grasp penalty small); 1e30 would overflow the critic's squared error
 
 
 def _default_frame_capacity(capacity):
@@ -61,12 +64,21 @@ class ReplayBuffer:
         frame_capacity: frames kept (see the module docstring); default ``capacity + capacity//4 + 2``.
         extras: ``{name: integer dtype}`` of extra per-transition columns (None: none); ``add`` and
             ``add_batch`` then need each of them as a keyword argument, and ``sample`` returns them.
+        extras_rule: None, or ``rule(action (N, A), {name: (N,) array}) -> str | None``, the
+            extra columns' own law (e.g. the grasp index in range and equal to the action's gripper
+            entries, ``wiring.grasp_rule``): the problem of the first bad row as text, else None.
+            ``add``, ``add_batch`` and ``load`` refuse what it refuses.
+
+    Every way in (``add``, ``add_batch``, ``load``) refuses the same values: NaN/inf, an action
+    entry outside [-1, 1], ``|reward| > REWARD_LIMIT``, a mask or done other than 0/1, an extra
+    value outside its dtype or refused by ``extras_rule``.
 
     ``sample`` returns ``dict(obs={key: (n, *shape)}, action=(n, A) float32, reward=(n,) float32,
     next_obs={key: (n, *shape)}, mask=(n,) float32, done=(n,) float32)``.
     """
 
-    def __init__(self, capacity, observation_space, action_dim, frame_capacity=None, extras=None):
+    def __init__(self, capacity, observation_space, action_dim, frame_capacity=None, extras=None,
+                 extras_rule=None):
         capacity = int(capacity)
         if capacity < 1:
             raise ValueError(f"ReplayBuffer: capacity must be >= 1, got {capacity}")
@@ -97,6 +109,9 @@ class ReplayBuffer:
             if dt.kind not in "iub":
                 raise ValueError(f"ReplayBuffer: extra column {k!r} must have an integer or bool dtype, got {dt}")
         self._extra = {k: np.zeros(capacity, dt) for k, dt in self.extras.items()}
+        if extras_rule is not None and not callable(extras_rule):
+            raise ValueError(f"ReplayBuffer: extras_rule must be callable or None, got {type(extras_rule).__name__}")
+        self.extras_rule = extras_rule
 
         self._tail = 0           # slot of the oldest live transition
         self._size = 0           # live transitions
@@ -155,6 +170,9 @@ class ReplayBuffer:
             raise ValueError(f"ReplayBuffer.add: action has shape {action.shape}, expected ({self.action_dim},)")
         if not np.all(np.isfinite(action)):
             raise ValueError("ReplayBuffer.add: action contains NaN or inf")
+        if np.any(np.abs(action) > ACTION_LIMIT):
+            raise ValueError(f"ReplayBuffer.add: action {np.round(action, 3).tolist()} has entries outside "
+                             f"[-{ACTION_LIMIT:g}, {ACTION_LIMIT:g}] (store what the env executes: the clipped action)")
         values = {}
         for name, v in (("reward", reward), ("mask", mask), ("done", done)):
             v = np.asarray(v, dtype=np.float64)
@@ -166,6 +184,8 @@ class ReplayBuffer:
         for name in ("mask", "done"):
             if values[name] not in (0.0, 1.0):
                 raise ValueError(f"ReplayBuffer.add: {name} must be 0 or 1, got {values[name]}")
+        if abs(values["reward"]) > REWARD_LIMIT:
+            raise ValueError(f"ReplayBuffer.add: reward is {values['reward']:g}, expected |reward| <= {REWARD_LIMIT:g}")
         return action, values["reward"], values["mask"], values["done"]
 
     def _write_frame(self, obs):
@@ -198,8 +218,21 @@ class ReplayBuffer:
             v = np.asarray(v)
             if v.shape != () or v.dtype.kind not in "iub":
                 raise ValueError(f"ReplayBuffer.add: {k}{where} must be one integer, got {v!r}")
+            dt = self.extras[k]
+            if dt.kind != "b" and not np.iinfo(dt).min <= int(v) <= np.iinfo(dt).max:
+                raise ValueError(f"ReplayBuffer.add: {k}{where} is {int(v)}, outside its column's {dt} range")
+            if dt.kind == "b" and int(v) not in (0, 1):
+                raise ValueError(f"ReplayBuffer.add: {k}{where} is {int(v)}, expected a bool (0 or 1)")
             out[k] = v
         return out
+
+    def _check_rule(self, action, extra, where):
+        """``extras_rule`` on (N, A) actions and their (N,) extra columns; ValueError if it objects."""
+        if self.extras_rule is None or not len(action):
+            return
+        problem = self.extras_rule(np.asarray(action), {k: np.asarray(v) for k, v in extra.items()})
+        if problem:
+            raise ValueError(f"ReplayBuffer.{where}: {problem}")
 
     def add(self, obs, action, reward, next_obs, mask, done, **extra):
         """Store one transition.
@@ -215,6 +248,7 @@ class ReplayBuffer:
         next_obs = self._check_obs(next_obs, "next_obs")
         action, reward, mask, done = self._check_step(action, reward, mask, done)
         extra = self._check_extras(extra)
+        self._check_rule(action[None], {k: np.asarray(v)[None] for k, v in extra.items()}, "add")
         with self._lock:
             self._add_checked(obs, action, reward, next_obs, mask, done, extra)
 
@@ -276,6 +310,9 @@ class ReplayBuffer:
                     raise ValueError(f"ReplayBuffer.add_batch: {k} has shape {np.shape(v)}, expected ({n},)")
             e = self._check_extras({k: np.asarray(v)[i] for k, v in extra.items()}, row=i)
             rows.append((o, *self._check_step(action[i], reward[i], mask[i], done[i]), o2, e))
+        if rows:
+            self._check_rule(np.stack([r[1] for r in rows]),
+                             {k: np.array([r[-1][k] for r in rows]) for k in extra}, "add_batch")
         return rows
 
     # ---------------------------------------------------------------- reading
@@ -310,6 +347,31 @@ class ReplayBuffer:
             return self._gather(slots)
 
     # ---------------------------------------------------------------- files
+    def _check_values(self, path, data, n):
+        """``add``'s range checks on a file's columns (a checkpoint or demo file edited, or written by
+        something else): ValueError naming the file, the column and the first bad row."""
+        def first(bad):
+            rows = np.flatnonzero(bad.reshape(n, -1).any(axis=1)) if n else []
+            return int(rows[0]) if len(rows) else None
+
+        checks = [("action", ~np.isfinite(data["action"]) | (np.abs(data["action"]) > ACTION_LIMIT),
+                   f"entries in [-{ACTION_LIMIT:g}, {ACTION_LIMIT:g}]"),
+                  ("reward", ~np.isfinite(data["reward"]) | (np.abs(data["reward"]) > REWARD_LIMIT),
+                   f"finite with |reward| <= {REWARD_LIMIT:g}"),
+                  ("mask", (data["mask"] != 0) & (data["mask"] != 1), "0 or 1"),
+                  ("done", (data["done"] != 0) & (data["done"] != 1), "0 or 1")]
+        for name, bad, expected in checks:
+            row = first(bad)
+            if row is not None:
+                v = data[name][row]
+                shown = f"{float(v):g}" if np.ndim(v) == 0 else str([float(f"{x:.4g}") for x in v])
+                raise ValueError(f"ReplayBuffer.load: {path}: {name} of row {row} is {shown}, expected {expected}; "
+                                 f"the file was damaged or edited")
+        try:
+            self._check_rule(data["action"], {k: data[f"extra/{k}"] for k in self.extras}, "load")
+        except ValueError as e:
+            raise ValueError(f"ReplayBuffer.load: {path}: {str(e).split(': ', 1)[1]}; the file was damaged or edited") from None
+
     def _meta(self):
         return dict(format="minihil.ReplayBuffer", version=FORMAT_VERSION, keys=self.keys,
                     shapes={k: list(self.shapes[k]) for k in self.keys},
@@ -387,6 +449,7 @@ class ReplayBuffer:
         for name in ("obs_idx", "next_idx"):
             if n_trans and (data[name].min() < 0 or data[name].max() >= n_frames):
                 raise ValueError(f"ReplayBuffer.load: {path}: {name} points outside the {n_frames} saved frames")
+        self._check_values(path, data, n_trans)
         with self._lock:
             for k in self.keys:
                 self._frames[k][:n_frames] = data[f"frames/{k}"]

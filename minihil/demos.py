@@ -58,7 +58,9 @@ def load_demos(path: str, task: str | None = None, action_dim: int | None = None
     damaged, not a demo file, or of another task or action size than asked.
 
     Each episode: ``seed``, ``success``, ``obs`` {k: (L, ...)}, ``action`` (L, A), ``reward``,
-    ``next_obs``, ``mask``, ``done`` (L,).
+    ``next_obs``, ``mask``, ``done`` (L,). Also refused: an episode seed of the evaluation
+    (>= ``actor.EVAL_SEED_BASE``), and every value ``ReplayBuffer.load`` refuses (an action entry
+    outside [-1, 1]: a recording holds what the env executed, which it clips).
     """
     from minihil import env as env_lib
     from minihil.buffers import ReplayBuffer
@@ -98,6 +100,12 @@ def load_demos(path: str, task: str | None = None, action_dim: int | None = None
     seeds = arrays["episode_seed"]
     if len(seeds) and (seeds.min() < 0 or seeds.max() > np.iinfo(np.int64).max):
         raise ValueError(f"{what}: episode seeds must be in 0..2^63-1, got {seeds.min()}..{seeds.max()}; {fix}")
+    from minihil.actor import EVAL_SEED_BASE
+    if len(seeds) and seeds.max() >= EVAL_SEED_BASE:
+        i = int(np.argmax(seeds >= EVAL_SEED_BASE))
+        raise ValueError(f"{what}: episode {i} starts from seed {int(seeds[i])}, one of the evaluation's "
+                         f"seeds (>= {EVAL_SEED_BASE}); training on them would measure the policy on its "
+                         f"own demos. Record demos on seeds below {EVAL_SEED_BASE}")
     if prov.get("episodes") != len(arrays["episode_length"]):
         raise ValueError(f"{what}: its provenance says {prov.get('episodes')!r} episodes, its arrays "
                          f"hold {len(arrays['episode_length'])}; {fix}")

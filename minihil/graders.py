@@ -459,10 +459,10 @@ def _buffers(n_demo=6, n_rl=40, extras=None):
     space = {"x": Box((2,), np.float32, -1e9, 1e9)}
     demo, rl = ReplayBuffer(100, space, 1, extras=extras), ReplayBuffer(100, space, 1, extras=extras)
     for buf, n, sign in ((demo, n_demo, 1.0), (rl, n_rl, -1.0)):
-        for t in range(n):  # obs id: +t in the demo buffer, -(t + 1) in the RL one; reward = id / 100
+        for t in range(n):  # obs id: +t in the demo buffer, -(t + 1) in the RL one; reward = action = id / 100
             i = sign * (t + (sign < 0))
             kw = {"grasp_action": np.int64(t % 3), "gripper_changed": bool(t % 2)} if extras else {}
-            buf.add({"x": np.array([i, 0], np.float32)}, [i], i / 100, {"x": np.array([i, 1], np.float32)},
+            buf.add({"x": np.array([i, 0], np.float32)}, [i / 100], i / 100, {"x": np.array([i, 1], np.float32)},
                     mask=1.0, done=float(t == n - 1), **kw)
     return demo, rl
 
@@ -486,7 +486,7 @@ def sym_rows_aligned():
     batch = sample_symmetric(demo, rl, 12, np.random.default_rng(1))
     ids = batch["obs"]["x"][:, 0]
     close("next_obs['x'][:, 0] of each row", batch["next_obs"]["x"][:, 0], ids, SYM + "\n  (rows of one transition stay together)")
-    close("action of each row", batch["action"][:, 0], ids, SYM)
+    close("action of each row", batch["action"][:, 0], ids / 100, SYM)
     close("reward of each row", batch["reward"], ids / 100, SYM)
     for field in ("mask", "done"):
         expect(field in batch and len(batch[field]) == 12, f"batch lacks {field!r} (or it has the wrong length)")

@@ -146,9 +146,36 @@ def make_pixel_encoder(env, rng, crop_rng=None):
     return vision.PixelEncoder(env.observation_space, rng, backbone=backbone, augment_rng=crop_rng)
 
 
-def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int, extras=None):
+def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int, extras=None, n_grippers=0):
     from minihil.buffers import ReplayBuffer
-    return ReplayBuffer(capacity, {k: observation_space[k] for k in keys}, act_dim, extras=extras)
+    return ReplayBuffer(capacity, {k: observation_space[k] for k in keys}, act_dim, extras=extras,
+                        extras_rule=grasp_rule(n_grippers) if extras and n_grippers else None)
+
+
+def grasp_rule(n_grippers: int):
+    """The gripper columns' law for ``ReplayBuffer(extras_rule=...)``: every ``grasp_action`` is one
+    of the K = 3^G joint indices and is the index of the action's last G (gripper) entries,
+    ``dqn.commands_to_index``, as the actor records it; else the first bad row as text."""
+    from minihil import dqn
+    G, K = int(n_grippers), dqn.n_actions(n_grippers)
+
+    def rule(action, extra):  # action (N, A), extra {name: (N,)}
+        g = extra.get("grasp_action")
+        if g is None:
+            return None
+        out = (g < 0) | (g >= K)
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            return f"grasp_action of row {i} is {int(g[i])}, expected 0..{K - 1} (one of the {K} gripper actions)"
+        want = dqn.commands_to_index(action[:, -G:])
+        wrong = g != want
+        if wrong.any():
+            i = int(np.flatnonzero(wrong)[0])
+            return (f"grasp_action of row {i} is {int(g[i])}, but that row's gripper entries "
+                    f"{np.round(action[i, -G:], 3).tolist()} are the gripper action {int(want[i])} "
+                    f"(dqn.commands_to_index); the two must agree")
+        return None
+    return rule
 
 
 def buffer_extras(env):
@@ -183,6 +210,7 @@ class Run:
     learner_log: object = None  # learner.csv (metrics.LearnerLog)
     capacity: int = 0  # transitions each buffer keeps
     transport: dict = None  # --processes: actor id -> the last of its batches in the buffers (saved with checkpoints)
+    after_checkpoint: object = None  # called once after the next checkpoint is saved (runner: a resume's folder changes)
 
 
 def build_run(cfg: TrainConfig, clock: float) -> Run:
@@ -207,8 +235,9 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     capacity = cfg.buffer_capacity or (cfg.steps + demo_room + 1000)
     check_memory(capacity, {k: env.observation_space[k] for k in keys}, act_dim)
     run.capacity = capacity
-    demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env))
-    rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env))
+    n_grip = int(getattr(env, "n_grippers", 0))
+    demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env), n_grip)
+    rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env), n_grip)
     crop_rng = run.rngs["crop"] if cfg.augment != "none" else None
     grasp = grasp_config(cfg, env)
     agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=crop_rng, grasp=grasp)

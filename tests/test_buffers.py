@@ -9,6 +9,7 @@ from minihil.spaces import Box
 
 SPACE = {"state": Box((3,), np.float32, -np.inf, np.inf), "image": Box((4, 4, 3), np.uint8, 0, 255)}
 A = 2
+ID_SCALE = 1e-6  # actions carry the observation id too, scaled into the action range [-1, 1]
 
 
 def make_obs(t):
@@ -26,7 +27,7 @@ def fill(buf, episode_lengths, start=0, terminal=True):
         for step in range(L):
             last = step == L - 1
             mask = 0.0 if (last and terminal) else 1.0
-            buf.add(make_obs(t), np.full(A, t, np.float32), float(t), make_obs(t + 1), mask, float(last))
+            buf.add(make_obs(t), np.full(A, t * ID_SCALE, np.float32), float(t), make_obs(t + 1), mask, float(last))
             added.append((t, t + 1, mask, float(last)))
             t += 1
     return added
@@ -41,7 +42,7 @@ def check_consistent(buf, rng, n=500):
     b = buf.sample(n, rng)
     o, o2 = ids(b["obs"]), ids(b["next_obs"])
     np.testing.assert_array_equal(o2, o + 1)
-    np.testing.assert_array_equal(b["action"][:, 0].astype(np.int64), o)
+    np.testing.assert_array_equal(np.rint(b["action"][:, 0] / ID_SCALE).astype(np.int64), o)
     np.testing.assert_array_equal(b["reward"].astype(np.int64), o)
     np.testing.assert_array_equal(b["next_obs"]["image"][:, 0, 0, 0], (o + 1) % 256)
     assert b["obs"]["image"].dtype == np.uint8 and b["obs"]["state"].dtype == np.float32
@@ -122,7 +123,7 @@ def test_save_load_round_trip(tmp_path):
         np.testing.assert_array_equal(a[field], b[field])
     # Adding after loading continues the same episode: the next frame is shared again.
     last = ids(b["next_obs"])[-1]
-    other.add(make_obs(last), np.full(A, last, np.float32), float(last), make_obs(last + 1), 1.0, 0.0)
+    other.add(make_obs(last), np.full(A, last * ID_SCALE, np.float32), float(last), make_obs(last + 1), 1.0, 0.0)
     np.testing.assert_array_equal(ids(other.transitions()["next_obs"])[-1], last + 1)
     check_consistent(other, np.random.default_rng(3))
     # The file holds no pickled objects.
