@@ -49,7 +49,7 @@ import numpy as np  # noqa: E402
 from minihil import cli, runfolder  # noqa: E402
 from minihil.hil import is_off_course  # noqa: E402
 
-VISITED = "visited.npz"  # obs/<key> (T, ...), action (T, A) executed, intervened (T,), episode (T,), step (T,)
+VISITED = runfolder.VISITED  # "visited.npz": obs/<key> (T, ...), action (T, A) executed, intervened (T,), episode (T,), step (T,)
 HGDAGGER_FILES = (VISITED,)
 
 
@@ -151,7 +151,7 @@ def train_hgdagger(hcfg: HGDAggerConfig, argv=None) -> dict:
     clock = time.time()
     ref = reference_budget(hcfg.reference)
     with runfolder.exclusive(hcfg.out):
-        runfolder.check_new_folder(hcfg.out, hcfg.overwrite)
+        runfolder.check_new_folder(hcfg.out, hcfg.overwrite, resumable=False)
         if hcfg.overwrite:
             runfolder.clear_run(hcfg.out)
             for name in HGDAGGER_FILES:

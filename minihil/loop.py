@@ -118,6 +118,9 @@ def checkpoint(run: Run) -> None:
     if run.transport is not None:  # --processes: which batches of each actor the buffers hold
         state["transport"] = dict(run.transport)
     runfolder.save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, state)
+    hook, run.after_checkpoint = run.after_checkpoint, None
+    if hook is not None:  # (runner: a resume changes the rest of the folder only now)
+        hook()
     if run.cfg.keep_checkpoints:  # (minihil.analysis reads the critics of every kept step)
         runfolder.keep_checkpoint(run.dir, run.actor.steps)
 
@@ -153,6 +156,11 @@ def start(run: Run, point: dict | None) -> None:
               f"(episode {run.counters['episodes']}, {run.learner.updates} updates)", flush=True)
     else:
         episodes, n = demonstrations(run)
+        room = run.learner.buffers["demo"].capacity
+        if n > room:  # the FIFO would silently keep only the last `room` of them
+            raise ValueError(f"--buffer-capacity {room}: the demos hold {n} transitions, more than a buffer "
+                             f"keeps; give --buffer-capacity {n} or more (or leave it out: room for the demos "
+                             f"and every step)")
         for ep in episodes:
             extras = run.learner.buffers["demo"].extras
             if extras and not set(extras) <= set(ep):  # a demo file's episodes: derive the gripper's columns

@@ -37,8 +37,10 @@ CURVES, GIF, POLICY, CHECKPOINT, STATE = "learning_curves.png", "rollout.gif", "
 CHECKPOINT_FILES = ("learner.npz", "actor.npz", "demo_buffer.npz", "rl_buffer.npz", STATE)
 # Every name a run writes; a folder holding any of them holds a run.
 KEPT = "checkpoints"  # --keep-checkpoints: learner-<step>.npz of every checkpoint (keep_checkpoint)
+VISITED = "visited.npz"  # an HG-DAgger run's visited states (hgdagger.VISITED)
+ANALYSIS = "analysis"    # minihil.analysis's default output folder inside the run
 RUN_FILES = (CONFIG, METRICS, LEARNER, EVAL, CURVES, GIF, POLICY, "bc_policy.npz", CHECKPOINT,
-             CHECKPOINT + ".old", CHECKPOINT + ".tmp", KEPT)
+             CHECKPOINT + ".old", CHECKPOINT + ".tmp", KEPT, VISITED, ANALYSIS)
 COUNTERS = ("env_transitions", "episodes", "demo_transitions", "intervention_transitions", "updates",
             "last_sync", "next_checkpoint")  # whole numbers >= 0 in state.json
 
@@ -161,8 +163,10 @@ def holds_run(folder) -> list:
     return [name for name in RUN_FILES if os.path.exists(os.path.join(folder, name))]
 
 
-def check_new_folder(out, overwrite: bool) -> None:
-    """A new run's folder: refused when it is a file, or already holds a run (unless ``overwrite``)."""
+def check_new_folder(out, overwrite: bool, resumable: bool = True) -> None:
+    """A new run's folder: refused when it is a file, or already holds a run (unless ``overwrite``).
+    ``resumable``: the command has ``--resume`` (train's RLPD runs; not hgdagger, not ``--algo bc``);
+    only then, and only when the folder holds a checkpoint, does the refusal suggest it."""
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out {out} is a file, not a folder")
     parent = os.path.dirname(os.path.abspath(out))
@@ -173,8 +177,12 @@ def check_new_folder(out, overwrite: bool) -> None:
         parent = os.path.dirname(parent)
     found = holds_run(out) if os.path.isdir(out) else []
     if found and not overwrite:
-        raise ValueError(f"--out {out} already holds a run ({', '.join(found)}); continue it with "
-                         f"--resume {out}, choose another --out, or give --overwrite to replace it")
+        if resumable and os.path.isdir(checkpoint_path(out)):
+            nxt = f"continue it with --resume {out}, choose another --out, or give --overwrite to replace it"
+        else:
+            nxt = ("it has no checkpoint to continue from" + ("" if resumable else " (this command trains in one go)")
+                   + "; give --overwrite to replace it (start it again), or choose another --out")
+        raise ValueError(f"--out {out} already holds a run ({', '.join(found)}); {nxt}")
 
 
 def finished(state: dict, steps: int, eval_trials: int) -> bool:

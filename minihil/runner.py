@@ -6,6 +6,11 @@ config.json, fill the demo buffer (``loop.start``), run a loop until the budget,
 policy and evaluate it by ground truth. The loop is an argument: ``loop.learn`` (actor and
 learner taking turns in one process) or the learner of ``minihil.roles`` serving actor processes.
 ``train_bc`` is the behaviour-cloning baseline on the same demos.
+
+What a failure leaves: a new run that fails before its first checkpoint (bc: before its policy)
+leaves no run files (``nothing_half_made``), so the same command works again; a resume changes
+nothing of the folder before its own first checkpoint (``resumed``: config.json's record of the
+resume, policy.npz removed), so a finished run keeps its policy.npz and config.json.
 """
 import contextlib
 import dataclasses
@@ -59,6 +64,27 @@ def write_config(run: Run, command: str, saved: dict | None = None) -> None:
     runfolder.write_json(os.path.join(run.dir, runfolder.CONFIG), config)
 
 
+def resumed(run: Run, command: str, point: dict) -> None:
+    """A resumed run's first checkpoint is saved: config.json records the resume, and policy.npz
+    goes if training goes on (the checkpoint is then the newest policy)."""
+    write_config(run, command, point["config"])
+    if run.actor.steps < run.cfg.steps and os.path.exists(os.path.join(run.dir, POLICY)):
+        os.remove(os.path.join(run.dir, POLICY))
+
+
+@contextlib.contextmanager
+def nothing_half_made(run_dir, kept: str):
+    """A new run that fails (or is interrupted) before ``kept`` exists in ``run_dir`` (its first
+    checkpoint; bc's policy) has nothing to continue from: its files go, so that the same command
+    works again (not "already holds a run")."""
+    try:
+        yield
+    except BaseException:
+        if not os.path.exists(os.path.join(run_dir, kept)):
+            runfolder.clear_run(run_dir)
+        raise
+
+
 def run_training(cfg: TrainConfig, argv, clock: float, learn=learn, run_eval=run_eval,
                  prog: str = "minihil.train", build=build_run) -> dict:
     """One run of a resolved ``cfg`` into ``cfg.out`` (or continuing ``cfg.resume``), from its
@@ -75,7 +101,8 @@ def run_training(cfg: TrainConfig, argv, clock: float, learn=learn, run_eval=run
     if cfg.resume:  # read and check the whole folder before anything in it changes
         from minihil.metrics import EPISODE_COLUMNS, LEARNER_COLUMNS
         if cfg.algo != "rlpd":
-            raise ValueError(f"--resume {run_dir}: a {cfg.algo} run trains in one go and has no checkpoint")
+            raise ValueError(f"--resume {run_dir}: a {cfg.algo} run trains in one go and has no checkpoint; "
+                             f"start it again with its command (config.json's 'command') and --overwrite")
         point = runfolder.check_resume(run_dir, STREAMS, EPISODE_COLUMNS, LEARNER_COLUMNS)
         at = point["state"]["counters"]["env_transitions"]
         if cfg.steps < at:
@@ -93,21 +120,28 @@ def run_training(cfg: TrainConfig, argv, clock: float, learn=learn, run_eval=run
                       f"to evaluate again)", flush=True)
                 return summary
     else:
-        runfolder.check_new_folder(cfg.out, cfg.overwrite)
+        runfolder.check_new_folder(cfg.out, cfg.overwrite, resumable=cfg.algo == "rlpd")
     run = build(cfg, clock)  # (nothing is written yet)
     if point is not None:
         check_reward(run, point["config"])
-        restore_checkpoint(run, point)
-    elif cfg.overwrite:
-        runfolder.clear_run(run_dir)
-    os.makedirs(run_dir, exist_ok=True)
-    write_config(run, command, point["config"] if point else None)
-    if cfg.algo == "bc":
-        return train_bc(run, run_eval)
-    if point is not None and run.actor.steps < cfg.steps and os.path.exists(os.path.join(run_dir, POLICY)):
-        os.remove(os.path.join(run_dir, POLICY))  # training goes on: the checkpoint is the newest policy
-    start(run, point)
+        restore_checkpoint(run, point)  # every buffer row checked (ReplayBuffer.load) before any write
+        # The rest of the folder changes only once the resumed run has saved a checkpoint of its
+        # own: a resume that fails before that leaves a finished run's policy.npz and config.json.
+        run.after_checkpoint = lambda: resumed(run, command, point)
+        start(run, point)
+    else:
+        if cfg.overwrite:
+            runfolder.clear_run(run_dir)
+        os.makedirs(run_dir, exist_ok=True)
+        with nothing_half_made(run_dir, "bc_policy.npz" if cfg.algo == "bc" else runfolder.CHECKPOINT):
+            write_config(run, command)
+            if cfg.algo == "bc":
+                return train_bc(run, run_eval)
+            start(run, point)  # the demos, then checkpoint 0
     learn(run)
+    if run.after_checkpoint is not None:  # a resume that only evaluates again (no new checkpoint)
+        run.after_checkpoint()
+        run.after_checkpoint = None
     finish_curves(run)
     wall = elapsed(run)
     save_policy(run)
