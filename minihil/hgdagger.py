@@ -157,7 +157,8 @@ def train_hgdagger(hcfg: HGDAggerConfig, argv=None) -> dict:
             for name in HGDAGGER_FILES:
                 if os.path.exists(os.path.join(hcfg.out, name)):
                     os.remove(os.path.join(hcfg.out, name))
-        return _train(hcfg, ref, clock, argv)
+        with runfolder.nothing_half_made(hcfg.out, "bc_policy.npz"):  # (a failure leaves no half run)
+            return _train(hcfg, ref, clock, argv)
 
 
 def _retrain(cfg, data: dict, keys: list, env, rngs: dict, steps: int):

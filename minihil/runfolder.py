@@ -185,6 +185,19 @@ def check_new_folder(out, overwrite: bool, resumable: bool = True) -> None:
         raise ValueError(f"--out {out} already holds a run ({', '.join(found)}); {nxt}")
 
 
+@contextlib.contextmanager
+def nothing_half_made(run_dir, kept: str):
+    """A new run that fails (or is interrupted) before ``kept`` exists in ``run_dir`` (its first
+    checkpoint; a bc or HG-DAgger run's policy) has nothing to continue from: its files go, so that
+    the same command works again (not "already holds a run")."""
+    try:
+        yield
+    except BaseException:
+        if not os.path.exists(os.path.join(run_dir, kept)):
+            clear_run(run_dir)
+        raise
+
+
 def finished(state: dict, steps: int, eval_trials: int) -> bool:
     """The checkpoint (its state.json) is at the end of ``steps`` and already evaluated on
     ``eval_trials`` trials (0: evaluation skipped): a resume has nothing to do."""

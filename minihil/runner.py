@@ -8,7 +8,7 @@ learner taking turns in one process) or the learner of ``minihil.roles`` serving
 ``train_bc`` is the behaviour-cloning baseline on the same demos.
 
 What a failure leaves: a new run that fails before its first checkpoint (bc: before its policy)
-leaves no run files (``nothing_half_made``), so the same command works again; a resume changes
+leaves no run files (``runfolder.nothing_half_made``), so the same command works again; a resume changes
 nothing of the folder before its own first checkpoint (``resumed``: config.json's record of the
 resume, policy.npz removed), so a finished run keeps its policy.npz and config.json.
 """
@@ -72,19 +72,6 @@ def resumed(run: Run, command: str, point: dict) -> None:
         os.remove(os.path.join(run.dir, POLICY))
 
 
-@contextlib.contextmanager
-def nothing_half_made(run_dir, kept: str):
-    """A new run that fails (or is interrupted) before ``kept`` exists in ``run_dir`` (its first
-    checkpoint; bc's policy) has nothing to continue from: its files go, so that the same command
-    works again (not "already holds a run")."""
-    try:
-        yield
-    except BaseException:
-        if not os.path.exists(os.path.join(run_dir, kept)):
-            runfolder.clear_run(run_dir)
-        raise
-
-
 def run_training(cfg: TrainConfig, argv, clock: float, learn=learn, run_eval=run_eval,
                  prog: str = "minihil.train", build=build_run) -> dict:
     """One run of a resolved ``cfg`` into ``cfg.out`` (or continuing ``cfg.resume``), from its
@@ -133,7 +120,7 @@ def run_training(cfg: TrainConfig, argv, clock: float, learn=learn, run_eval=run
         if cfg.overwrite:
             runfolder.clear_run(run_dir)
         os.makedirs(run_dir, exist_ok=True)
-        with nothing_half_made(run_dir, "bc_policy.npz" if cfg.algo == "bc" else runfolder.CHECKPOINT):
+        with runfolder.nothing_half_made(run_dir, "bc_policy.npz" if cfg.algo == "bc" else runfolder.CHECKPOINT):
             write_config(run, command)
             if cfg.algo == "bc":
                 return train_bc(run, run_eval)

@@ -92,3 +92,26 @@ def test_a_reference_that_is_not_a_hilserl_run_is_refused(tmp_path):
     with pytest.raises(ValueError, match="config.json"):
         hgdagger.train_hgdagger(hgdagger.HGDAggerConfig(reference=str(tmp_path), out=str(tmp_path / "o")))
     assert hgdagger.main(["--reference", str(tmp_path / "nowhere")]) == 1
+
+
+def test_a_failed_hgdagger_run_leaves_no_files_and_a_finished_one_is_not_told_to_resume(reference, tmp_path,
+                                                                                        monkeypatch, capsys):
+    """Review findings 14, 15: a failure before the policy is saved removes config.json and the
+    rest, so the same command works again; a second run into the finished folder is told
+    --overwrite (hgdagger has no --resume)."""
+    from minihil import bc
+    out = tmp_path / "hgd"
+    argv = ["--reference", str(reference), "--out", str(out), "--bc-steps", "5", "--eval-trials", "0"]
+
+    def broken(*a, **kw):
+        raise ValueError("BC failed (test)")
+    monkeypatch.setattr(bc, "train_bc", broken)
+    assert hgdagger.main(argv) == 1
+    assert "BC failed" in capsys.readouterr().err
+    assert not out.exists() or runfolder.holds_run(str(out)) == []
+    monkeypatch.undo()
+    assert hgdagger.main(argv) == 0 and (out / "bc_policy.npz").is_file()
+    capsys.readouterr()
+    assert hgdagger.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "already holds a run" in err and "--overwrite" in err and "--resume" not in err
