@@ -49,7 +49,7 @@ import numpy as np  # noqa: E402
 from minihil import cli, runfolder  # noqa: E402
 from minihil.hil import is_off_course  # noqa: E402
 
-VISITED = "visited.npz"  # obs/<key> (T, ...), action (T, A) executed, intervened (T,), episode (T,), step (T,)
+VISITED = runfolder.VISITED  # "visited.npz": obs/<key> (T, ...), action (T, A) executed, intervened (T,), episode (T,), step (T,)
 HGDAGGER_FILES = (VISITED,)
 
 
@@ -151,13 +151,14 @@ def train_hgdagger(hcfg: HGDAggerConfig, argv=None) -> dict:
     clock = time.time()
     ref = reference_budget(hcfg.reference)
     with runfolder.exclusive(hcfg.out):
-        runfolder.check_new_folder(hcfg.out, hcfg.overwrite)
+        runfolder.check_new_folder(hcfg.out, hcfg.overwrite, resumable=False)
         if hcfg.overwrite:
             runfolder.clear_run(hcfg.out)
             for name in HGDAGGER_FILES:
                 if os.path.exists(os.path.join(hcfg.out, name)):
                     os.remove(os.path.join(hcfg.out, name))
-        return _train(hcfg, ref, clock, argv)
+        with runfolder.nothing_half_made(hcfg.out, "bc_policy.npz"):  # (a failure leaves no half run)
+            return _train(hcfg, ref, clock, argv)
 
 
 def _retrain(cfg, data: dict, keys: list, env, rngs: dict, steps: int):

@@ -146,9 +146,36 @@ def make_pixel_encoder(env, rng, crop_rng=None):
     return vision.PixelEncoder(env.observation_space, rng, backbone=backbone, augment_rng=crop_rng)
 
 
-def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int, extras=None):
+def make_buffer(capacity: int, observation_space: dict, keys: list, act_dim: int, extras=None, n_grippers=0):
     from minihil.buffers import ReplayBuffer
-    return ReplayBuffer(capacity, {k: observation_space[k] for k in keys}, act_dim, extras=extras)
+    return ReplayBuffer(capacity, {k: observation_space[k] for k in keys}, act_dim, extras=extras,
+                        extras_rule=grasp_rule(n_grippers) if extras and n_grippers else None)
+
+
+def grasp_rule(n_grippers: int):
+    """The gripper columns' law for ``ReplayBuffer(extras_rule=...)``: every ``grasp_action`` is one
+    of the K = 3^G joint indices and is the index of the action's last G (gripper) entries,
+    ``dqn.commands_to_index``, as the actor records it; else the first bad row as text."""
+    from minihil import dqn
+    G, K = int(n_grippers), dqn.n_actions(n_grippers)
+
+    def rule(action, extra):  # action (N, A), extra {name: (N,)}
+        g = extra.get("grasp_action")
+        if g is None:
+            return None
+        out = (g < 0) | (g >= K)
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            return f"grasp_action of row {i} is {int(g[i])}, expected 0..{K - 1} (one of the {K} gripper actions)"
+        want = dqn.commands_to_index(action[:, -G:])
+        wrong = g != want
+        if wrong.any():
+            i = int(np.flatnonzero(wrong)[0])
+            return (f"grasp_action of row {i} is {int(g[i])}, but that row's gripper entries "
+                    f"{np.round(action[i, -G:], 3).tolist()} are the gripper action {int(want[i])} "
+                    f"(dqn.commands_to_index); the two must agree")
+        return None
+    return rule
 
 
 def buffer_extras(env):
@@ -183,13 +210,14 @@ class Run:
     learner_log: object = None  # learner.csv (metrics.LearnerLog)
     capacity: int = 0  # transitions each buffer keeps
     transport: dict = None  # --processes: actor id -> the last of its batches in the buffers (saved with checkpoints)
+    after_checkpoint: object = None  # called once after the next checkpoint is saved (runner: a resume's folder changes)
 
 
 def build_run(cfg: TrainConfig, clock: float) -> Run:
     from minihil.actor import Actor
     from minihil.buffers import sample_symmetric
     from minihil.learner import Learner
-    from minihil.metrics import EpisodeLog, LearnerLog
+    from minihil.metrics import EpisodeLog, LearnerLog, learner_columns
 
     env = make_env(cfg)
     keys = policy_keys(env.observation_space, cfg.obs)
@@ -207,8 +235,9 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     capacity = cfg.buffer_capacity or (cfg.steps + demo_room + 1000)
     check_memory(capacity, {k: env.observation_space[k] for k in keys}, act_dim)
     run.capacity = capacity
-    demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env))
-    rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env))
+    n_grip = int(getattr(env, "n_grippers", 0))
+    demo_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env), n_grip)
+    rl_buffer = make_buffer(capacity, env.observation_space, keys, act_dim, buffer_extras(env), n_grip)
     crop_rng = run.rngs["crop"] if cfg.augment != "none" else None
     grasp = grasp_config(cfg, env)
     agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=crop_rng, grasp=grasp)
@@ -222,7 +251,7 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     run.actor = Actor(env, make_human(cfg, run.rngs, env), policy_copy, run.featurize, keys, run.rngs,
                       random_steps=cfg.random_steps)
     run.log = EpisodeLog(os.path.join(run.dir, runfolder.METRICS), dt=env.dt)
-    run.learner_log = LearnerLog(os.path.join(run.dir, runfolder.LEARNER))
+    run.learner_log = LearnerLog(os.path.join(run.dir, runfolder.LEARNER), learner_columns(grasp is not None))
     return run
 
 
@@ -255,8 +284,8 @@ def load_policy(run_dir: str) -> tuple:
     the final one (``policy.npz``, the policy eval.json measured) when training has finished,
     else (still training, or a run from before policy.npz existed) the latest checkpoint's. Returns ``(act, cfg)``: ``act(obs, rng=None)`` maps one
     observation of ``make_env(cfg)``'s kind to an action (A,), sampled with ``rng``, the mean
-    without; ``cfg`` is the run's TrainConfig. Raises ValueError when run_dir is not a run folder
-    or its files cannot be read."""
+    without (the observation and rng checked first: ``check_observation``); ``cfg`` is the run's
+    TrainConfig. Raises ValueError when run_dir is not a run folder or its files cannot be read."""
     cfg = load_run_config(run_dir)
     if cfg.algo != "rlpd":
         raise ValueError(f"{run_dir}: a {cfg.algo} run has no RLPD policy checkpoint")
@@ -274,7 +303,8 @@ def load_policy(run_dir: str) -> tuple:
     if "version" not in snapshot:
         raise ValueError(f"{run_dir}: its policy file holds no policy snapshot (no 'version' entry)")
     env = make_env(cfg, evaluation=True)  # only for the spaces (and the backbone with pixels)
-    keys = policy_keys(env.observation_space, cfg.obs)
+    space = env.observation_space
+    keys = policy_keys(space, cfg.obs)
     agent = make_agent(env, keys, cfg.obs, agent_config(cfg), np.random.default_rng(0), policy_only=True,
                        grasp=grasp_config(cfg, env))
     env.close()
@@ -286,8 +316,39 @@ def load_policy(run_dir: str) -> tuple:
     featurize = make_featurize(cfg.obs, keys)
 
     def act(obs, rng=None):
-        batch = {k: np.asarray(obs[k])[None] for k in keys}
+        batch = {k: v[None] for k, v in check_observation(obs, space, keys, rng, f"the policy of {run_dir}").items()}
         return np.asarray(agent.act(featurize(batch), rng, rng is None), dtype=np.float32)[0]
 
     return act, cfg
+
+
+def check_observation(obs, space: dict, keys: list, rng=None, who: str = "act") -> dict:
+    """One observation of ``space`` (the env's observation_space), as the policy reads it:
+    ``{key: array}`` for ``keys``, each of its Box's shape, real numbers and finite (not against
+    the Box's bounds, which the simulator's own readings can leave: gripper_pos did in
+    benchmarks/bench_grasp.py's probe);
+    ``rng`` None or an np.random.Generator. TypeError for a wrong type, ValueError for a wrong
+    value, each naming the key and what is expected (``who``: the caller, for the messages)."""
+    if rng is not None and not isinstance(rng, np.random.Generator):
+        raise TypeError(f"{who}: rng must be None (the mean action) or an np.random.Generator, "
+                        f"got {type(rng).__name__}")
+    if not hasattr(obs, "keys") or not hasattr(obs, "__getitem__"):
+        raise TypeError(f"{who}: obs must be a dict of arrays {{{', '.join(keys)}}} (one observation of the "
+                        f"run's env, as env.reset and env.step return it), got {type(obs).__name__}")
+    missing = [k for k in keys if k not in obs]
+    if missing:
+        raise ValueError(f"{who}: obs lacks {missing}; the policy reads {keys} (an observation of another "
+                         f"task or --obs?)")
+    out = {}
+    for k in keys:
+        box, x = space[k], np.asarray(obs[k])
+        if x.dtype.kind not in "fiu":
+            raise TypeError(f"{who}: obs[{k!r}] must hold real numbers ({box.dtype.name}), got dtype {x.dtype}")
+        if x.shape != box.shape:
+            raise ValueError(f"{who}: obs[{k!r}] has shape {x.shape}, expected {box.shape} (one observation, "
+                             f"no batch axis)")
+        if not np.isfinite(x).all():
+            raise ValueError(f"{who}: obs[{k!r}] holds NaN or inf")
+        out[k] = x
+    return out
 
