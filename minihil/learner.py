@@ -16,52 +16,11 @@ import math  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from minihil import dqn
 from minihil.actor import message_batch, pack_params, unpack_obs
 from minihil.hil import route_batch
 from minihil.rlpd import NonFiniteLossError
 
 EPISODE_KEYS = ("episode/success", "episode/length", "episode/intervened_steps")  # (E,) each
-MAX_ABS_REWARD = 1e6  # a peer's reward beyond this is refused (the tasks' rewards are 0/1 plus small penalties)
-
-
-def check_transition_ranges(action, reward, mask, done) -> None:
-    """ValueError unless every value of a batch's transitions is one an env can produce: actions
-    in [-1, 1] (every task's action space), ``mask`` and ``done`` 0 or 1, rewards finite with
-    ``|reward| <= MAX_ABS_REWARD`` (1e30 would make the critic's loss inf many updates later).
-
-    Shapes: action (T, A), reward/mask/done (T,)."""
-    action = np.asarray(action, np.float64)
-    bad = ~(np.abs(action) <= 1.0)                                    # (NaN fails too)
-    if bad.any():
-        row = int(np.argwhere(bad)[0][0])
-        raise ValueError(f"action (row {row}) is {action[row].tolist()}, expected values in [-1, 1]")
-    for name, v in (("mask", mask), ("done", done)):
-        v = np.asarray(v, np.float64)
-        if not np.all((v == 0) | (v == 1)):
-            raise ValueError(f"{name} must be 0 or 1, got {v[~((v == 0) | (v == 1))][0]}")
-    reward = np.asarray(reward, np.float64)
-    if not np.all(np.abs(reward) <= MAX_ABS_REWARD):
-        raise ValueError(f"reward {reward[~(np.abs(reward) <= MAX_ABS_REWARD)][0]} is not a finite number "
-                         f"in [-{MAX_ABS_REWARD:g}, {MAX_ABS_REWARD:g}]")
-
-
-def check_grasp_actions(action, grasp_action, n_grippers: int) -> None:
-    """ValueError unless ``grasp_action`` (T,) integers is, row by row, the discrete action the
-    executed ``action`` (T, A)'s last ``n_grippers`` entries stand for (``dqn.commands_to_index``,
-    as ``Actor.collect`` records it): the grasp critic learns from these labels."""
-    g = np.asarray(grasp_action)
-    K = dqn.n_actions(n_grippers)
-    if g.dtype.kind not in "iu" or not np.all((g >= 0) & (g < K)):
-        raise ValueError(f"grasp_action must be integers in 0..{K - 1}, got {g.dtype} "
-                         f"{g[:8].tolist()}{' ...' if g.size > 8 else ''}")
-    want = dqn.commands_to_index(np.asarray(action, np.float64)[:, -n_grippers:])   # (T,)
-    if not np.array_equal(g, want):
-        row = int(np.flatnonzero(g != want)[0])
-        raise ValueError(f"grasp_action (row {row}) is {int(g[row])}, but the action's gripper entries "
-                         f"{np.asarray(action)[row, -n_grippers:].tolist()} are index {int(want[row])}")
-
-
 def check_episodes(message: dict, max_steps) -> None:
     """ValueError unless the ``episode/*`` entries (one row per episode the batch ends) are ones
     the batch can have: as many as its done rows, a length in 1..``max_steps`` (the env's time
@@ -101,14 +60,12 @@ class Learner:
         batch_size: rows per ``agent.update`` call (half from each buffer); default
             ``agent.rows_per_update`` (critic_actor_ratio minibatches of the configured size).
         max_episode_steps: the env's time limit (``check`` refuses longer episodes); None: none.
-        n_grippers: G, the env's grippers (the last G action entries; ``check`` compares them
-            with ``grasp_action``); 0 for a task without one.
     """
 
     def __init__(self, agent, demo_buffer, rl_buffer, featurize, sample, rng, batch_size=None,
-                 max_episode_steps=None, n_grippers=0):
+                 max_episode_steps=None):
         self.agent = agent
-        self.max_episode_steps, self.n_grippers = max_episode_steps, int(n_grippers)
+        self.max_episode_steps = max_episode_steps
         self.buffers = {"demo": demo_buffer, "rl": rl_buffer}
         self.featurize, self.sample = featurize, sample
         self.rng = rng
@@ -122,9 +79,10 @@ class Learner:
         episodes can take this TransitionBatch: the ``episode/*`` entries, one row per finished
         episode, and transitions the RL buffer (which gets every one) accepts. Reads only the
         buffers' layout, so a server thread may call it for a batch from another process before
-        it counts it: a bad batch is then its sender's fault, not the learner's crash. Beyond the
-        buffers' own checks: ``check_transition_ranges``, ``check_grasp_actions`` (a gripper task)
-        and ``check_episodes``."""
+        it counts it: a bad batch is then its sender's fault, not the learner's crash. The buffers'
+        own checks hold the values (``ReplayBuffer.check_batch``: actions in [-1, 1], rewards,
+        masks, a gripper task's ``grasp_action`` against its action, ``wiring.grasp_rule``);
+        ``check_episodes`` the episodes' statistics."""
         shapes = {k: np.shape(message.get(k)) for k in EPISODE_KEYS}
         if any(k not in message for k in EPISODE_KEYS) or len({s for s in shapes.values()}) != 1 or any(
                 len(s) != 1 or message[k].dtype.kind not in "biu" for k, s in shapes.items()):
@@ -138,9 +96,6 @@ class Learner:
             raise ValueError(f"a TransitionBatch of this task needs the columns {missing}")
         rl.check_batch(batch["obs"], batch["action"], batch["reward"], batch["next_obs"], batch["mask"],
                        batch["done"], **{k: batch[k] for k in rl.extras})
-        check_transition_ranges(batch["action"], batch["reward"], batch["mask"], batch["done"])
-        if self.n_grippers:
-            check_grasp_actions(batch["action"], batch["grasp_action"], self.n_grippers)
         check_episodes(message, self.max_episode_steps)
 
     def ingest(self, message: dict) -> dict:

@@ -243,7 +243,7 @@ def build_run(cfg: TrainConfig, clock: float) -> Run:
     agent = make_agent(env, keys, cfg.obs, agent_cfg, run.rngs["agent"], crop_rng=crop_rng, grasp=grasp)
     run.learner = Learner(agent, demo_buffer, rl_buffer, run.featurize, sample_symmetric,
                           run.rngs["sample"],  # batches of agent.rows_per_update rows
-                          max_episode_steps=env.max_steps, n_grippers=getattr(env, "n_grippers", 0))
+                          max_episode_steps=env.max_steps)
     # The actor's policy copy (an rlpd.Policy: no critics) gets its weights only from snapshots;
     # its own init is irrelevant, and it never crops (no crop_rng).
     policy_copy = make_agent(env, keys, cfg.obs, agent_cfg, np.random.default_rng(0), policy_only=True,

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import minihil  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
-from minihil import frames, learner as learner_module, processes, roles, train, transport as tp
+from minihil import frames, processes, roles, train, transport as tp
 from minihil.loop import TrainingStopped
 
 KEY = b"h" * 32
@@ -110,11 +110,7 @@ def test_values_no_env_gives_are_refused(pick_run):
         learner.check(with_(ended, reward=np.full_like(ended["reward"], 1e30)))
     with pytest.raises(ValueError, match="mask"):
         learner.check(with_(ended, mask=np.full_like(ended["mask"], 0.5)))
-    # the one function that holds these ranges (buffers may get the same checks: one place to join)
-    with pytest.raises(ValueError, match="reward"):
-        learner_module.check_transition_ranges(ended["action"], np.array([learner_module.MAX_ABS_REWARD * 2]),
-                                               ended["mask"][:1], ended["done"][:1])
-    learner_module.check_transition_ranges(ended["action"], ended["reward"], ended["mask"], ended["done"])
+
 
 
 # ---------------------------------------------------------------------------------------------
