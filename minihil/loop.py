@@ -32,11 +32,13 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
     Each episode is ``dict(obs={k: (L, ...)}, action (L, A), reward (L,), next_obs, mask, done)``.
     """
     max_attempts = 10 * max(n, 1) if max_attempts is None else max_attempts
-    episodes, attempts = [], 0
+    episodes, attempts, early = [], 0, 0  # early: ended by a learned reward before the true success
     while len(episodes) < n:
         if attempts >= max_attempts:
+            why = (f"; the reward classifier ended {early} of them before the simulator's success "
+                   f"(it fires too early: retrain it, python -m minihil.classifier --task ...)" if early else "")
             raise TrainingStopped(f"the scripted expert succeeded in only {len(episodes)} of {attempts} "
-                               f"episodes; cannot collect {n} demonstrations")
+                                  f"episodes{why}; cannot collect {n} demonstrations")
         attempts += 1
         obs, _ = env.reset(seed=int(rng.integers(0, EVAL_SEED_BASE)))
         expert.reset()
@@ -51,6 +53,8 @@ def collect_demos(env, expert, n: int, rng, keys: list, max_attempts: int | None
             obs = next_obs
             if terminated or truncated:
                 break
+        if terminated and reward > 0 and not info.get("success", False):
+            early += 1
         if info.get("success", False):
             o, a, r, o2, m, d, infos = zip(*steps)
             episodes.append({"obs": {k: np.stack([x[k] for x in o]) for k in keys},
@@ -118,6 +122,9 @@ def checkpoint(run: Run) -> None:
     if run.transport is not None:  # --processes: which batches of each actor the buffers hold
         state["transport"] = dict(run.transport)
     runfolder.save_checkpoint(run.dir, run.learner, run.actor, run.snapshot, state)
+    hook, run.after_checkpoint = run.after_checkpoint, None
+    if hook is not None:  # (runner: a resume changes the rest of the folder only now)
+        hook()
     if run.cfg.keep_checkpoints:  # (minihil.analysis reads the critics of every kept step)
         runfolder.keep_checkpoint(run.dir, run.actor.steps)
 
@@ -153,6 +160,11 @@ def start(run: Run, point: dict | None) -> None:
               f"(episode {run.counters['episodes']}, {run.learner.updates} updates)", flush=True)
     else:
         episodes, n = demonstrations(run)
+        room = run.learner.buffers["demo"].capacity
+        if n > room:  # the FIFO would silently keep only the last `room` of them
+            raise ValueError(f"--buffer-capacity {room}: the demos hold {n} transitions, more than a buffer "
+                             f"keeps; give --buffer-capacity {n} or more (or leave it out: room for the demos "
+                             f"and every step)")
         for ep in episodes:
             extras = run.learner.buffers["demo"].extras
             if extras and not set(extras) <= set(ep):  # a demo file's episodes: derive the gripper's columns
