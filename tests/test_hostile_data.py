@@ -4,7 +4,6 @@ buffers, demo files and run folders refuse, and what a failure leaves behind.
 The probes are the review's (/tmp/review2: tamper.py edits a checkpoint's array, mkdemo*.py write
 demo files with actions of 50 or on evaluation seeds), remade here with tiny runs.
 """
-import hashlib
 import json
 import os
 import shutil
@@ -18,18 +17,11 @@ from minihil import env as E
 from minihil.actor import EVAL_SEED_BASE
 from minihil.buffers import ReplayBuffer
 from minihil.spaces import Box
+from test_runfolder import hashes  # noqa: E402  ({path: sha256} of a folder)
 
 SPACE = {"x": Box((2,), np.float32, -np.inf, np.inf)}
 
 
-def hashes(folder) -> dict:
-    out = {}
-    for root, _, files in os.walk(folder):
-        for name in files:
-            path = os.path.join(root, name)
-            with open(path, "rb") as f:
-                out[os.path.relpath(path, folder)] = hashlib.sha256(f.read()).hexdigest()
-    return out
 
 
 def tamper(path, key, edit):

@@ -11,7 +11,6 @@ import struct
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -19,24 +18,16 @@ import pytest
 import minihil  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
 from minihil import frames, processes, roles, train, transport as tp
 from minihil.loop import TrainingStopped
+from test_transport import quiet, until as _until  # noqa: E402  (the transport tests' waiting helpers)
+
+
+def until(condition, step=None):
+    return _until(condition, timeout=5.0, step=step)  # these tests' peers start processes: a longer wait
 
 KEY = b"h" * 32
 FAST = dict(heartbeat=0.05, timeout=0.5)
 
 
-def until(condition, timeout=5.0, step=None):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if step is not None:
-            step()
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
-
-
-def quiet(_text):
-    pass
 
 
 # ---------------------------------------------------------------------------------------------
