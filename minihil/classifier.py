@@ -317,9 +317,9 @@ class ClassifierConfig:
     hard_episodes: int = cli.field(20, low=0)
     """at most this many fresh expert episodes (with twice the noise), and up to as many again of random motion (--wander), are searched for hard examples"""
     hard_policy: str = ""
-    """a pixel training run's folder (minihil.train --out): also roll out its policy and add the
-    frames the classifier gets wrong there (the paper's extra false-positive data; fixes a reward
-    the policy has learnt to hack)"""
+    """pixel training run folders (minihil.train --out), comma-separated: also roll out each run's
+    policy and add the frames the classifier gets wrong there (the paper's extra false-positive
+    data; fixes a reward the policy has learnt to hack)"""
     hard_policy_episodes: int = cli.field(20, low=0)
     """episodes of that policy to search"""
     noise: float = cli.field(0.15, low=0, high=10)
@@ -344,8 +344,9 @@ def run(cfg, argv=None, log=print):
         raise ValueError(f"unknown task {cfg.task!r}; known tasks: {', '.join(DEFAULT_VIEWS)}")
     views = tuple(v for v in cfg.views.split(",") if v) or DEFAULT_VIEWS[cfg.task]
     check_wander(cfg.wander)  # now, not after minutes of collecting
-    if cfg.hard_policy:
-        check_policy_run(cfg.hard_policy, cfg.task)
+    hard_runs = [r for r in cfg.hard_policy.split(",") if r]
+    for run_dir in hard_runs:
+        check_policy_run(run_dir, cfg.task)
     rng = np.random.default_rng(cfg.seed)
     backbone = vision.load_backbone()
     log(f"classifier[{cfg.task}]: collecting ~{cfg.positives} positive and ~{cfg.negatives} negative frames "
@@ -363,9 +364,9 @@ def run(cfg, argv=None, log=print):
         sources["fresh"] = collect(cfg.task, views, cfg.positives // 2, cfg.negatives // 2, rng, backbone,
                                    cfg.image_size, hold_steps=cfg.hold_steps, noise=2 * cfg.noise,
                                    max_episodes=cfg.hard_episodes, wander=cfg.wander, log=log)
-    if cfg.hard_policy:
-        sources["policy"] = policy_frames(cfg.hard_policy, views, cfg.hard_policy_episodes, rng, backbone,
-                                          task=cfg.task, log=log)
+    for i, run_dir in enumerate(hard_runs):  # one source per run: "policy", "policy2", ...
+        sources["policy" + (str(i + 1) if i else "")] = policy_frames(run_dir, views, cfg.hard_policy_episodes,
+                                                                      rng, backbone, task=cfg.task, log=log)
     if sources:
         before = {name: confusion(clf, frames) for name, frames in sources.items()}
         hard = [subset(frames, np.flatnonzero(predict(clf, frames) != frames["label"]))

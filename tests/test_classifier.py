@@ -195,12 +195,14 @@ def test_hard_policy_frames_the_classifier_gets_wrong_are_added_and_fixed(tmp_pa
     monkeypatch.setattr(classifier, "policy_frames",
                         lambda run_dir, views, episodes, *a, **k: calls.append((run_dir, episodes)) or synthetic(60, 2, True))
     cfg = classifier.ClassifierConfig(task="insert", views="wrist", steps=150, batch_size=32, lr=3e-3, hidden=32,
-                                      hard_policy="runs/x", hard_policy_episodes=6, out=str(tmp_path / "c.npz"))
+                                      hard_policy="runs/x,runs/y", hard_policy_episodes=6, out=str(tmp_path / "c.npz"))
     clf, report = classifier.run(cfg, argv=[], log=lambda *a: None)
-    assert calls == [("runs/x", 6)]
-    assert report["policy_before"]["fp"] >= 30  # the hack worked on the first classifier
-    assert report["hard_examples"] == report["policy_before"]["fp"] + report["policy_before"]["fn"]
-    assert report["policy_after"]["fp"] <= 3
+    assert calls == [("runs/x", 6), ("runs/y", 6)]  # comma-separated runs: each one a source
+    for source in ("policy", "policy2"):
+        assert report[f"{source}_before"]["fp"] >= 30  # the hack worked on the first classifier
+        assert report[f"{source}_after"]["fp"] <= 3
+    assert report["hard_examples"] == sum(report[f"{s}_before"]["fp"] + report[f"{s}_before"]["fn"]
+                                          for s in ("policy", "policy2"))
     assert report["held_out"]["accuracy"] >= 0.95  # and it still knows a real success
 
 
@@ -242,6 +244,8 @@ def test_hard_policy_refuses_wrong_runs_before_any_work(tmp_path, monkeypatch):
     (state_run / "config.json").write_text('{"train": {"task": "flip", "obs": "pixels"}}')
     with pytest.raises(ValueError, match="a flip run, not insert"):
         classifier.run(classifier.ClassifierConfig(task="insert", hard_policy=str(state_run)), argv=[])
+    with pytest.raises(ValueError, match="a flip run, not insert"):  # every run of a list is checked first
+        classifier.run(classifier.ClassifierConfig(task="insert", hard_policy=f",{state_run}"), argv=[])
     with pytest.raises(ValueError, match=r"wander.*in \[0, 1\]"):
         classifier.run(classifier.ClassifierConfig(task="insert", wander=1.5), argv=[])
 
