@@ -52,6 +52,121 @@ def base_env(env):
 
 
 # ----------------------------------------------------------------------------------------------
+# X errors: a window destroyed under the viewer, or a lost X server, ends it with a message
+
+X_ERROR_NAMES = {3: "BadWindow", 4: "BadPixmap", 8: "BadMatch", 9: "BadDrawable", 13: "BadGC"}
+X_LOST_GRACE_S = 3.0  # after a lost X server: how long the env's thread has to stop with its message
+
+
+class ViewerGone(RuntimeError):
+    """The viewer's window or its X server went away; the message says what is kept on disk."""
+
+
+class XWatch:
+    """Records what Xlib reports about the viewer's X connection, instead of ending the process.
+
+    Xlib's default handlers print "X Error of failed request: ..." and call ``exit(1)`` from inside
+    GLFW (in the viewer's thread), so Python never hears of it. Two cases:
+
+    - an X error (``on_error``; the window was destroyed without the window manager's close, e.g.
+      ``xdotool windowclose``; GLFW then draws into a window that is gone): recorded, and Xlib goes
+      on. The thread that steps the env sees it at its next viewer call (``Viewer.ended``) and stops
+      with its message; GLFW's own later errors (up to the window's destruction) are only counted.
+    - the connection is lost (``on_io_error``; the X server ended, or ``xkill``): Xlib ends the process
+      when the handler returns, and GLFW cannot go on without a connection. So the handler holds the
+      viewer's thread while the env's thread stops through its usual error path (``Viewer.ended``
+      says so; at exit ``end_if_lost`` skips GLFW's teardown on the dead connection); if that has
+      not happened within ``grace`` seconds, it prints the message and ends the process itself.
+
+    ``kept`` (set by the viewer's owner) returns what is safe on disk, for that last message.
+    """
+
+    def __init__(self, display: str = "", grace: float = X_LOST_GRACE_S, exit=os._exit):
+        self.display, self.grace, self._exit = display, grace, exit
+        self.error = None      # (error code, request major, minor) of the first X error
+        self.errors = 0        # X errors seen since the viewer opened
+        self.lost = False      # the connection to the X server is gone
+        self.reported = False  # the env's thread has raised ViewerGone for it
+        self.kept = lambda: ""
+
+    def reset(self) -> None:
+        """A new viewer window: forget the last one's errors."""
+        self.error, self.errors = None, 0
+
+    def on_error(self, code: int, request: int, minor: int) -> int:
+        if self.error is None:
+            self.error = (int(code), int(request), int(minor))
+        self.errors += 1
+        return 0  # (Xlib ignores the value)
+
+    def on_io_error(self) -> None:
+        self.lost = True
+        end = time.monotonic() + self.grace
+        while time.monotonic() < end:  # (sleeps release the GIL: the env's thread runs)
+            time.sleep(0.05)
+        self.end_if_lost()
+
+    def reason(self):
+        """What went wrong, in words; None while nothing has."""
+        if self.lost:
+            return (f"the connection to the X server (DISPLAY={self.display}) was lost: the X server ended, "
+                    f"or the viewer's window was killed (xkill, xdotool windowkill)")
+        if self.error is not None:
+            code, major, minor = self.error
+            return (f"the viewer window is gone (X error {X_ERROR_NAMES.get(code, f'code {code}')} on request "
+                    f"{major}.{minor}): it was destroyed without the window manager's close (xdotool "
+                    f"windowclose, or no window manager running)")
+        return None
+
+    def end_if_lost(self) -> None:
+        """After a lost connection: end the process now (exit code 1), with the message if the env's
+        thread has not given it; GLFW's teardown would wait on the dead connection."""
+        if not self.lost:
+            return
+        if not self.reported:
+            kept = self.kept()
+            print(f"minihil: {self.reason()}; {kept}" if kept else f"minihil: {self.reason()}",
+                  file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self._exit(1)
+
+
+_X = {}  # the installed XWatch and the ctypes callbacks Xlib holds (kept alive for the process)
+
+
+def watch_x():
+    """The process's XWatch, installing its handlers into Xlib on the first call; None where the
+    viewer does not run on X (macOS, Wayland only, no display) or there is no libX11."""
+    if "watch" in _X:
+        return _X["watch"]
+    _X["watch"] = None
+    if not (sys.platform.startswith("linux") and os.environ.get("DISPLAY")):
+        return None
+    import ctypes
+    try:
+        xlib = ctypes.CDLL("libX11.so.6")  # the library GLFW loads: the handlers are its globals
+    except OSError:
+        return None
+
+    class XErrorEvent(ctypes.Structure):  # Xlib.h
+        _fields_ = [("type", ctypes.c_int), ("display", ctypes.c_void_p), ("resourceid", ctypes.c_ulong),
+                    ("serial", ctypes.c_ulong), ("error_code", ctypes.c_ubyte),
+                    ("request_code", ctypes.c_ubyte), ("minor_code", ctypes.c_ubyte)]
+
+    watch = XWatch(os.environ["DISPLAY"])
+    on_error = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.POINTER(XErrorEvent))(
+        lambda _, e: watch.on_error(e.contents.error_code, e.contents.request_code, e.contents.minor_code))
+    on_io_error = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)(lambda _: watch.on_io_error() or 0)
+    xlib.XSetErrorHandler.argtypes = [type(on_error)]
+    xlib.XSetIOErrorHandler.argtypes = [type(on_io_error)]
+    xlib.XSetErrorHandler(on_error)
+    xlib.XSetIOErrorHandler(on_io_error)
+    _X.update(watch=watch, callbacks=(on_error, on_io_error))
+    return watch
+
+
+# ----------------------------------------------------------------------------------------------
 # The viewer
 
 class Viewer:
@@ -61,6 +176,11 @@ class Viewer:
     copies the simulation to it and is the only call that waits on it (for a copy, not a frame).
     The viewer's own keys may write into the env's data (Backspace resets it, a mouse drag
     pushes a body); ``sync`` undoes that, so only the env's actions move the robot.
+
+    The viewer ends when its window is closed, destroyed, or its X server goes (``XWatch``):
+    ``ended`` then says why, and ``sync`` and ``show`` no longer touch it (MuJoCo's overlay call
+    on a viewer whose window has gone crashes the process). ``kept`` is set by the owner: what
+    is safe on disk, in words, for the message of a lost X server.
     """
 
     def __init__(self, env, launch=None):
@@ -68,6 +188,7 @@ class Viewer:
         self._mj = mujoco
         self.base = base_env(env)
         self.keys = queue.SimpleQueue()   # (time.perf_counter() of the press, GLFW code)
+        self.x = None  # the XWatch of the real viewer on X
         if launch is None:  # tests pass a stand-in
             if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
                 # (the viewer's thread would fail to open a window and leave us waiting for it)
@@ -81,6 +202,9 @@ class Viewer:
                                  f"start one (headless: Xvfb {local.group(0)} &) or set DISPLAY to yours")
             import mujoco.viewer
             launch = mujoco.viewer.launch_passive
+            self.x = watch_x()
+            if self.x is not None:
+                self.x.reset()
         before = set(threading.enumerate())
         try:
             self.handle = launch(self.base.model, self.base.data, key_callback=self._on_key,
@@ -94,6 +218,8 @@ class Viewer:
         self._threads = [t for t in threading.enumerate() if t not in before]
         self._closed = False
         atexit.register(self.close)
+        if self.x is not None:  # (atexit runs this first: before GLFW's teardown, registered at launch)
+            atexit.register(self.x.end_if_lost)
         self._spec = mujoco.mjtState.mjSTATE_INTEGRATION
         size = mujoco.mj_stateSize(self.base.model, self._spec)
         self._before, self._after = np.empty(size), np.empty(size)
@@ -111,7 +237,30 @@ class Viewer:
             except queue.Empty:
                 return out
 
+    @property
+    def kept(self):
+        return self.x.kept if self.x is not None else (lambda: "")
+
+    @kept.setter
+    def kept(self, describe) -> None:
+        if self.x is not None:
+            self.x.kept = describe
+
+    def ended(self):
+        """Why the viewer can no longer be used (its window closed or destroyed, its X server
+        gone), in words; None while it runs."""
+        why = self.x.reason() if self.x is not None else None
+        if why is None and not self.handle.is_running():
+            why = "the viewer window was closed"
+        return why
+
+    def failed(self) -> bool:
+        """The viewer ended by an X error or a lost X server, not by a close."""
+        return self.x is not None and self.x.reason() is not None
+
     def sync(self) -> None:
+        if self.ended():
+            return
         m, d, mj = self.base.model, self.base.data, self._mj
         mj.mj_getState(m, d, self._before, self._spec)
         self.handle.sync()
@@ -122,17 +271,20 @@ class Viewer:
 
     def show(self, keys_text: tuple, status: tuple) -> None:
         """Overlay: the key map top left, the status (two columns) bottom left."""
+        if self.ended():
+            return
         mj = self._mj
         font = mj.mjtFontScale.mjFONTSCALE_150
         self.handle.set_texts([(font, mj.mjtGridPos.mjGRID_TOPLEFT, *keys_text),
                                (font, mj.mjtGridPos.mjGRID_BOTTOMLEFT, *status)])
 
     def running(self) -> bool:
-        return self.handle.is_running()
+        return self.ended() is None
 
     def close(self) -> None:
-        """Close the window and wait (at most 5 s) for the viewer's thread to end."""
-        if self._closed:
+        """Close the window and wait (at most 5 s) for the viewer's thread to end (not after a lost
+        X server: that thread waits in ``XWatch.on_io_error``, and the process ends at exit)."""
+        if self._closed or (self.x is not None and self.x.lost):
             return
         self._closed = True
         self.handle.close()
@@ -169,6 +321,32 @@ class Pacer:
 # ----------------------------------------------------------------------------------------------
 # Humans at a device (the minihil.hil.Human protocol)
 
+def run_kept(run_dir, cleared: bool) -> str:
+    """What a training run stopped now keeps, and how to go on. ``cleared``: the run stops through
+    its error path, which removes a run folder that has no checkpoint yet (so the same command
+    works again); else (the process ends at once) that folder stays."""
+    if run_dir is None:
+        return "the run folder keeps its last checkpoint; continue with python -m minihil.train --resume <run folder>"
+    from minihil.runfolder import CHECKPOINT
+    if os.path.exists(os.path.join(run_dir, CHECKPOINT)):
+        return (f"{run_dir} keeps its last checkpoint: continue with python -m minihil.train --resume "
+                f"{run_dir} (the viewer opens again)")
+    if cleared:
+        return f"no checkpoint had been taken yet, so nothing of the run is kept: run the same command again"
+    return f"no checkpoint had been taken yet: remove {run_dir}, then run the same command again"
+
+
+def stop_if_gone(viewer, when: str, run_dir) -> None:
+    """ViewerGone when the viewer has ended: a run with a person stops (see KeyboardHuman)."""
+    why = viewer.ended()
+    if why is None:
+        return
+    if getattr(viewer, "x", None) is not None:
+        viewer.x.reported = True  # (a lost X server: this message is the one given)
+    raise ViewerGone(f"{why}; a run with a person at the viewer stops here{f' ({when})' if when else ''}. "
+                     f"{run_kept(run_dir, cleared=True)}")
+
+
 class KeyboardHuman:
     """A person at the keyboard in the MuJoCo viewer: Enter takes over and gives back control.
 
@@ -178,13 +356,19 @@ class KeyboardHuman:
     blocks the actor: key presses wait in a queue, and ``sync`` only copies the state. Each
     episode starts with the policy in control (a forgotten takeover does not last a whole run).
 
+    When the viewer ends (its window closed or destroyed, its X server gone), the next
+    ``intervene`` raises ViewerGone: a run with a person needs that person, so the run stops with
+    a message saying what ``run_dir`` keeps (the last checkpoint) and how to continue.
+
     ``key_log`` lists ``(press time, time the step using it began, GLFW code)`` for the latency
     benchmark.
     """
 
-    def __init__(self, env, task: str, speed: float = 1.0, viewer=None):
+    def __init__(self, env, task: str, speed: float = 1.0, viewer=None, run_dir=None):
         self.axes = keymap.layout(task, env.action_space.shape[0])
         self.viewer = viewer if viewer is not None else Viewer(env)
+        self.run_dir = run_dir
+        self.viewer.kept = lambda: run_kept(run_dir, cleared=False)
         self.pacer = Pacer(env.dt, speed)
         self.top_speed = max(1.0, float(speed))
         self.help = keymap.help_text(self.axes, "train")
@@ -203,6 +387,7 @@ class KeyboardHuman:
 
     def intervene(self, env, obs, policy_action):
         self.pacer.wait()
+        stop_if_gone(self.viewer, f"at step {self.step} of episode {self.episode}", self.run_dir)
         presses = self.viewer.poll()
         for _, key in presses:
             self.state, command = keymap.press(self.state, self.axes, key)
@@ -245,12 +430,14 @@ class SpaceMouseHuman:
     six axes drive the action (``minihil.spacemouse.device_action``). ``device`` is anything with
     ``read() -> state`` (pyspacemouse's module by default); ``viewer`` shows the scene (optional)."""
 
-    def __init__(self, env, task: str, speed: float = 1.0, device=None, viewer=None):
+    def __init__(self, env, task: str, speed: float = 1.0, device=None, viewer=None, run_dir=None):
         from minihil import spacemouse
         self._sm = spacemouse
         self.axes = keymap.layout(task, env.action_space.shape[0])
         self.device = device if device is not None else spacemouse.open_device()
-        self.viewer = viewer
+        self.viewer, self.run_dir = viewer, run_dir
+        if viewer is not None:
+            viewer.kept = lambda: run_kept(run_dir, cleared=False)
         self.pacer = Pacer(env.dt, speed)
         self.control, self.gripper, self._buttons = False, -1.0, []
 
@@ -268,6 +455,7 @@ class SpaceMouseHuman:
                 self.gripper = -self.gripper
         self._buttons = buttons
         if self.viewer is not None:
+            stop_if_gone(self.viewer, "", self.run_dir)
             self.viewer.sync()
         if not self.control:
             return None
@@ -360,6 +548,12 @@ def record(cfg: TeleopConfig) -> int:
         print(f"episode dropped ({why}, {len(steps)} steps)", flush=True)
         return f"{why}: dropped"
 
+    def on_disk() -> str:  # (also the message of a lost X server, from the viewer's thread)
+        dropped = f"the episode being recorded ({len(steps)} steps) is dropped; " if recording else ""
+        return (f"{dropped}{len(kept)} demonstrations are in {cfg.out}; record more with "
+                f"python -m minihil.teleop --append --out {cfg.out} ...")
+
+    viewer.kept = on_disk
     seed, obs = new_start()
     print("\n".join(f"{k:>12}  {m}" for k, m in zip(*(c.split("\n") for c in help_cols))), flush=True)
     while len(kept) < target and viewer.running():
@@ -396,6 +590,13 @@ def record(cfg: TeleopConfig) -> int:
                                 f"step {len(steps) if recording else 0}/{env.max_steps}\n"
                                 f"demos {len(kept)}/{target}\n{value}\nspeed {pacer.speed:g}x", ""))
         viewer.sync()
+    why = viewer.ended()
+    if why is not None:  # the window closed (the usual way to stop early), or worse
+        if viewer.failed():
+            viewer.x.reported = True
+            viewer.close()
+            raise ViewerGone(f"{why}; {on_disk()}")
+        print(f"{why}; {on_disk()}", flush=True)
     viewer.close()
     return len(kept)
 
@@ -408,7 +609,7 @@ def main(argv=None) -> int:
 
     def body():  # (a full disk while saving: the demos kept so far are in --out)
         print(f"{record(cfg)} demos in {cfg.out}", flush=True)
-    return cli.run_command("minihil.teleop", body)
+    return cli.run_command("minihil.teleop", body, errors=(ValueError, ViewerGone))
 
 
 if __name__ == "__main__":

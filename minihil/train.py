@@ -78,7 +78,8 @@ def main(argv=None) -> int:
         if not cfg.resume:  # (--resume refuses these flags itself: the run's settings are kept)
             check_flags_apply(cfg, given)
         train(config_for_resume(cfg.resume, cfg, given) if cfg.resume else cfg, argv)
-    return cli.run_command("minihil.train", body, errors=(TrainingStopped, ValueError))
+    from minihil.teleop import ViewerGone  # (a person's viewer closed: the run stops with a message)
+    return cli.run_command("minihil.train", body, errors=(TrainingStopped, ValueError, ViewerGone))
 
 
 if __name__ == "__main__":

@@ -67,9 +67,11 @@ def make_human(cfg: TrainConfig, rngs, env=None):
         return NoHuman()
     if cfg.human in ("keyboard", "spacemouse"):  # a person, in the MuJoCo viewer (minihil.teleop)
         from minihil import teleop
+        run_dir = cfg.resume or cfg.out  # (named in the message when the person's viewer closes)
         if cfg.human == "spacemouse":
-            return teleop.SpaceMouseHuman(env, cfg.task, speed=cfg.human_speed, viewer=teleop.Viewer(env))
-        return teleop.KeyboardHuman(env, cfg.task, speed=cfg.human_speed)
+            return teleop.SpaceMouseHuman(env, cfg.task, speed=cfg.human_speed, viewer=teleop.Viewer(env),
+                                          run_dir=run_dir)
+        return teleop.KeyboardHuman(env, cfg.task, speed=cfg.human_speed, run_dir=run_dir)
     schedule = InterventionSchedule(p_start=cfg.itv_p_start, max_steps=cfg.itv_max_steps,
                                     max_per_episode=cfg.itv_max_per_episode,
                                     off_course=cfg.itv_off_course, fade_steps=cfg.itv_fade_steps,

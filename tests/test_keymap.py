@@ -166,9 +166,13 @@ def test_open_device_reads_through_a_2x_device_object(monkeypatch):
 
 class FakeViewer:
     """Gives scripted key presses, one list per step."""
-    def __init__(self, presses):
+    def __init__(self, presses, ended=None):
         self.presses = list(presses)
         self.shown = []
+        self.why = ended
+
+    def ended(self):
+        return self.why
 
     def poll(self):
         keys = self.presses.pop(0) if self.presses else []
@@ -218,6 +222,9 @@ def test_viewer_sync_undoes_the_viewers_reset():
         def sync(self):
             mujoco.mj_resetData(env.model, env.data)   # what the viewer does on Backspace
 
+        def is_running(self):
+            return True
+
         def close(self):
             pass
 
@@ -226,6 +233,107 @@ def test_viewer_sync_undoes_the_viewers_reset():
     np.testing.assert_array_equal(env.data.qpos, qpos)
     obs, *_ = env.step(np.zeros(6, np.float32))        # and the env carries on from there
     assert obs["tcp_pose"][0] > 0.005
+
+
+# ---------------------------------------------------------------------------------------------
+# The viewer's end: closed, destroyed (an X error), its X server gone (teleop.XWatch). Under a
+# real X server: tests/test_teleop.py.
+
+class EndingHandle:
+    """A stand-in viewer handle that counts the calls reaching it; ``running`` False: closed."""
+    def __init__(self):
+        self.running, self.calls = True, []
+
+    def is_running(self):
+        return self.running
+
+    def sync(self):
+        self.calls.append("sync")
+
+    def set_texts(self, texts):
+        self.calls.append("set_texts")
+
+    def close(self):
+        self.calls.append("close")
+
+
+def test_x_watch_records_the_first_x_error_and_names_it():
+    x = teleop.XWatch(":7")
+    assert x.reason() is None
+    assert x.on_error(9, 130, 3) == 0                   # BadDrawable, MIT-SHM's PutImage
+    x.on_error(3, 4, 0)                                 # later errors (GLFW's teardown) only counted
+    assert x.error == (9, 130, 3) and x.errors == 2
+    assert "window is gone (X error BadDrawable on request 130.3)" in x.reason()
+    x.reset()                                           # a new window: the old errors are forgotten
+    assert x.reason() is None and x.errors == 0
+    x.on_error(200, 1, 0)
+    assert "X error code 200 on request 1.0" in x.reason()
+
+
+def test_x_watch_on_a_lost_x_server_ends_the_process_with_what_is_kept(capsys):
+    codes = []
+    x = teleop.XWatch(":7", grace=0.0, exit=codes.append)
+    x.end_if_lost()                                     # nothing lost: nothing happens
+    assert codes == [] and capsys.readouterr().err == ""
+    x.kept = lambda: "3 demonstrations are in d.npz"
+    x.on_io_error()                                     # (Xlib would exit after it returned)
+    assert x.lost and codes == [1]
+    err = capsys.readouterr().err
+    assert "connection to the X server (DISPLAY=:7) was lost" in err and "3 demonstrations are in d.npz" in err
+    x.reported = True                                   # the env's thread gave the message already
+    x.end_if_lost()
+    assert codes == [1, 1] and capsys.readouterr().err == ""
+
+
+def test_x_handlers_are_only_installed_on_x(monkeypatch):
+    monkeypatch.setattr(teleop, "_X", {})
+    monkeypatch.delenv("DISPLAY", raising=False)        # EGL headless, Wayland only
+    assert teleop.watch_x() is None
+    monkeypatch.setattr(teleop, "_X", {})
+    monkeypatch.setenv("DISPLAY", ":0")
+    monkeypatch.setattr(teleop.sys, "platform", "darwin")
+    assert teleop.watch_x() is None
+
+
+def test_an_ended_viewer_is_left_alone_and_says_why():
+    env = E.make("insert")
+    env.reset(seed=0)
+    handle = EndingHandle()
+    viewer = teleop.Viewer(env, launch=lambda *a, **k: handle)
+    viewer.x = teleop.XWatch(":7")
+    viewer.sync()
+    viewer.show(("k", "m"), ("s", ""))
+    assert handle.calls == ["sync", "set_texts"] and viewer.running() and not viewer.failed()
+    viewer.x.on_error(9, 130, 3)                        # the window was destroyed under it
+    viewer.sync()
+    viewer.show(("k", "m"), ("s", ""))                  # (MuJoCo's set_texts would crash now)
+    assert handle.calls == ["sync", "set_texts"]
+    assert "BadDrawable" in viewer.ended() and viewer.failed() and not viewer.running()
+    viewer.x.reset()
+    handle.running = False                              # the window manager's close
+    assert viewer.ended() == "the viewer window was closed" and not viewer.failed()
+    viewer.x.lost = True
+    viewer.close()                                      # its thread waits in Xlib: not joined
+    assert "close" not in handle.calls
+
+
+def test_keyboard_human_stops_the_run_when_its_viewer_ends(tmp_path):
+    from minihil.runfolder import CHECKPOINT
+    env = E.make("insert")
+    env.reset(seed=0)
+    run_dir = str(tmp_path / "run")
+    viewer = FakeViewer([[], []])
+    human = teleop.KeyboardHuman(env, "insert", speed=1000.0, viewer=viewer, run_dir=run_dir)
+    human.reset(np.random.default_rng(0))
+    assert human.intervene(env, None, np.zeros(6)) is None
+    viewer.why = "the viewer window was closed"
+    with pytest.raises(teleop.ViewerGone, match="window was closed; .* stops here .at step 1 of episode 1.. "
+                                                 "no checkpoint had been taken yet.*run the same command again"):
+        human.intervene(env, None, np.zeros(6))
+    os.makedirs(os.path.join(run_dir, CHECKPOINT))
+    with pytest.raises(teleop.ViewerGone, match=f"{re.escape(run_dir)} keeps its last checkpoint: continue with "
+                                                 f"python -m minihil.train --resume {re.escape(run_dir)}"):
+        human.intervene(env, None, np.zeros(6))
 
 
 def test_pacer_speed_steps():

@@ -5,8 +5,10 @@ runs the command in a subprocess with ``DISPLAY`` on a private Xvfb (its display
 Xvfb itself, ``-displayfd``), waits a bounded time for the viewer window, sends keys, and kills
 everything it started.
 """
+import contextlib
 import json
 import os
+import re
 import select
 import shutil
 import subprocess
@@ -24,9 +26,9 @@ PY = sys.executable
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-@pytest.fixture(scope="module")
-def display():
-    """A private Xvfb: ``":N"``; killed at the end of the module whatever happens."""
+@contextlib.contextmanager
+def xvfb():
+    """A private Xvfb: ``(process, ":N")``; killed at the end whatever happens."""
     read, write = os.pipe()
     proc = subprocess.Popen([XVFB, "-displayfd", str(write), "-screen", "0", "640x480x24", "-nolisten", "tcp"],
                             pass_fds=(write,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -44,11 +46,18 @@ def display():
             if time.time() > end or proc.poll() is not None:
                 pytest.fail(f"Xvfb on {name} does not accept connections")
             time.sleep(0.1)
-        yield name
+        yield proc, name
     finally:
         proc.kill()
         proc.wait(timeout=10)
         os.close(read)
+
+
+@pytest.fixture(scope="module")
+def display():
+    """The module's Xvfb: ``":N"``."""
+    with xvfb() as (_, name):
+        yield name
 
 
 def x_env(display):
@@ -73,6 +82,17 @@ def window(display, proc, timeout=30.0):
 def keys(display, win, *names):
     subprocess.run([XDOTOOL, "key", "--window", win, *names], env=x_env(display), check=True,
                    capture_output=True, timeout=10)
+
+
+def wait_for_line(proc, prefix, timeout=60.0) -> str:
+    """The command's output up to its first line starting with ``prefix`` (fails after ``timeout`` s)."""
+    seen, end = [], time.time() + timeout
+    while not (seen and seen[-1].startswith(prefix)):
+        if time.time() > end or proc.poll() is not None:
+            pytest.fail(f"no line '{prefix}...' from the command:\n" + "".join(seen) + finish(proc))
+        if select.select([proc.stdout], [], [], 1.0)[0]:
+            seen.append(proc.stdout.readline())
+    return "".join(seen)
 
 
 def finish(proc, timeout=60.0) -> str:
@@ -193,16 +213,11 @@ def test_keyboard_interventions_in_a_training_run(display, recorded, tmp_path):
                            "--checkpoint-every", "1", "--num-qs", "2", "--hidden", "16", "--batch-size", "16",
                            "--eval-trials", "1", "--no-gif", "--out", str(run)], tmp_path)
     win = window(display, proc)
-    seen, end = [], time.time() + 60
-    while not (seen and seen[-1].startswith("demos:")):  # the demos are in: the actor starts next
-        if time.time() > end or proc.poll() is not None:
-            pytest.fail("the run did not load its demos:\n" + "".join(seen) + finish(proc))
-        if select.select([proc.stdout], [], [], 1.0)[0]:
-            seen.append(proc.stdout.readline())
+    seen = wait_for_line(proc, "demos:")  # the demos are in: the actor starts next
     keys(display, win, "Return", "Up", "Up")
     time.sleep(0.5)
     keys(display, win, "Return")
-    log = "".join(seen) + finish(proc)
+    log = seen + finish(proc)
     assert proc.returncode == 0, log
     result = json.load(open(run / "eval.json"))
     assert result["demo_transitions"] == 12
@@ -215,3 +230,54 @@ def test_keyboard_interventions_in_a_training_run(display, recorded, tmp_path):
     assert len(taken) == result["intervention_transitions"]
     assert set(np.round(taken[:, 0], 2)) <= {0.0, 0.25, 0.5} and 0.5 in np.round(taken[:, 0], 2)
     np.testing.assert_array_equal(taken[:, 1:], 0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The viewer going away under the person: a message saying what is kept, never Xlib's exit(1)
+
+def test_a_destroyed_window_ends_teleop_with_a_message_and_keeps_the_demos(display, tmp_path):
+    """xdotool windowclose destroys the window (no window manager's close): Xlib used to end the
+    process with "X Error of failed request: BadDrawable" and exit code 1."""
+    from minihil import demos
+    out = tmp_path / "demos.npz"
+    proc = start(display, ["-m", "minihil.teleop", "--task", "insert", "--demos", "3", "--max-steps", "8",
+                           "--keep-failures", "--speed", "8", "--out", str(out)], tmp_path)
+    win = window(display, proc)
+    keys(display, win, "Return", "Up")
+    seen = wait_for_line(proc, "episode kept")  # one demo is on disk
+    keys(display, win, "Return")                # recording the next one
+    subprocess.run([XDOTOOL, "windowclose", win], env=x_env(display), check=True, capture_output=True, timeout=10)
+    log = seen + finish(proc)
+    assert proc.returncode == 1, log
+    assert "X Error of failed request" not in log
+    assert re.search(r"minihil.teleop: the viewer window is gone \(X error \w+ on request [\d.]+\)", log), log
+    assert f"1 demonstrations are in {out}; record more with python -m minihil.teleop --append" in log
+    (ep,), _ = demos.load_demos(str(out), task="insert", action_dim=6)
+    assert len(ep["action"]) == 8 and ep["action"][-1, 0] == 0.25
+
+
+def test_a_lost_x_server_ends_training_with_a_message_and_keeps_the_checkpoint(recorded, tmp_path):
+    """The X server dies under a --human keyboard run (Xvfb killed): Xlib's fatal IO error ends
+    the process, now with the message and the run folder's checkpoint to continue from."""
+    from minihil import runfolder
+    demo_file, _, _ = recorded
+    run = tmp_path / "run"
+    with xvfb() as (server, name):
+        proc = start(name, ["-m", "minihil.train", "--task", "insert", "--obs", "state", "--demos-from",
+                            str(demo_file), "--human", "keyboard", "--human-speed", "8", "--steps", "2000",
+                            "--learning-starts", "5000", "--num-qs", "2", "--hidden", "16", "--batch-size", "16",
+                            "--eval-trials", "1", "--no-gif", "--out", str(run)], tmp_path)
+        window(name, proc)
+        seen = wait_for_line(proc, "demos:")  # the first checkpoint is taken once the demos are in
+        while not os.path.exists(run / runfolder.CHECKPOINT / "state.json"):
+            if proc.poll() is not None:
+                pytest.fail(seen + finish(proc))
+            time.sleep(0.1)
+        server.kill()
+        log = seen + finish(proc)
+    assert proc.returncode == 1, log
+    assert "XIO:" not in log and "fatal IO error" not in log
+    assert f"connection to the X server (DISPLAY={name}) was lost" in log, log
+    assert f"{run} keeps its last checkpoint: continue with python -m minihil.train --resume {run}" in log
+    state = json.load(open(run / runfolder.CHECKPOINT / "state.json"))
+    assert state["counters"]["demo_transitions"] == 12
