@@ -1,5 +1,5 @@
 """The person's devices without a display: key map -> action, SpaceMouse mapping, the keyboard
-human's takeovers, the viewer's undo of its own keys, demo files and their replay."""
+human's takeovers, the viewer's undo of its own keys and its end, demo files and their replay."""
 import json
 import os
 import re
@@ -11,6 +11,7 @@ import pytest
 import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from minihil import env as E
 from minihil import demos, keymap, spacemouse, teleop, train
+from minihil import viewer as viewer_lib
 from minihil.buffers import ReplayBuffer
 from minihil.keymap import KEY
 
@@ -236,7 +237,7 @@ def test_viewer_sync_undoes_the_viewers_reset():
 
 
 # ---------------------------------------------------------------------------------------------
-# The viewer's end: closed, destroyed (an X error), its X server gone (teleop.XWatch). Under a
+# The viewer's end: closed, destroyed (an X error), its X server gone (minihil.viewer.XWatch). Under a
 # real X server: tests/test_teleop.py.
 
 class EndingHandle:
@@ -258,7 +259,7 @@ class EndingHandle:
 
 
 def test_x_watch_records_the_first_x_error_and_names_it():
-    x = teleop.XWatch(":7")
+    x = viewer_lib.XWatch(":7")
     assert x.reason() is None
     assert x.on_error(9, 130, 3) == 0                   # BadDrawable, MIT-SHM's PutImage
     x.on_error(3, 4, 0)                                 # later errors (GLFW's teardown) only counted
@@ -272,27 +273,27 @@ def test_x_watch_records_the_first_x_error_and_names_it():
 
 def test_x_watch_on_a_lost_x_server_ends_the_process_with_what_is_kept(capsys):
     codes = []
-    x = teleop.XWatch(":7", grace=0.0, exit=codes.append)
+    x = viewer_lib.XWatch(":7", grace=0.0, exit=codes.append)
     x.end_if_lost()                                     # nothing lost: nothing happens
     assert codes == [] and capsys.readouterr().err == ""
-    x.kept = lambda: "3 demonstrations are in d.npz"
+    x.kept = lambda: "demos kept in d.npz: 3"
     x.on_io_error()                                     # (Xlib would exit after it returned)
     assert x.lost and codes == [1]
     err = capsys.readouterr().err
-    assert "connection to the X server (DISPLAY=:7) was lost" in err and "3 demonstrations are in d.npz" in err
+    assert "connection to the X server (DISPLAY=:7) was lost" in err and "demos kept in d.npz: 3" in err
     x.reported = True                                   # the env's thread gave the message already
     x.end_if_lost()
     assert codes == [1, 1] and capsys.readouterr().err == ""
 
 
 def test_x_handlers_are_only_installed_on_x(monkeypatch):
-    monkeypatch.setattr(teleop, "_X", {})
+    monkeypatch.setattr(viewer_lib, "_X", {})
     monkeypatch.delenv("DISPLAY", raising=False)        # EGL headless, Wayland only
-    assert teleop.watch_x() is None
-    monkeypatch.setattr(teleop, "_X", {})
+    assert viewer_lib.watch_x() is None
+    monkeypatch.setattr(viewer_lib, "_X", {})
     monkeypatch.setenv("DISPLAY", ":0")
-    monkeypatch.setattr(teleop.sys, "platform", "darwin")
-    assert teleop.watch_x() is None
+    monkeypatch.setattr(viewer_lib.sys, "platform", "darwin")
+    assert viewer_lib.watch_x() is None
 
 
 def test_an_ended_viewer_is_left_alone_and_says_why():
@@ -300,7 +301,7 @@ def test_an_ended_viewer_is_left_alone_and_says_why():
     env.reset(seed=0)
     handle = EndingHandle()
     viewer = teleop.Viewer(env, launch=lambda *a, **k: handle)
-    viewer.x = teleop.XWatch(":7")
+    viewer.x = viewer_lib.XWatch(":7")
     viewer.sync()
     viewer.show(("k", "m"), ("s", ""))
     assert handle.calls == ["sync", "set_texts"] and viewer.running() and not viewer.failed()

@@ -251,7 +251,7 @@ def test_a_destroyed_window_ends_teleop_with_a_message_and_keeps_the_demos(displ
     assert proc.returncode == 1, log
     assert "X Error of failed request" not in log
     assert re.search(r"minihil.teleop: the viewer window is gone \(X error \w+ on request [\d.]+\)", log), log
-    assert f"1 demonstrations are in {out}; record more with python -m minihil.teleop --append" in log
+    assert f"demos kept in {out}: 1; record more with python -m minihil.teleop --append" in log
     (ep,), _ = demos.load_demos(str(out), task="insert", action_dim=6)
     assert len(ep["action"]) == 8 and ep["action"][-1, 0] == 0.25
 
