@@ -100,8 +100,9 @@ class XWatch:
         if not self.lost:
             return
         if not self.reported:
+            spec = getattr(sys.modules.get("__main__"), "__spec__", None)  # python -m minihil.train: its name
             kept = self.kept()
-            print(f"minihil: {self.reason()}; {kept}" if kept else f"minihil: {self.reason()}",
+            print(f"{getattr(spec, 'name', None) or 'minihil'}: {self.reason()}" + (f"; {kept}" if kept else ""),
                   file=sys.stderr, flush=True)
         sys.stdout.flush()
         sys.stderr.flush()
