@@ -61,6 +61,7 @@ class XWatch:
 
     def __init__(self, display: str = "", grace: float = X_LOST_GRACE_S, exit=os._exit):
         self.display, self.grace, self._exit = display, grace, exit
+        self.connection = None  # GLFW's Display* (an int) once the viewer is open: errors of others pass on
         self.error = None      # (error code, request major, minor) of the first X error
         self.errors = 0        # X errors seen since the viewer opened
         self.lost = False      # the connection to the X server is gone
@@ -131,16 +132,41 @@ def watch_x():
                     ("serial", ctypes.c_ulong), ("error_code", ctypes.c_ubyte),
                     ("request_code", ctypes.c_ubyte), ("minor_code", ctypes.c_ubyte)]
 
-    watch = XWatch(os.environ["DISPLAY"])
-    on_error = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.POINTER(XErrorEvent))(
-        lambda _, e: watch.on_error(e.contents.error_code, e.contents.request_code, e.contents.minor_code))
-    on_io_error = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)(lambda _: watch.on_io_error() or 0)
-    xlib.XSetErrorHandler.argtypes, xlib.XSetErrorHandler.restype = [type(on_error)], ctypes.c_void_p
-    xlib.XSetIOErrorHandler.argtypes, xlib.XSetIOErrorHandler.restype = [type(on_io_error)], ctypes.c_void_p
-    xlib.XSetErrorHandler(on_error)
-    xlib.XSetIOErrorHandler(on_io_error)
-    _X.update(watch=watch, callbacks=(on_error, on_io_error))
+    error_t = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.POINTER(XErrorEvent))
+    io_error_t = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)
+    watch, previous = XWatch(os.environ["DISPLAY"]), {}
+
+    def theirs(display) -> bool:  # another X connection of this process (a benchmark's): Xlib's usual way
+        return watch.connection is not None and display != watch.connection
+
+    def on_error(display, event):
+        if theirs(display):
+            return previous["error"](display, event) if previous["error"] else 0
+        e = event.contents
+        return watch.on_error(e.error_code, e.request_code, e.minor_code)
+
+    def on_io_error(display):
+        if theirs(display) and previous["io"]:
+            return previous["io"](display)
+        watch.on_io_error()
+        return 0
+
+    callbacks = error_t(on_error), io_error_t(on_io_error)
+    xlib.XSetErrorHandler.argtypes, xlib.XSetErrorHandler.restype = [error_t], ctypes.c_void_p
+    xlib.XSetIOErrorHandler.argtypes, xlib.XSetIOErrorHandler.restype = [io_error_t], ctypes.c_void_p
+    before = xlib.XSetErrorHandler(callbacks[0]), xlib.XSetIOErrorHandler(callbacks[1])
+    previous.update(error=before[0] and error_t(before[0]), io=before[1] and io_error_t(before[1]))
+    _X.update(watch=watch, callbacks=callbacks)
     return watch
+
+
+def glfw_connection():
+    """GLFW's X connection (its Display*, an int), or None when GLFW does not run on X11."""
+    import glfw
+    if not hasattr(glfw, "get_x11_display") or (hasattr(glfw, "get_platform") and
+                                                glfw.get_platform() != glfw.PLATFORM_X11):
+        return None
+    return glfw.get_x11_display() or None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -196,6 +222,7 @@ class Viewer:
         self._closed = False
         atexit.register(self.close)
         if self.x is not None:  # (atexit runs this first: before GLFW's teardown, registered at launch)
+            self.x.connection = glfw_connection()
             atexit.register(self.x.end_if_lost)
         self._spec = mujoco.mjtState.mjSTATE_INTEGRATION
         size = mujoco.mj_stateSize(self.base.model, self._spec)
