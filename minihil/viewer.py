@@ -68,6 +68,10 @@ class XWatch:
         self.reported = False  # the env's thread has raised ViewerGone for it
         self.kept = lambda: ""
 
+    def watches(self, display) -> bool:
+        """``display`` (a Display*) is the viewer's connection, or the viewer is not open yet."""
+        return self.connection is None or display == self.connection
+
     def reset(self) -> None:
         """A new viewer window: forget the last one's errors."""
         self.error, self.errors = None, 0
@@ -136,17 +140,14 @@ def watch_x():
     io_error_t = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)
     watch, previous = XWatch(os.environ["DISPLAY"]), {}
 
-    def theirs(display) -> bool:  # another X connection of this process (a benchmark's): Xlib's usual way
-        return watch.connection is not None and display != watch.connection
-
-    def on_error(display, event):
-        if theirs(display):
+    def on_error(display, event):  # (another X connection of this process, a benchmark's: Xlib's usual way)
+        if not watch.watches(display):
             return previous["error"](display, event) if previous["error"] else 0
         e = event.contents
         return watch.on_error(e.error_code, e.request_code, e.minor_code)
 
     def on_io_error(display):
-        if theirs(display) and previous["io"]:
+        if not watch.watches(display) and previous["io"]:
             return previous["io"](display)
         watch.on_io_error()
         return 0

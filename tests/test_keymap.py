@@ -269,6 +269,9 @@ def test_x_watch_records_the_first_x_error_and_names_it():
     assert x.reason() is None and x.errors == 0
     x.on_error(200, 1, 0)
     assert "X error code 200 on request 1.0" in x.reason()
+    assert x.watches(1234)                              # the viewer is not open yet: any connection
+    x.connection = 1234                                 # GLFW's: only its errors are the viewer's
+    assert x.watches(1234) and not x.watches(5678)
 
 
 def test_x_watch_on_a_lost_x_server_ends_the_process_with_what_is_kept(capsys):
