@@ -6,9 +6,10 @@
 In the paper a person records the 20 demonstrations and, during training, takes over the robot
 when the policy goes wrong. This module is that person's side:
 
-- ``Viewer``: the MuJoCo viewer in passive mode on the env's own model and data, a queue of key
-  presses (the viewer's key callback reports presses only, as GLFW codes; ``minihil.keymap``
-  turns them into actions), the key map and a status line drawn over the scene;
+- ``minihil.viewer.Viewer`` (imported here): the MuJoCo viewer in passive mode on the env's own
+  model and data, a queue of key presses (GLFW codes; ``minihil.keymap`` turns them into
+  actions), the key map and a status line drawn over the scene, and its end (closed, destroyed,
+  the X server gone: ``ViewerGone`` with what is kept);
 - ``record``: the command above. Enter starts recording from a fresh start state, the keys drive
   the robot at 10 steps/s (real time; '-' and '=' give slow motion), an episode ends on success,
   at the time limit, on Enter (kept) or on F9 (discarded). The demos are saved after every kept
@@ -20,14 +21,10 @@ when the policy goes wrong. This module is that person's side:
 """
 import minihil  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 
-import atexit
 import datetime
 import getpass
 import os
-import queue
-import re
 import sys
-import threading
 import time
 import typing
 from collections import deque
@@ -38,106 +35,9 @@ import numpy as np
 from minihil import cli, keymap
 from minihil.actor import EVAL_SEED_BASE  # start states are drawn below it: training seeds
 from minihil.demos import load_demos, save_demos
+from minihil.viewer import Viewer, ViewerGone  # noqa: F401  (teleop.Viewer: the name callers use)
 
 SPEEDS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0)  # the paces '-' and '=' step through (x real time)
-
-
-def base_env(env):
-    """The ``minihil.env.Env`` inside wrappers (each wrapper keeps the wrapped env as ``.env``)."""
-    while not hasattr(env, "model") and hasattr(env, "env"):
-        env = env.env
-    if not (hasattr(env, "model") and hasattr(env, "data")):
-        raise ValueError(f"{type(env).__name__} holds no MuJoCo model and data to show")
-    return env
-
-
-# ----------------------------------------------------------------------------------------------
-# The viewer
-
-class Viewer:
-    """The passive MuJoCo viewer on an env's model and data, with a key queue and an overlay.
-
-    The viewer renders in its own thread; ``sync`` (called by the thread that steps the env)
-    copies the simulation to it and is the only call that waits on it (for a copy, not a frame).
-    The viewer's own keys may write into the env's data (Backspace resets it, a mouse drag
-    pushes a body); ``sync`` undoes that, so only the env's actions move the robot.
-    """
-
-    def __init__(self, env, launch=None):
-        import mujoco
-        self._mj = mujoco
-        self.base = base_env(env)
-        self.keys = queue.SimpleQueue()   # (time.perf_counter() of the press, GLFW code)
-        if launch is None:  # tests pass a stand-in
-            if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-                # (the viewer's thread would fail to open a window and leave us waiting for it)
-                raise ValueError("the MuJoCo viewer needs a display and DISPLAY is not set; without a "
-                                 "screen run under Xvfb: Xvfb :99 & then DISPLAY=:99 MUJOCO_GL=glfw ...")
-            local = re.fullmatch(r":(\d+)(\.\d+)?", os.environ.get("DISPLAY", ""))
-            if local and not os.path.exists(f"/tmp/.X11-unix/X{local.group(1)}"):
-                # (GLFW would fail in MuJoCo's C code, which ends the process with no message)
-                raise ValueError(f"the MuJoCo viewer needs a display, and no X server runs on "
-                                 f"DISPLAY={os.environ['DISPLAY']} (no /tmp/.X11-unix/X{local.group(1)}); "
-                                 f"start one (headless: Xvfb {local.group(0)} &) or set DISPLAY to yours")
-            import mujoco.viewer
-            launch = mujoco.viewer.launch_passive
-        before = set(threading.enumerate())
-        try:
-            self.handle = launch(self.base.model, self.base.data, key_callback=self._on_key,
-                                 show_left_ui=False, show_right_ui=False)
-        except Exception as e:  # no display, no GLFW: say what is needed
-            raise ValueError(f"cannot open the MuJoCo viewer ({type(e).__name__}: {e}); it needs a "
-                             f"display (DISPLAY={os.environ.get('DISPLAY')!r}; headless: Xvfb :99 & "
-                             f"DISPLAY=:99 MUJOCO_GL=glfw)") from None
-        # The viewer's render thread reads the env's model and data until it ends: close() waits
-        # for it, and runs at exit too, before the interpreter frees them.
-        self._threads = [t for t in threading.enumerate() if t not in before]
-        self._closed = False
-        atexit.register(self.close)
-        self._spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        size = mujoco.mj_stateSize(self.base.model, self._spec)
-        self._before, self._after = np.empty(size), np.empty(size)
-
-    def _on_key(self, key):
-        # Runs in the viewer's thread: only a queue put, so a press never waits on the actor.
-        self.keys.put((time.perf_counter(), int(key)))
-
-    def poll(self) -> list:
-        """The key presses since the last call: ``[(time, GLFW code), ...]``, oldest first."""
-        out = []
-        while True:
-            try:
-                out.append(self.keys.get_nowait())
-            except queue.Empty:
-                return out
-
-    def sync(self) -> None:
-        m, d, mj = self.base.model, self.base.data, self._mj
-        mj.mj_getState(m, d, self._before, self._spec)
-        self.handle.sync()
-        mj.mj_getState(m, d, self._after, self._spec)
-        if not np.array_equal(self._before, self._after):  # the viewer reset or pushed something
-            mj.mj_setState(m, d, self._before, self._spec)
-            mj.mj_forward(m, d)
-
-    def show(self, keys_text: tuple, status: tuple) -> None:
-        """Overlay: the key map top left, the status (two columns) bottom left."""
-        mj = self._mj
-        font = mj.mjtFontScale.mjFONTSCALE_150
-        self.handle.set_texts([(font, mj.mjtGridPos.mjGRID_TOPLEFT, *keys_text),
-                               (font, mj.mjtGridPos.mjGRID_BOTTOMLEFT, *status)])
-
-    def running(self) -> bool:
-        return self.handle.is_running()
-
-    def close(self) -> None:
-        """Close the window and wait (at most 5 s) for the viewer's thread to end."""
-        if self._closed:
-            return
-        self._closed = True
-        self.handle.close()
-        for t in self._threads:
-            t.join(timeout=5.0)
 
 
 class Pacer:
@@ -169,6 +69,32 @@ class Pacer:
 # ----------------------------------------------------------------------------------------------
 # Humans at a device (the minihil.hil.Human protocol)
 
+def run_kept(run_dir, cleared: bool) -> str:
+    """What a training run stopped now keeps, and how to go on. ``cleared``: the run stops through
+    its error path, which removes a run folder that has no checkpoint yet (so the same command
+    works again); else (the process ends at once) that folder stays."""
+    if run_dir is None:
+        return "the run folder keeps its last checkpoint; continue with python -m minihil.train --resume <run folder>"
+    from minihil.runfolder import CHECKPOINT
+    if os.path.exists(os.path.join(run_dir, CHECKPOINT)):
+        return (f"{run_dir} keeps its last checkpoint: continue with python -m minihil.train --resume "
+                f"{run_dir} (the viewer opens again)")
+    if cleared:
+        return f"no checkpoint had been taken yet, so nothing of the run is kept: run the same command again"
+    return f"no checkpoint had been taken yet: remove {run_dir}, then run the same command again"
+
+
+def stop_if_gone(viewer, when: str, run_dir) -> None:
+    """ViewerGone when the viewer has ended: a run with a person stops (see KeyboardHuman)."""
+    why = viewer.ended()
+    if why is None:
+        return
+    if getattr(viewer, "x", None) is not None:
+        viewer.x.reported = True  # (a lost X server: this message is the one given)
+    raise ViewerGone(f"{why}; a run with a person at the viewer stops here{f' ({when})' if when else ''}. "
+                     f"{run_kept(run_dir, cleared=True)}")
+
+
 class KeyboardHuman:
     """A person at the keyboard in the MuJoCo viewer: Enter takes over and gives back control.
 
@@ -178,13 +104,19 @@ class KeyboardHuman:
     blocks the actor: key presses wait in a queue, and ``sync`` only copies the state. Each
     episode starts with the policy in control (a forgotten takeover does not last a whole run).
 
+    When the viewer ends (its window closed or destroyed, its X server gone), the next
+    ``intervene`` raises ViewerGone: a run with a person needs that person, so the run stops with
+    a message saying what ``run_dir`` keeps (the last checkpoint) and how to continue.
+
     ``key_log`` lists ``(press time, time the step using it began, GLFW code)`` for the latency
     benchmark.
     """
 
-    def __init__(self, env, task: str, speed: float = 1.0, viewer=None):
+    def __init__(self, env, task: str, speed: float = 1.0, viewer=None, run_dir=None):
         self.axes = keymap.layout(task, env.action_space.shape[0])
         self.viewer = viewer if viewer is not None else Viewer(env)
+        self.run_dir = run_dir
+        self.viewer.kept = lambda: run_kept(run_dir, cleared=False)
         self.pacer = Pacer(env.dt, speed)
         self.top_speed = max(1.0, float(speed))
         self.help = keymap.help_text(self.axes, "train")
@@ -203,6 +135,7 @@ class KeyboardHuman:
 
     def intervene(self, env, obs, policy_action):
         self.pacer.wait()
+        stop_if_gone(self.viewer, f"at step {self.step} of episode {self.episode}", self.run_dir)
         presses = self.viewer.poll()
         for _, key in presses:
             self.state, command = keymap.press(self.state, self.axes, key)
@@ -245,12 +178,14 @@ class SpaceMouseHuman:
     six axes drive the action (``minihil.spacemouse.device_action``). ``device`` is anything with
     ``read() -> state`` (pyspacemouse's module by default); ``viewer`` shows the scene (optional)."""
 
-    def __init__(self, env, task: str, speed: float = 1.0, device=None, viewer=None):
+    def __init__(self, env, task: str, speed: float = 1.0, device=None, viewer=None, run_dir=None):
         from minihil import spacemouse
         self._sm = spacemouse
         self.axes = keymap.layout(task, env.action_space.shape[0])
         self.device = device if device is not None else spacemouse.open_device()
-        self.viewer = viewer
+        self.viewer, self.run_dir = viewer, run_dir
+        if viewer is not None:
+            viewer.kept = lambda: run_kept(run_dir, cleared=False)
         self.pacer = Pacer(env.dt, speed)
         self.control, self.gripper, self._buttons = False, -1.0, []
 
@@ -268,6 +203,7 @@ class SpaceMouseHuman:
                 self.gripper = -self.gripper
         self._buttons = buttons
         if self.viewer is not None:
+            stop_if_gone(self.viewer, "", self.run_dir)
             self.viewer.sync()
         if not self.control:
             return None
@@ -360,6 +296,12 @@ def record(cfg: TeleopConfig) -> int:
         print(f"episode dropped ({why}, {len(steps)} steps)", flush=True)
         return f"{why}: dropped"
 
+    def on_disk() -> str:  # (also the message of a lost X server, from the viewer's thread)
+        dropped = f"the episode being recorded ({len(steps)} steps) is dropped; " if recording else ""
+        return (f"{dropped}demos kept in {cfg.out}: {len(kept)}; record more with "
+                f"python -m minihil.teleop --append --out {cfg.out} ...")
+
+    viewer.kept = on_disk
     seed, obs = new_start()
     print("\n".join(f"{k:>12}  {m}" for k, m in zip(*(c.split("\n") for c in help_cols))), flush=True)
     while len(kept) < target and viewer.running():
@@ -396,6 +338,13 @@ def record(cfg: TeleopConfig) -> int:
                                 f"step {len(steps) if recording else 0}/{env.max_steps}\n"
                                 f"demos {len(kept)}/{target}\n{value}\nspeed {pacer.speed:g}x", ""))
         viewer.sync()
+    why = viewer.ended()
+    if why is not None:  # the window closed (the usual way to stop early), or worse
+        if viewer.failed():
+            viewer.x.reported = True
+            viewer.close()
+            raise ViewerGone(f"{why}; {on_disk()}")
+        print(f"{why}; {on_disk()}", flush=True)
     viewer.close()
     return len(kept)
 
@@ -408,7 +357,7 @@ def main(argv=None) -> int:
 
     def body():  # (a full disk while saving: the demos kept so far are in --out)
         print(f"{record(cfg)} demos in {cfg.out}", flush=True)
-    return cli.run_command("minihil.teleop", body)
+    return cli.run_command("minihil.teleop", body, errors=(ValueError, ViewerGone))
 
 
 if __name__ == "__main__":
