@@ -8,7 +8,8 @@ never on a command line), watches them, and
   on the same port: the actors reconnect and send again what that checkpoint does not hold;
 * restarts an actor that dies, with new random streams (``--life``); the learner goes on meanwhile;
   but an actor the learner refused (a batch it cannot take, exit code ``transport.REFUSED_EXIT``)
-  ends the run, saying so: a restarted one would send the same;
+  ends the run, saying so: a restarted one would send the same; so does an actor whose person's
+  viewer went away (``viewer.VIEWER_GONE_EXIT``): a restarted one would open a window for nobody;
 * gives up, saying so, after ``MAX_RESTARTS`` restarts of one process, or when the learner dies
   before its first checkpoint;
 * on Ctrl-C, on an error, and when the run is over, ends every child (SIGTERM, then SIGKILL after
@@ -31,6 +32,7 @@ import time
 from minihil import runfolder, transport
 from minihil.loop import TrainingStopped
 from minihil.settings import RESUMABLE, TrainConfig
+from minihil.viewer import VIEWER_GONE_EXIT
 
 MAX_RESTARTS = 3     # restarts of one child before the supervisor gives up
 STOP_GRACE_S = 5.0   # how long a child may take to exit after SIGTERM
@@ -155,6 +157,10 @@ def supervise(cfg: TrainConfig, poll_s: float = 0.2) -> dict:
                     raise TrainingStopped(f"actor-{i} ended with exit code {code}: the learner refused it (its "
                                           f"last lines above say why); not restarted. {run_dir} keeps its last "
                                           f"checkpoint, if any (continue with --resume {run_dir})")
+                if code == VIEWER_GONE_EXIT:  # a person's viewer went away: the run needs that person
+                    raise TrainingStopped(f"actor-{i}'s viewer was closed (its last lines above say how); not "
+                                          f"restarted. {run_dir} keeps its last checkpoint, if any (continue "
+                                          f"with --resume {run_dir})")
                 if lives[i] >= MAX_RESTARTS:
                     if all(q.poll() is not None for q in actors.values()):
                         raise TrainingStopped(f"every actor process has died (actor-{i}: {describe(code)}, "

@@ -43,6 +43,7 @@ from minihil.actor import Actor, truncate_batch
 from minihil.loop import TrainingStopped, checkpoint, finish_curves, progress_text
 from minihil.runner import run_training
 from minihil.settings import TrainConfig, build_parser, config_for_resume, resolve
+from minihil.viewer import VIEWER_GONE_EXIT, ViewerGone
 
 DEFAULT_PORT = 5555
 ACTOR_BACKOFF = (0.05, 0.5)  # an actor's first and largest delay between connection attempts, s
@@ -364,12 +365,15 @@ def actor_main(argv=None) -> int:
         try:
             run_actor(address, args.id, authkey, args.index, args.life, log=lambda text: print(text, flush=True))
         except transport.RefusedByLearner:
-            refused.append(True)
+            ended.append(transport.REFUSED_EXIT)
             raise
-    refused = []
+        except ViewerGone:  # the person closed the viewer: a restarted actor would open another one
+            ended.append(VIEWER_GONE_EXIT)
+            raise
+    ended = []
     try:
-        code = cli.run_command("minihil.actor", body, errors=(ValueError,))
-        return transport.REFUSED_EXIT if refused else code
+        code = cli.run_command("minihil.actor", body, errors=(ValueError, ViewerGone))
+        return ended[0] if ended else code
     except KeyboardInterrupt:
         print(f"minihil.actor: interrupted ({args.id})", file=sys.stderr, flush=True)
         return 130

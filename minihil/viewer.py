@@ -40,6 +40,9 @@ class ViewerGone(RuntimeError):
     """The viewer's window or its X server went away; the message says what is kept on disk."""
 
 
+VIEWER_GONE_EXIT = 4  # exit code of an actor process whose person's viewer went away (not restarted)
+
+
 class XWatch:
     """Records what Xlib reports about the viewer's X connection, instead of ending the process.
 

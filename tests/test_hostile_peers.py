@@ -204,6 +204,37 @@ def test_processes_ends_the_run_when_the_learner_refuses_an_actor(tmp_path):
     assert out.count("spawned minihil.actor") == 1, out[-3000:]   # not restarted
 
 
+GONE = """
+import sys
+from minihil import actor, roles
+from minihil.viewer import ViewerGone
+def collect(self, n):  # the person's viewer went away (as KeyboardHuman raises it)
+    raise ViewerGone("the viewer window was closed; a run with a person at the viewer stops here")
+actor.Actor.collect = collect
+sys.exit(roles.actor_main(sys.argv[1:]))
+"""
+
+
+def test_processes_ends_the_run_when_an_actors_viewer_is_gone(tmp_path):
+    """A person's viewer closed in an actor process: the actor says so and exits with
+    VIEWER_GONE_EXIT, and the supervisor ends the run (a restart would open a new window for
+    nobody). Before: a traceback, and the supervisor restarted it."""
+    p = subprocess.Popen([sys.executable, "-c", SUPERVISOR, GONE, "--task", "insert", "--obs", "state", "--demos", "1",
+                          "--batch-size", "8", "--num-qs", "2", "--hidden", "16", "--steps", "100", "--eval-trials",
+                          "0", "--no-gif", "--processes", "--out", str(tmp_path / "run")],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        out = p.communicate(timeout=90)[0]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 1, out[-3000:]
+    assert "minihil.actor: the viewer window was closed" in out and "Traceback" not in out, out[-3000:]
+    assert "actor-0's viewer was closed" in out and "--resume" in out, out[-3000:]
+    assert out.count("spawned minihil.actor") == 1, out[-3000:]   # not restarted
+
+
 # ---------------------------------------------------------------------------------------------
 # Addresses (finding 10)
 
