@@ -32,8 +32,14 @@ from minihil.spaces import Box
 # wrist_2"). Measured here, on rollouts of an insert policy that parks the peg part-way down the
 # slot: a wrist-only classifier called 541 of 823 frames a success, a wrist + wrist2 one 60 of
 # 1,002 (other rollouts of the same policy): the second view resolves the depth.
-DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("side",),  # pick_insert: "USB Grasp-Insertion" table, side_1
+DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("side", "wrist"),
                  "handover": ("side", "left_wrist")}
+# pick_insert: the paper's "USB Grasp-Insertion" table names side_1 only. Two pixel runs here
+# learnt to fool side-only classifiers: the first held the part in front of the slot (where the
+# side view shows a seated part), the second, on a classifier remade with those frames, let go
+# of the part tilted on the slot's mouth (12 of 12 of its rollouts ended on a false positive,
+# 2026-12-16 16:00 UTC). The file shipped since sees the wrist too (the policy sees it) and was
+# trained with both runs' frames as hard negatives (README, issue 9).
 # handover: the paper's table names "side" only, but at 64x64 the side view cannot tell the left
 # gripper closed on the bar in the basket (not yet a success) from open (success): the finger gap
 # is about a pixel. A side-only classifier made at 08:21 UTC on 2026-12-16 fired on the expert's

@@ -132,7 +132,7 @@ def test_pick_insert_from_pixels_with_its_classifier_reward(tmp_path):
                        "--batch-size", "8", "--hidden", "16", "--learning-starts", "20", "--no-gif",
                        "--out", str(out)]) == 0
     config = json.loads((out / "config.json").read_text())
-    assert config["reward_classifier"]["views"] == ["side"] and "grasp" in config
+    assert config["reward_classifier"]["views"] == ["side", "wrist"] and "grasp" in config
     assert {"wrist", "side", "gripper_pos"} <= set(config["policy_keys"])
     with np.load(out / "checkpoint" / "learner.npz") as f:
         assert any(k.startswith("agent/grasp/") for k in f.files)
@@ -143,7 +143,7 @@ def test_classifier_command_runs_for_pick_insert(tmp_path):
     cfg = classifier.ClassifierConfig(task="pick_insert", positives=6, negatives=20, steps=5, batch_size=8,
                                       out=str(tmp_path / "c.npz"))
     clf, report = classifier.run(cfg, argv=[], log=lambda *a: None)
-    assert clf.views == ("side",) and (tmp_path / "c.npz").is_file() and "held_out" in report
+    assert clf.views == ("side", "wrist") and (tmp_path / "c.npz").is_file() and "held_out" in report
 
 
 def test_bad_grasp_flags_are_refused_with_a_clear_message(tmp_path, capsys):
