@@ -188,14 +188,26 @@ def record(run, message: dict, stats: dict, n_updates: int, n: int, steps: int, 
     learner.csv row once ``steps`` passes ``next_row`` (or the budget). Returns (row written,
     the next row's step). The one bookkeeping of every loop (this one and ``ray_roles``')."""
     run.learner_log.add(stats if n_updates else {}, n_updates, n)
-    for success, length, itv in zip(message["episode/success"], message["episode/length"],
-                                    message["episode/intervened_steps"]):
-        run.log.add(steps, bool(success), int(length), int(itv))
+    log_episodes(run, message, steps)
     row_due = steps >= next_row or steps >= run.cfg.steps
     if row_due:
         run.learner_log.row(steps, run.learner.updates)
         next_row = (steps // run.cfg.log_every + 1) * run.cfg.log_every
     return row_due, next_row
+
+
+def log_episodes(run, message: dict, steps: int) -> None:
+    """metrics.csv rows for the episodes a message ends; on a learned reward, also whether the
+    classifier ended each one on a success (its last reward, 1), and the warning when those
+    successes are mostly not real ones (``metrics.EpisodeLog.fooled_warning``)."""
+    ends = np.flatnonzero(message["done"])  # one done row per finished episode (Learner.check)
+    rewarded = [bool(message["reward"][i] >= 1.0) if run.cfg.reward == "classifier" else None for i in ends]
+    for success, length, itv, by_reward in zip(message["episode/success"], message["episode/length"],
+                                               message["episode/intervened_steps"], rewarded):
+        run.log.add(steps, bool(success), int(length), int(itv), rewarded=by_reward)
+    warning = run.log.fooled_warning()
+    if warning:
+        print(f"train: {warning}", flush=True)
 
 
 def learn(run: Run) -> None:
@@ -250,9 +262,11 @@ def progress_text(actor, learner, log, stats) -> str:
     """The training part of a progress line: episodes, success and intervention rates, losses."""
     last = log.rows[-1] if log.rows else {}
     losses = " ".join(f"{k} {v:.3g}" for k, v in stats.items() if k in ("loss/critic", "q/mean", "alpha", "loss/grasp"))
+    unconfirmed = log.unconfirmed.mean()  # learned reward only (None otherwise)
     return (f"episodes {actor.episodes} | success(20) {last.get('avg20/success') or 0:.2f} | "
             f"intervention(20) {last.get('avg20/intervention_rate') or 0:.2f} | "
-            f"updates {learner.updates}" + (f" | {losses}" if losses else ""))
+            + (f"unconfirmed(20) {unconfirmed:.2f} | " if unconfirmed is not None else "")
+            + f"updates {learner.updates}" + (f" | {losses}" if losses else ""))
 
 
 def finish_curves(run: Run, evaluation: dict | None = None) -> None:

@@ -12,6 +12,10 @@ The metrics, one line each (the paper's Fig. 5 curves are running averages over 
 - ``avg20/cycle_time_s``: mean cycle time over the SUCCESSFUL episodes among the last 20; empty
   when none of them succeeded.
 
+Not in the CSV: on a learned reward, the progress line's ``unconfirmed(20)``, the share of the
+last 20 episodes the classifier ended on a success the ground truth does not confirm
+(``EpisodeLog.add``'s ``rewarded``, ``EpisodeLog.fooled_warning``).
+
 ``learner.csv``: one row per progress interval (``--log-every`` online transitions), each value the
 mean over the agent updates of that interval (empty before the first update):
 
@@ -93,12 +97,22 @@ class EpisodeLog:
         self.success = RunningAverage(window)
         self.cycle_time = RunningAverage(window)
         self.intervention = RunningAverage(window)
+        self.unconfirmed = RunningAverage(window)  # learned reward only: see ``add``
+        self.warned = False
         self.rows = []
 
-    def add(self, step: int, success: bool, length: int, intervened_steps: int) -> dict:
-        """Record one episode and return its row (dict keyed by ``EPISODE_COLUMNS``)."""
+    def add(self, step: int, success: bool, length: int, intervened_steps: int, rewarded=None) -> dict:
+        """Record one episode and return its row (dict keyed by ``EPISODE_COLUMNS``).
+
+        ``rewarded`` (runs on a learned reward only): whether the reward classifier ended the
+        episode on a success. An episode it rewarded that the simulator's ground truth calls a
+        failure is "unconfirmed": a policy that learns to fool its classifier shows up here first
+        (README, "The grasp critic and pick_insert"). Only the simulator knows; a real robot cannot
+        tell, which is why the paper checks its classifiers by hand."""
         if length <= 0:
             raise ValueError(f"an episode has at least one step, got length={length}")
+        if rewarded is not None:
+            self.unconfirmed.add(float(bool(rewarded) and not success))
         cycle = length * self.dt if success else None
         rate = intervened_steps / length
         self.success.add(float(success))
@@ -111,6 +125,23 @@ class EpisodeLog:
         self.rows.append(row)
         self._append(row)
         return row
+
+    def fooled_warning(self, threshold: float = 0.75):
+        """A warning (once a run) when at least ``threshold`` of the last 20 episodes ended on a
+        classifier success the simulator does not confirm; else None.
+
+        Why 0.75: an honest classifier has unconfirmed successes too. flip's fires while the
+        pancake, turned over, is still sliding (the simulator counts it at rest only): up to 12 of
+        20 in a row in the main job's runs, against 18 and 20 in the two pick_insert runs whose
+        policies fooled their classifiers (README, "The grasp critic and pick_insert")."""
+        values = self.unconfirmed.values
+        if self.warned or len(values) < values.maxlen or self.unconfirmed.mean() < threshold:
+            return None
+        self.warned = True
+        return (f"warning: {int(sum(values))} of the last {len(values)} episodes ended on a reward-classifier "
+                f"success that the simulator does not confirm: the policy may be fooling its classifier. Look "
+                f"at rollout frames; remake the classifier with its false positives (python -m "
+                f"minihil.classifier --task TASK --hard-examples --hard-policy RUN) and train again")
 
     def _append(self, row):
         """Add one line to the CSV as each episode ends, so the file can be watched live."""

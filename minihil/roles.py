@@ -40,7 +40,7 @@ import numpy as np
 
 from minihil import cli, runfolder, transport, wiring
 from minihil.actor import Actor, truncate_batch
-from minihil.loop import TrainingStopped, checkpoint, finish_curves, progress_text
+from minihil.loop import TrainingStopped, checkpoint, finish_curves, log_episodes, progress_text
 from minihil.runner import run_training
 from minihil.settings import TrainConfig, build_parser, config_for_resume, resolve
 from minihil.viewer import VIEWER_GONE_EXIT, ViewerGone
@@ -163,10 +163,8 @@ def serve(run, address, authkey, heartbeat: float = 0.5, timeout: float = 5.0) -
                 learner.ingest(message)  # routing: interventions to both buffers (Section 3.4)
                 counters["intervention_transitions"] += int(message["intervened"].sum())
                 tally.steps, ingested[actor_id] = learner.received, seq
-                for success, length, itv in zip(message["episode/success"], message["episode/length"],
-                                                message["episode/intervened_steps"]):
-                    tally.episodes += 1
-                    run.log.add(learner.received, bool(success), int(length), int(itv))
+                tally.episodes += len(message["episode/success"])
+                log_episodes(run, message, learner.received)
                 run.learner_log.add({}, 0, len(message["action"]))
                 server.ack(actor_id, seq)  # its actor may collect more (TrainConfig.actor_lead)
             owed = allowed_updates(cfg.utd, learner.received, cfg.learning_starts) - learner.updates

@@ -123,3 +123,43 @@ def test_progress_lines_come_at_least_every_interval_with_elapsed_and_eta(monkey
     gaps = np.diff([int(line.split("elapsed 0:")[1][:2]) for line in lines])
     assert gaps.max() <= 10
     assert progress.clock(3725) == "1:02:05"
+
+
+def test_unconfirmed_successes_of_a_learned_reward_warn_once(tmp_path):
+    """A policy fooling its reward classifier: episodes the classifier ended on a success that the
+    simulator calls failures. The running share shows in the progress line; at half of the last
+    20 a warning says so, once."""
+    log = EpisodeLog(tmp_path / "metrics.csv", dt=0.1)
+    for i in range(20):  # 14 of 20 (0.7): flip's honest classifier reaches 12 (metrics.py)
+        log.add(step=i + 1, success=i < 6, length=1, intervened_steps=0, rewarded=True)
+    assert log.unconfirmed.mean() == 14 / 20 and log.fooled_warning() is None
+    log.add(step=21, success=False, length=1, intervened_steps=0, rewarded=True)  # 15 of the last 20
+    warning = log.fooled_warning()
+    assert "15 of the last 20 episodes" in warning and "--hard-policy" in warning
+    log.add(step=22, success=False, length=1, intervened_steps=0, rewarded=True)
+    assert log.fooled_warning() is None  # once a run
+    honest = EpisodeLog(tmp_path / "m2.csv", dt=0.1)
+    for i in range(40):  # missed successes and unrewarded failures are not "unconfirmed"
+        honest.add(step=i + 1, success=i % 2 == 0, length=1, intervened_steps=0, rewarded=False)
+    assert honest.unconfirmed.mean() == 0 and honest.fooled_warning() is None
+    env_reward = EpisodeLog(tmp_path / "m3.csv", dt=0.1)
+    for i in range(40):  # the simulator's reward: nothing to confirm
+        env_reward.add(step=i + 1, success=False, length=1, intervened_steps=0)
+    assert env_reward.unconfirmed.mean() is None and env_reward.fooled_warning() is None
+
+
+def test_log_episodes_reads_the_classifier_end_from_the_last_reward(tmp_path, capsys):
+    from types import SimpleNamespace
+    from minihil.loop import log_episodes, progress_text
+    message = {"done": np.array([False, False, True]), "reward": np.array([0, 0, 1], np.float32),
+               "episode/success": np.array([False]), "episode/length": np.array([3]),
+               "episode/intervened_steps": np.array([0])}
+    for reward, expected in (("classifier", 1.0), ("env", None)):
+        run = SimpleNamespace(cfg=SimpleNamespace(reward=reward), log=EpisodeLog(tmp_path / f"{reward}.csv", dt=0.1))
+        for k in range(20):
+            log_episodes(run, message, 3 * (k + 1))
+        assert run.log.unconfirmed.mean() == expected and len(run.log.rows) == 20
+        line = progress_text(SimpleNamespace(episodes=20), SimpleNamespace(updates=0), run.log, {})
+        assert ("unconfirmed(20) 1.00" in line) == (reward == "classifier"), line
+    out = capsys.readouterr().out
+    assert out.count("the policy may be fooling its classifier") == 1, out
