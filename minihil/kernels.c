@@ -38,14 +38,17 @@
    positive coefficients (so no cancellation in either polynomial), fitted on [0, 9] to tanh's
    relative error (benchmarks/fit_tanh.py: 2e-8 in exact arithmetic; the float32 roundings of
    the two Horner chains and the division make the rest). Beyond |x| = 9, tanh rounds to +-1 in
-   float32 (1 - tanh(9) = 3e-8, half a float step below 1): x is clamped to [-9, 9] and the
-   result to [-1, 1], and the rational function at 9 rounds above 1, so every |x| >= 9 gives +-1
-   exactly. No branch, no library call, one division: the loops calling it are vectorised. Odd:
+   float32 (1 - tanh(9) = 3e-8, half a float step below 1): |x| is clamped to 9 and the result
+   to 1, and the rational function at 9 rounds above 1, so every |x| >= 9 gives +-1 exactly.
+   The function is odd, so it is computed on a = |x| and x's sign is put back (the same bits as
+   computing on x itself, where every step is odd too: negation is exact), which makes each clamp
+   one-sided: one compare instead of two (the loop measured 25 % faster than the two-sided form).
+   No branch, no library call, one division: the loops calling it are vectorised.
    tanh(-0) = -0; NaN stays NaN (every comparison with it is false). */
 MH_INLINE float mh_tanh(float x) {
-    const float c = 9.0f;
-    float xc = x > c ? c : (x < -c ? -c : x);  /* so that s stays finite for huge |x| */
-    float s = xc * xc;
+    float a = fabsf(x);
+    a = a > 9.0f ? 9.0f : a;  /* so that s stays finite for huge |x| */
+    float s = a * a;
     float p = 1.3354442e-08f;
     p = p * s + 2.0609032e-05f;
     p = p * s + 0.003495591f;
@@ -56,9 +59,9 @@ MH_INLINE float mh_tanh(float x) {
     q = q * s + 0.025876999f;
     q = q * s + 0.46714345f;
     q = q * s + 1.0f;
-    float y = xc * p / q;  /* slightly above 1 in places near 9 (1.0000001 at 9 itself): clamp */
+    float y = a * p / q;  /* slightly above 1 in places near 9 (1.0000001 at 9 itself): clamp */
     y = y > 1.0f ? 1.0f : y;
-    return y < -1.0f ? -1.0f : y;
+    return copysignf(y, x);
 }
 
 /* y[i] = mh_tanh(x[i]) for i in lo..hi-1 (x, y: float32 (n,), y may be x): the LayerNorm loop's
@@ -67,6 +70,73 @@ MH_CLONES
 void mh_tanh_array(long lo, long hi, const float* x, float* y) {
 #pragma omp simd
     for (long i = lo; i < hi; i++) y[i] = mh_tanh(x[i]);
+}
+
+/* The mean and 1 / sqrt(var + eps) of two rows x0, x1 of D values, after adding bias (D,) to
+   each when it is not NULL (in place). Two rows at once so that their sums are two independent
+   chains of additions: one row's chain waits on each addition's latency, two keep the adder
+   busy. Each row's sums are the same additions in the same order as one row alone (x1 may be x0,
+   for a last odd row: it is then summed twice, and the bias must be NULL or added beforehand). */
+MH_INLINE void mh_row_stats2(int D, float* x0, float* x1, const float* bias, float eps, float* mu0, float* mu1,
+                             float* rs0, float* rs1) {
+    float s0 = 0.0f, s1 = 0.0f;
+    if (bias) {
+#pragma omp simd reduction(+:s0, s1)
+        for (int i = 0; i < D; i++) {
+            x0[i] += bias[i];
+            x1[i] += bias[i];
+            s0 += x0[i];
+            s1 += x1[i];
+        }
+    } else {
+#pragma omp simd reduction(+:s0, s1)
+        for (int i = 0; i < D; i++) {
+            s0 += x0[i];
+            s1 += x1[i];
+        }
+    }
+    float m0 = s0 / (float)D, m1 = s1 / (float)D;
+    float q0 = 0.0f, q1 = 0.0f;
+#pragma omp simd reduction(+:q0, q1)
+    for (int i = 0; i < D; i++) {
+        float c0 = x0[i] - m0, c1 = x1[i] - m1;
+        q0 += c0 * c0;
+        q1 += c1 * c1;
+    }
+    *mu0 = m0;
+    *mu1 = m1;
+    *rs0 = 1.0f / sqrtf(q0 / (float)D + eps);
+    *rs1 = 1.0f / sqrtf(q1 / (float)D + eps);
+}
+
+/* z = act(gamma * (x - mu) * rs + beta) of one row x of D values, xhat = (x - mu) * rs when
+   xhat is not NULL (it may be x), and head_out = z . head_w when head_w is not NULL. */
+MH_INLINE void mh_row_normalise(int D, const float* x, float mu, float rs, const float* gamma, const float* beta,
+                                int act, float* xhat, float* z, const float* head_w, float* head_out) {
+    if (xhat) {
+#pragma omp simd
+        for (int i = 0; i < D; i++) {
+            float h = (x[i] - mu) * rs;
+            xhat[i] = h;
+            z[i] = gamma[i] * h + beta[i];
+        }
+    } else {
+#pragma omp simd
+        for (int i = 0; i < D; i++) z[i] = gamma[i] * ((x[i] - mu) * rs) + beta[i];
+    }
+    if (act == 1) {
+#pragma omp simd
+        for (int i = 0; i < D; i++) z[i] = mh_tanh(z[i]);
+    } else if (act == 2) {
+#pragma omp simd
+        for (int i = 0; i < D; i++) z[i] = z[i] > 0.0f ? z[i] : 0.0f;
+    }
+    if (head_w) {
+        float q = 0.0f;
+#pragma omp simd reduction(+:q)
+        for (int i = 0; i < D; i++) q += z[i] * head_w[i];
+        *head_out = q;
+    }
 }
 
 /* z = gamma * (x - mean) / sqrt(var + eps) + beta for the flat rows lo..hi-1 of (E * R) rows;
@@ -79,64 +149,34 @@ void mh_tanh_array(long lo, long hi, const float* x, float* y) {
    act: then z = act(z): 0 none, 1 tanh (mh_tanh), 2 relu.
    head_w: (E, D) or NULL: then also head_out[k] = sum_i z[k, i] * head_w[e, i], (E, R): a
    1-unit linear layer on top (the critics' output layer, without its bias), computed while the
-   row is in cache instead of as E matrix-vector products. */
+   row is in cache instead of as E matrix-vector products.
+   Rows go in pairs of the same member (mh_row_stats2); each row's numbers do not depend on the
+   pairing (tests/test_kernels.py computes rows one call each and all in one call). */
 MH_CLONES
 void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float* bias,
                            const float* gamma, const float* beta, float eps, int act, float* xhat,
                            float* rstd, float* z, const float* head_w, float* head_out) {
-    for (long k = lo; k < hi; k++) {
-        const float* ge = gamma + (size_t)(k / R) * D;
-        const float* be = beta + (size_t)(k / R) * D;
-        size_t row = (size_t)k * D;
-        float* xr = x + row;
-        float* zr = z + row;
-        float sum = 0.0f;
-        if (bias) {
-            const float* br = bias + (size_t)(k / R) * D;
-#pragma omp simd reduction(+:sum)
-            for (int i = 0; i < D; i++) {
-                xr[i] += br[i];
-                sum += xr[i];
-            }
-        } else {
-#pragma omp simd reduction(+:sum)
-            for (int i = 0; i < D; i++) sum += xr[i];
-        }
-        float mu = sum / (float)D;
-        float ss = 0.0f;
-#pragma omp simd reduction(+:ss)
-        for (int i = 0; i < D; i++) {
-            float c = xr[i] - mu;
-            ss += c * c;
-        }
-        float rs = 1.0f / sqrtf(ss / (float)D + eps);
-        if (rstd) rstd[k] = rs;
-        if (xhat) {
-            float* hr = xhat + row;
+    long k = lo;
+    while (k < hi) {
+        const size_t e = (size_t)(k / R);
+        const int pair = k + 1 < hi && (k + 1) / R == (long)e;  /* the next row too (same member) */
+        const float* bias_e = bias ? bias + e * D : NULL;
+        float* x0 = x + (size_t)k * D;
+        float* x1 = pair ? x0 + D : x0;
+        if (!pair && bias_e) {  /* a row alone: add its bias once, then sum it as its own pair */
 #pragma omp simd
-            for (int i = 0; i < D; i++) {
-                float h = (xr[i] - mu) * rs;
-                hr[i] = h;
-                zr[i] = ge[i] * h + be[i];
-            }
-        } else {
-#pragma omp simd
-            for (int i = 0; i < D; i++) zr[i] = ge[i] * ((xr[i] - mu) * rs) + be[i];
+            for (int i = 0; i < D; i++) x0[i] += bias_e[i];
+            bias_e = NULL;
         }
-        if (act == 1) {
-#pragma omp simd
-            for (int i = 0; i < D; i++) zr[i] = mh_tanh(zr[i]);
-        } else if (act == 2) {
-#pragma omp simd
-            for (int i = 0; i < D; i++) zr[i] = zr[i] > 0.0f ? zr[i] : 0.0f;
+        float mu[2], rs[2];
+        mh_row_stats2(D, x0, x1, bias_e, eps, &mu[0], &mu[1], &rs[0], &rs[1]);
+        for (int j = 0; j <= pair; j++) {
+            const size_t row = (size_t)(k + j) * D;
+            if (rstd) rstd[k + j] = rs[j];
+            mh_row_normalise(D, x + row, mu[j], rs[j], gamma + e * D, beta + e * D, act, xhat ? xhat + row : NULL,
+                             z + row, head_w ? head_w + e * D : NULL, head_out ? head_out + k + j : NULL);
         }
-        if (head_w) {
-            const float* hw = head_w + (size_t)(k / R) * D;
-            float q = 0.0f;
-#pragma omp simd reduction(+:q)
-            for (int i = 0; i < D; i++) q += zr[i] * hw[i];
-            head_out[k] = q;
-        }
+        k += 1 + pair;
     }
 }
 

@@ -84,6 +84,35 @@ def test_c_layer_norm_backward_may_write_dx_over_its_input_gradient():
     assert np.abs(out[0][0]).max() > 0
 
 
+
+@needs_c
+@pytest.mark.parametrize("act", [0, 1, 2])
+def test_c_layer_norm_rows_give_the_same_bits_however_the_calls_group_them(act):
+    """mh_layer_norm_forward sums rows two at a time (two chains of additions): a row's xhat, rstd,
+    output and head value are the same bits whether it is paired with its neighbour, alone at the
+    end of an odd range, or alone in a call (here: all rows in one call, against one row per call
+    and against ranges starting at odd rows), with the bias and the head."""
+    rng = np.random.default_rng(7)
+    E, R, D = 2, 7, 40  # odd R: each member ends with a row alone
+    h0 = _f32(rng, (E, R, D)) * 3.0 + 1.0
+    bias, gamma, beta, head = _f32(rng, (E, 1, D)), _f32(rng, (E, 1, D), 0.5, 1.5), _f32(rng, (E, 1, D)), _f32(rng, (E, D))
+    p = kernels.ptr
+
+    def forward(ranges):
+        h, y, rstd, q = h0.copy(), np.empty_like(h0), np.empty((E, R, 1), np.float32), np.empty((E, R), np.float32)
+        for lo, hi in ranges:
+            kernels.lib().mh_layer_norm_forward(R, D, lo, hi, p(h), p(bias), p(gamma), p(beta), 1e-5, act, p(h),
+                                                p(rstd), p(y), p(head), p(q))
+        return h, y, rstd, q
+    whole = forward([(0, E * R)])
+    for ranges in ([(k, k + 1) for k in range(E * R)], [(0, 1), (1, 4), (4, 9), (9, E * R)]):
+        for a, b in zip(whole, forward(ranges)):
+            np.testing.assert_array_equal(a, b)
+    expected = np.tanh if act == 1 else (lambda z: np.maximum(z, 0)) if act == 2 else (lambda z: z)
+    xhat = (h0 + bias - (h0 + bias).mean(-1, keepdims=True)) / np.sqrt((h0 + bias).var(-1, keepdims=True) + 1e-5)
+    np.testing.assert_allclose(whole[1], expected(gamma * xhat + beta), atol=2e-5)  # and it is LayerNorm
+    np.testing.assert_allclose(whole[3], np.einsum("erd,ed->er", whole[1], head), atol=2e-5)
+
 @needs_c
 def test_c_adam_and_polyak_equal_the_numpy_reference_bit_for_bit():
     rng = np.random.default_rng(0)
