@@ -27,6 +27,7 @@ against the composition of the unfused nodes, and the C path against the NumPy p
 Layer 0 (the engine): imports autodiff, kernels and optim only.
 """
 import math
+import weakref
 
 import numpy as np
 
@@ -56,45 +57,92 @@ def _grad_buffer(p, shape, zero):
     return buf, True
 
 
-def _layers(x, hidden, out, activation):
-    """The layers' arrays as (E, ensemble?, [(W (E, k, D), b (E, 1, D) or None, gamma, beta (E, 1, D),
-    eps, k, D)], W_out (E, D_last, N), N); ValueError naming what does not fit. Reads .data
-    (the arrays) only: this runs on every call."""
-    if activation not in ("tanh", "relu"):
-        raise ValueError(f"layer_norm_mlp: activation must be 'tanh' or 'relu', got {activation!r}")
-    if not hidden:
-        raise ValueError("layer_norm_mlp: needs at least one hidden layer")
-    Wo = out[0].data
-    ensemble = Wo.ndim == 3
-    E = Wo.shape[0] if ensemble else 1
-    xshape = x.data.shape
-    if not xshape or (ensemble and len(xshape) not in (2, 3)) or (ensemble and len(xshape) == 3 and xshape[0] != E):
-        raise ValueError(f"layer_norm_mlp: input shape {xshape} does not fit an ensemble of {E} "
-                         f"(expected (B, in) or ({E}, B, in))" if ensemble else
-                         f"layer_norm_mlp: input shape {xshape}, expected (..., in)")
-    layers, k = [], xshape[-1]
-    for l, (W, b, gamma, beta, eps) in enumerate(list(hidden) + [(out[0], out[1], None, None, None)]):
-        W = W.data
-        want = (E, k) if ensemble else (k,)
-        if W.ndim != (3 if ensemble else 2) or W.shape[:-1] != want:
-            raise ValueError(f"layer_norm_mlp: layer {l} weight shape {W.shape}, expected {want + ('out',)}")
-        D = W.shape[-1]
-        vec = (E, 1, D) if ensemble else (D,)
-        arrays = []
-        for name, t in (("bias", b), ("scale", gamma), ("shift", beta)):
-            if t is not None and t.data.shape != vec:
-                raise ValueError(f"layer_norm_mlp: layer {l} {name} shape {t.data.shape}, expected {vec}")
-            arrays.append(None if t is None else t.data if ensemble else t.data.reshape(1, 1, D))
-        W3 = W if ensemble else W.reshape(1, k, D)
-        if l == len(hidden):
-            return E, ensemble, layers, W3, D
-        if gamma is None or beta is None:
-            raise ValueError(f"layer_norm_mlp: hidden layer {l} needs a scale and a shift")
-        layers.append((W3, *arrays, float(eps), k, D))
-        k = D
+class _Plan:
+    """What layer_norm_mlp derives from its parameters' shapes, dtypes and flags alone: the
+    checks, the layer sizes, which parameters need a gradient. It holds no array (the arrays come
+    from the arguments on every call), so keeping it costs a few hundred bytes (see _plan)."""
+
+    def __init__(self, hidden, out, activation, use_c):
+        if activation not in ("tanh", "relu"):
+            raise ValueError(f"layer_norm_mlp: activation must be 'tanh' or 'relu', got {activation!r}")
+        if not hidden:
+            raise ValueError("layer_norm_mlp: needs at least one hidden layer")
+        W_out, b_out = out
+        self.ensemble = ensemble = W_out.data.ndim == 3
+        self.E = E = W_out.data.shape[0] if ensemble else 1
+        self.in_dim = k = hidden[0][0].data.shape[-2] if hidden[0][0].data.ndim >= 2 else None
+        self.dims = []  # (k, D) per hidden layer
+        for l, (W, b, gamma, beta, eps) in enumerate(list(hidden) + [(W_out, b_out, None, None, None)]):
+            W = W.data
+            want = (E, k) if ensemble else (k,)
+            if W.ndim != (3 if ensemble else 2) or W.shape[:-1] != want:
+                raise ValueError(f"layer_norm_mlp: layer {l} weight shape {W.shape}, expected {want + ('out',)}")
+            D = W.shape[-1]
+            vec = (E, 1, D) if ensemble else (D,)
+            for name, t in (("bias", b), ("scale", gamma), ("shift", beta)):
+                if t is not None and t.data.shape != vec:
+                    raise ValueError(f"layer_norm_mlp: layer {l} {name} shape {t.data.shape}, expected {vec}")
+            if l < len(hidden):
+                if gamma is None or beta is None:
+                    raise ValueError(f"layer_norm_mlp: hidden layer {l} needs a scale and a shift")
+                self.dims.append((k, D))
+            k = D
+        self.N, self.L = W_out.data.shape[-1], len(hidden)
+        self.eps = [float(h[4]) for h in hidden]
+        self.act = _ACT_CODES[activation]
+        params = [t for (W, b, g, be, _) in hidden for t in (W, b, g, be) if t is not None]
+        self.dtype = np.result_type(*[p.data for p in params + [W_out] + ([b_out] if b_out is not None else [])])
+        self.use_c = use_c and self.dtype == np.float32 and kernels.fits(*[p.data for p in params + [W_out]])
+        self.head = self.use_c and self.N == 1  # the 1-unit output layer inside the last LayerNorm pass
+        self.need_W = [W.requires_grad for (W, *_) in hidden]
+        self.need_b = [b is not None and b.requires_grad for (_, b, *_) in hidden]
+        self.need_g = [g.requires_grad for (_, _, g, _, _) in hidden]
+        self.need_be = [be.requires_grad for (_, _, _, be, _) in hidden]
+        self.need_gb = [a or b for a, b in zip(self.need_g, self.need_be)]  # the loops compute dgamma and dbeta together
+        self.need_Wo, self.need_bo = W_out.requires_grad, b_out is not None and b_out.requires_grad
+        self.any_grad = any(p.requires_grad for p in params + [W_out]) or self.need_bo
+        # under[l]: a layer under l has a parameter that needs a gradient
+        self.under = [False]
+        for l in range(1, self.L):
+            self.under.append(self.under[-1] or self.need_W[l - 1] or self.need_b[l - 1] or self.need_gb[l - 1])
+
+    def arrays(self, hidden, out):
+        """The layers' arrays, as the loops index them: (Ws (E, k, D) per layer, biases, scales and
+        shifts (E, 1, D) or None, the output weight (E, D_last, N))."""
+        if self.ensemble:
+            return ([t[0].data for t in hidden], [None if t[1] is None else t[1].data for t in hidden],
+                    [t[2].data for t in hidden], [t[3].data for t in hidden], out[0].data)
+        Ws = [t[0].data.reshape(1, k, D) for t, (k, D) in zip(hidden, self.dims)]
+        vecs = [[None if t[i] is None else t[i].data.reshape(1, 1, D) for t, (_, D) in zip(hidden, self.dims)]
+                for i in (1, 2, 3)]
+        return (Ws, *vecs, out[0].data.reshape(1, *out[0].data.shape))
 
 
-def layer_norm_mlp(x, hidden, out, activation="tanh"):
+_PLANS = {}  # key of _plan -> (weak references to the parameters' arrays, _Plan)
+_MAX_PLANS = 64
+
+
+def _plan(hidden, out, activation):
+    """The _Plan of these parameters, made on the first call and kept: keyed by the identity of
+    their arrays (and the flags and settings the plan reads), and checked with weak references,
+    so that a new array at a dead one's address (a new network's, of other shapes) is never taken
+    for it. Emptied when it holds _MAX_PLANS plans (networks made and dropped, as in tests)."""
+    tensors = [t for (W, b, g, be, _) in hidden for t in (W, b, g, be)] + list(out)
+    arrays = [None if t is None else t.data for t in tensors]
+    use_c = kernels.available()
+    key = (activation, use_c, tuple(map(id, arrays)), tuple(t is not None and t.requires_grad for t in tensors),
+           tuple(h[4] for h in hidden))
+    hit = _PLANS.get(key)
+    if hit is not None and all(r is None if a is None else r() is a for r, a in zip(hit[0], arrays)):
+        return hit[1]
+    plan = _Plan(hidden, out, activation, use_c)
+    if len(_PLANS) >= _MAX_PLANS:
+        _PLANS.clear()
+    _PLANS[key] = ([None if a is None else weakref.ref(a) for a in arrays], plan)
+    return plan
+
+
+def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
     """act(LayerNorm(x W_l + b_l)) for each hidden layer, then a Linear output layer, as one node.
 
     Args:
@@ -104,79 +152,95 @@ def layer_norm_mlp(x, hidden, out, activation="tanh"):
             b, gamma, beta (E, 1, D_l) (or (D_l,)); b may be None.
         out: (W, b) of the output layer: W (E, D_last, N) (or (D_last, N)), b (E, 1, N) or None.
         activation: "tanh" or "relu".
-    Returns: Tensor (E, B, N) (without an ensemble: (..., N)). Equal to the composition
-        ``linear(h, W, b)`` of ``linear_layer_norm`` layers (up to float rounding).
+        members: None, or the sorted, distinct ensemble members to evaluate (e.g. RLPD's target
+            subset), reading their weights in place (no copies); only without a graph (no_grad).
+    Returns: Tensor (E, B, N) (with members (M, B, N); without an ensemble (..., N)). Equal to the
+        composition ``linear(h, W, b)`` of ``linear_layer_norm`` layers (up to float rounding).
     """
     x = _tensor(x)
-    E, ensemble, layers, Wo, N = _layers(x, hidden, out, activation)
-    W_out, b_out = out
-    params = [t for (W, b, g, be, _) in hidden for t in (W, b, g, be) if t is not None]
-    params += [W_out] + ([b_out] if b_out is not None else [])
+    plan = _plan(hidden, out, activation)
+    E, ensemble, L, N, dims, eps = plan.E, plan.ensemble, plan.L, plan.N, plan.dims, plan.eps
+    Ws, b3, g3, be3, Wo = plan.arrays(hidden, out)
     xshape = x.data.shape
+    if not xshape or (ensemble and len(xshape) not in (2, 3)) or (ensemble and len(xshape) == 3 and xshape[0] != E):
+        raise ValueError(f"layer_norm_mlp: input shape {xshape} does not fit an ensemble of {E} "
+                         f"(expected (B, in) or ({E}, B, in))" if ensemble else
+                         f"layer_norm_mlp: input shape {xshape}, expected (..., in)")
+    if xshape[-1] != plan.in_dim:
+        want = (E, xshape[-1]) if ensemble else (xshape[-1],)
+        raise ValueError(f"layer_norm_mlp: layer 0 weight shape {Ws[0].shape[1:] if not ensemble else Ws[0].shape}, "
+                         f"expected {want + ('out',)}")
+    graph = _grad_enabled() and (x.requires_grad or plan.any_grad)
+    if members is None:
+        sel, M = None, E
+    else:
+        sel = [int(e) for e in members]
+        M = len(sel)
+        if not ensemble or graph or not sel or not all(0 <= a < b for a, b in zip(sel, sel[1:] + [E])):
+            raise ValueError(f"layer_norm_mlp: members {list(members)} must be sorted, distinct members of an "
+                             f"ensemble of {E}" + (", under no_grad" if graph else ""))
+        if len(xshape) == 3:
+            raise ValueError(f"layer_norm_mlp: members need an input (B, in) shared by every member, got {xshape}")
     stacked = ensemble and len(xshape) == 3
     R = xshape[-2] if ensemble else math.prod(xshape[:-1])
     xs = x.data if stacked else x.data.reshape(R, xshape[-1])           # (E, R, K) or (R, K)
-    dtype = np.result_type(x.data, *[p.data for p in params])
-    act, L = _ACT_CODES[activation], len(hidden)
-    Ws, b3, g3, be3, eps, _, Ds = zip(*layers)
-    dims = [(k, D) for *_, k, D in layers]
-    graph = _grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params))
-    use_c = dtype == np.float32 and kernels.available() and kernels.fits(*Ws, *g3, *be3, *b3, Wo)
-    head = use_c and N == 1  # the 1-unit output layer inside the last LayerNorm pass
-    # Buffers, each (E, R, D_l): h holds x W (+ b), then xhat in place; y = act(gamma xhat + beta).
-    h = [np.empty((E, R, D), dtype) for _, D in dims]
-    y = [np.empty((E, R, D), dtype) for _, D in dims]
-    rstd = [np.empty((E, R, 1), dtype) for _ in dims]
-    q = np.empty((E, R, N), dtype)
+    dtype = plan.dtype if x.data.dtype == plan.dtype else np.result_type(x.data, plan.dtype)
+    act, use_c, head = plan.act, plan.use_c and dtype == np.float32, plan.head and dtype == np.float32
+    # Buffers, each (M, R, D_l): h holds x W (+ b), then xhat in place; y = act(gamma xhat + beta).
+    h = [np.empty((M, R, D), dtype) for _, D in dims]
+    y = [np.empty((M, R, D), dtype) for _, D in dims]
+    rstd = [np.empty((M, R, 1), dtype) for _ in dims]
+    q = np.empty((M, R, N), dtype)
     if use_c:
         lib, NULL = kernels.lib(), kernels.ffi().NULL
         c = _pointers(*h, *y, *rstd, *b3, *g3, *be3, Wo if head else None, q if head else None)
         ph, py, pr, pb, pg, pbe = (c[i * L:(i + 1) * L] for i in range(6))
         pWo, pq = c[-2:]
 
-    def forward(e_lo, e_hi):
-        for e in range(e_lo, e_hi):
+    def forward(m_lo, m_hi):
+        for m in range(m_lo, m_hi):
+            e = m if sel is None else sel[m]  # the member's weights; its outputs are row block m
             inp = xs[e] if stacked else xs
             for l in range(L):
                 D = dims[l][1]
-                np.matmul(inp, Ws[l][e], out=h[l][e])                       # (R, D)
+                np.matmul(inp, Ws[l][e], out=h[l][m])                       # (R, D)
                 if use_c:
                     last = head and l == L - 1
-                    lib.mh_layer_norm_forward(R, D, e * R, (e + 1) * R, ph[l], pb[l], pg[l], pbe[l], eps[l], act,
-                                              ph[l] if graph else NULL, pr[l], py[l], pWo if last else NULL,
-                                              pq if last else NULL)
+                    b_, g_, be_, w_ = pb[l], pg[l], pbe[l], pWo if last else NULL
+                    if e != m:  # the loop reads member k // R's vectors for row k: shift them to member e
+                        s = (e - m) * D  # e > m (members sorted, distinct): still inside their arrays
+                        b_, g_, be_, w_ = (NULL if t is NULL else t + s for t in (b_, g_, be_, w_))
+                    lib.mh_layer_norm_forward(R, D, m * R, (m + 1) * R, ph[l], b_, g_, be_, eps[l], act,
+                                              ph[l] if graph else NULL, pr[l], py[l], w_, pq if last else NULL)
                 else:  # autodiff's NumPy reference on this member's rows (xhat in place of h)
-                    m = slice(e, e + 1)
+                    o, p = slice(m, m + 1), slice(e, e + 1)
                     if b3[l] is not None:
-                        h[l][e] += b3[l][e]
-                    _layer_norm_rows_numpy(h[l][m], g3[l][m], be3[l][m], eps[l], h[l][m], rstd[l][m], y[l][m], 0, R)
+                        h[l][m] += b3[l][e]
+                    _layer_norm_rows_numpy(h[l][o], g3[l][p], be3[l][p], eps[l], h[l][o], rstd[l][o], y[l][o], 0, R)
                     if activation == "tanh":
-                        np.tanh(y[l][e], out=y[l][e])
+                        np.tanh(y[l][m], out=y[l][m])
                     else:
-                        np.maximum(y[l][e], 0, out=y[l][e])
-                inp = y[l][e]
+                        np.maximum(y[l][m], 0, out=y[l][m])
+                inp = y[l][m]
             if not head:
-                np.matmul(inp, Wo[e], out=q[e])                               # (R, N)
-    work = E * R * dims[-1][1] if use_c else 0  # the NumPy references split their own work: no nesting
-    split_work(forward, E, work)
+                np.matmul(inp, Wo[e], out=q[m])                               # (R, N)
+    work = M * R * dims[-1][1] if use_c else 0  # the NumPy references split their own work: no nesting
+    split_work(forward, M, work)
+    W_out, b_out = out
     if b_out is not None:
-        q += b_out.data.reshape(E, 1, N)
+        q += (b_out.data if sel is None else b_out.data[sel]).reshape(M, 1, N)
     data = q if ensemble else q.reshape(xshape[:-1] + (N,))          # (E, R, N) or (..., N)
+    params = [t for (W, b, g, be, _) in hidden for t in (W, b, g, be) if t is not None]
+    params += [W_out] + ([b_out] if b_out is not None else [])
     if not graph:
         return Tensor._make(data, (x,) + tuple(params), None)
 
-    need_W = [W.requires_grad for (W, *_) in hidden]
-    need_b = [b is not None and b.requires_grad for (_, b, *_) in hidden]
-    need_g = [g.requires_grad for (_, _, g, _, _) in hidden]
-    need_be = [be.requires_grad for (_, _, _, be, _) in hidden]
-    need_gb = [a or b for a, b in zip(need_g, need_be)]  # the loops compute dgamma and dbeta together
-    need_Wo, need_bo = W_out.requires_grad, b_out is not None and b_out.requires_grad
+    need_W, need_b, need_g, need_be, need_gb = plan.need_W, plan.need_b, plan.need_g, plan.need_be, plan.need_gb
+    need_Wo, need_bo = plan.need_Wo, plan.need_bo
     parts = x._parts if x._parts is not None else ((x,), (0, xshape[-1]), (x.requires_grad,))
     need_x = any(parts[2])
     # below[l]: the gradient of layer l's input is needed (by the input x or a layer under l)
-    below = [need_x]
-    for l in range(1, L):
-        below.append(below[-1] or need_W[l - 1] or need_b[l - 1] or need_g[l - 1] or need_be[l - 1])
+    below = [need_x or u for u in plan.under]
 
     def backward(g):
         gq = np.ascontiguousarray(g.reshape(E, R, N))

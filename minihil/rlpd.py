@@ -202,19 +202,21 @@ def _ensemble_subset_forward(ensemble, x, members):
     """Evaluate only the ensemble members ``members`` of an nn.EnsembleMLP (no graph is built).
 
     The target of Eq. (1) needs 2 of the 10 target critics; evaluating only those costs a fifth of
-    a full forward. x: (B, in) -> (len(members), B, out). Uses the MLP's layer lists directly
-    (nn.EnsembleMLP has no member selection of its own).
+    a full forward. x: (B, in) -> (len(members), B, out). The fused node reads the members' weights
+    in place (``members=``); the plain path copies them out of the MLP's layer lists (nn.EnsembleMLP
+    has no member selection of its own).
     """
-    # All of them, in order: no copies of the weights.
-    every = len(members) == ensemble.E and np.array_equal(members, np.arange(ensemble.E))
+    members = [int(m) for m in members]
 
     def take(p):
-        return nn.Tensor(p.data if every else p.data[members])
+        return nn.Tensor(p.data[members])
 
     with nn.no_grad():
-        fused = ensemble.fused_layers(take)
-        if fused is not None:  # one node for the whole subset (minihil/fused.py)
-            return ensemble.final_act(nn.layer_norm_mlp(x, *fused, activation=ensemble.activation))  # (M, B, out)
+        fused = ensemble.fused_layers()
+        if fused is not None and members == sorted(set(members)):  # one node, the weights read in place (fused.py)
+            every = members == list(range(ensemble.E))
+            return ensemble.final_act(nn.layer_norm_mlp(x, *fused, activation=ensemble.activation,
+                                                        members=None if every else members))  # (M, B, out)
         h = x
         for k, layer in enumerate(ensemble.layers):
             W = take(layer.W)

@@ -186,3 +186,65 @@ def test_members_split_over_threads_give_the_same_bits(monkeypatch):
         runs.append([y.data.copy()] + [t.grad.copy() for t in [x] + params])
     for a, b in zip(*runs):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("use_c", [True, False])
+def test_members_give_the_full_ensembles_rows_bit_for_bit_and_check_their_arguments(use_c):
+    """members= (RLPD's target subset) reads the chosen members' weights in place: their rows of
+    the full ensemble's output, the same bits, on the C path (its vectors shifted to the member)
+    and on the NumPy path."""
+    if use_c and not kernels.available():
+        pytest.skip("minihil._kernels is not built")
+    hidden, out = layers(5, [9, 16, 12, 1], 8, dtype=np.float32)
+    x = T((6, 9), 1, dtype=np.float32, grad=False)
+    previous = kernels.use_c(use_c)
+    try:
+        with nn.no_grad():
+            full = layer_norm_mlp(x, hidden, out).data
+            for members in ([1, 3], [0, 2, 3, 4], [4], [0, 1, 2, 3, 4]):
+                np.testing.assert_array_equal(layer_norm_mlp(x, hidden, out, members=members).data, full[members])
+            for bad in ([3, 1], [2, 2], [5], [-1, 2], []):
+                with pytest.raises(ValueError, match="sorted, distinct members"):
+                    layer_norm_mlp(x, hidden, out, members=bad)
+        with pytest.raises(ValueError, match="under no_grad"):  # the parameters need gradients: a graph
+            layer_norm_mlp(x, hidden, out, members=[1, 3])
+    finally:
+        kernels.use_c(previous)
+
+
+def test_the_kept_plan_follows_new_arrays_flags_and_networks():
+    """The node keeps what it derives from the parameters between calls (fused._plan): a
+    parameter given a new array, a frozen parameter, and networks made and dropped one after the
+    other (whose arrays may reuse freed addresses) each give what the unfused nodes give."""
+    hidden, out = layers(3, [5, 6, 1], 4)
+    x = T((4, 5), 1, grad=False)
+
+    def check(hidden, out):
+        with nn.no_grad():
+            np.testing.assert_allclose(layer_norm_mlp(x, hidden, out).data, unfused(x, hidden, out, "tanh").data,
+                                       rtol=1e-10, atol=1e-12)
+    check(hidden, out)
+    W = hidden[0][0]
+    W.data = W.data * 2.0  # a new array (as Module.astype or pack_parameters give)
+    check(hidden, out)
+    W.requires_grad = False
+    layer_norm_mlp(x, hidden, out).sum().backward()
+    assert W.grad is None and hidden[0][2].grad is not None
+    for seed in range(60):  # other sizes each time: a plan taken for a dead network's would not fit
+        check(*layers(2 + seed % 3, [5, 6 + seed % 4, 1 + seed % 2], 100 + seed))
+
+
+def test_a_kept_plan_is_never_taken_for_other_arrays_at_the_same_addresses():
+    """The plans are keyed by the arrays' id()s, which a new array may reuse once the old one is
+    gone: the weak references stored with the plan tell them apart."""
+    import weakref
+
+    from minihil import fused
+    hidden, out = layers(3, [5, 6, 1], 4)
+    plan = fused._plan(hidden, out, "tanh")
+    assert fused._plan(hidden, out, "tanh") is plan  # kept
+    key = next(k for k, v in fused._PLANS.items() if v[1] is plan)
+    gone = [np.zeros(1) for _ in fused._PLANS[key][0]]  # stand-ins for dead arrays at the same addresses
+    fused._PLANS[key] = ([weakref.ref(a) for a in gone], "a stale plan")
+    fresh = fused._plan(hidden, out, "tanh")
+    assert isinstance(fresh, fused._Plan) and fresh.dims == plan.dims
