@@ -400,6 +400,7 @@ class RLPDAgent(Policy):
 
         encoder_params = [] if encoder is None else list(encoder.parameters())
         self.critic_opt = nn.Adam(self.critic.parameters() + encoder_params, lr=cfg.critic_lr)
+        self._encoder_params = encoder_params  # a trained encoder (features change in every critic step)
         # The same Parameter objects for the whole run (loading copies into them in place), listed
         # once: walking the modules for them on every step cost more than the Polyak update itself.
         self._critic_params, self._target_params = self.critic.parameters(), self.target_critic.parameters()
@@ -487,7 +488,8 @@ class RLPDAgent(Policy):
                 symmetric batch (demo rows first, RL rows last) gives every minibatch half of each;
                 the actor uses the last minibatch. Sample ``rows_per_update`` rows per call.
         Returns: dict of floats: loss/critic, loss/actor, loss/temperature, alpha, q/mean, q/std
-            (spread over the ensemble), q/target, policy/entropy.
+            (spread over the ensemble), q/target, policy/entropy (the critic's of the last
+            critic step).
         Raises: ValueError on a malformed batch (nothing changes); NonFiniteLossError
             (a FloatingPointError) when a loss or gradient is not finite, before that step changes
             any weight (earlier steps of the same call stay applied; the loop falls back to its
@@ -495,26 +497,46 @@ class RLPDAgent(Policy):
         """
         b = self._check_batch(batch)
         R = self.config.critic_actor_ratio
+        minibatches = [{key: self._rows(v, slice(k, None, R)) for key, v in b.items()} for k in range(R)]
+        # The actor is the same in all R critic steps, so without a trained encoder a' ~ pi(.|s')
+        # of every minibatch comes from one pass of the policy over all of them (fewer, larger
+        # matrix products); a trained encoder changes in every critic step, which then makes its own.
+        next_pi = [None] * R if self._encoder_params else self._next_policy(minibatches)
         metrics = {}
-        for k in range(R):
-            rows = slice(k, None, R)
-            mb = {key: self._rows(v, rows) for key, v in b.items()}
-            metrics.update(self._critic_step(mb))
-        metrics.update(self._actor_step(mb))
+        for k, mb in enumerate(minibatches):  # the metrics are the last critic step's
+            metrics.update(self._critic_step(mb, next_pi[k], with_metrics=k == R - 1))
+        metrics.update(self._actor_step(minibatches[-1]))
         self.num_updates += 1
         return metrics
 
-    def _critic_step(self, mb):
+    def _next_policy(self, minibatches):
+        """For each minibatch: (features of s' (B, D), a' ~ pi(.|s') (B, A), log pi(a'|s') (B,)),
+        from one pass of the policy over the next observations of all of them (no graph). The
+        noise of every minibatch is drawn here, before the critic steps draw their subsets."""
+        with nn.no_grad():
+            obs = [mb["next_obs"] for mb in minibatches]
+            if len(obs) > 1:  # (R B, ...): the minibatches one after the other
+                obs = [{k: np.concatenate([o[k] for o in obs]) for k in obs[0]} if isinstance(obs[0], dict)
+                       else np.concatenate(obs)]
+            f = self._features(obs[0])                                      # (R B, D)
+            a, logp = self._sample(f, self.rng)  # the current policy, not a target policy
+        if len(minibatches) == 1:
+            return [(f, a, logp.data)]
+        cuts = np.cumsum([0] + [len(mb["reward"]) for mb in minibatches])
+        return [(nn.Tensor(f.data[lo:hi]), nn.Tensor(a.data[lo:hi]), logp.data[lo:hi])
+                for lo, hi in zip(cuts[:-1], cuts[1:])]
+
+    def _critic_step(self, mb, next_pi=None, with_metrics=True):
         cfg = self.config
         # ---- ALGO LOGIC: Eq. (1) target, no gradients ----
         with nn.no_grad():
-            next_f = self._features(mb["next_obs"])
-            next_a, next_logp = self._sample(next_f, self.rng)  # the current policy, not a target policy
+            # a' ~ pi(.|s') from the current policy, not a target policy (see _next_policy)
+            next_f, next_a, next_logp = next_pi if next_pi is not None else self._next_policy([mb])[0]
             members = sample_min_subset(cfg.num_qs, cfg.num_min_qs, self.rng)
             x_next = nn.concat([next_f, next_a], axis=-1)                   # (B, D + A)
             next_q = _ensemble_subset_forward(self.target_critic, x_next, members).data[..., 0]  # (M, B)
         y = target_q(mb["reward"], mb["mask"], next_q, cfg.discount,
-                     next_logp.data, self.alpha, cfg.backup_entropy)        # (B,)
+                     next_logp, self.alpha, cfg.backup_entropy)             # (B,)
         # ---- Eq. (1) loss ----
         q = self._q(self.critic, self._features(mb["obs"]), nn.Tensor(mb["action"]))  # (E, B)
         loss = critic_loss(q, y)
@@ -529,6 +551,8 @@ class RLPDAgent(Policy):
         else:
             nn.polyak_update(self._target_params, self._critic_params, cfg.tau)
         self.num_critic_updates += 1
+        if not with_metrics:
+            return {}
         q_mean, q_std = _ensemble_stats(q.data)
         return {"loss/critic": float(loss.data), "q/mean": q_mean, "q/std": q_std,
                 "q/target": float(np.add.reduce(y) / y.size)}
