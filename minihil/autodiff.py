@@ -834,7 +834,7 @@ def _layer_norm_backward(g, y, xhat, rstd, g3, activation, use_c, need_x, need_g
         def members(lo, hi):  # each thread owns whole members (it adds into their rows of dg, db)
             kernels.lib().mh_layer_norm_backward(
                 R, D, lo, hi, _ACT_CODES[activation],
-                *map(kernels.ptr, (g, None, None, None, y, xhat, rstd, g3, dx, dg, db, dbias)))
+                *map(kernels.ptr, (g, None, None, None, None, y, xhat, rstd, g3, dx, dg, db, dbias)))
         split_work(members, E, y.size)
         return dx, dg, db, dbias
     gz = _activation_grad(g, y, activation) if activation is not None else g

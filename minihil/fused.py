@@ -259,13 +259,14 @@ def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
                for (_, _, _, t, _), (_, D), n, nn in zip(hidden, dims, need_be, need_gb)]
         db = [_grad_buffer(t, (E, D), zero) if n else (None, False) for (_, t, *_), (_, D), n in zip(hidden, dims, need_b)]
         dWo = _grad_buffer(W_out, (E, dims[-1][1], N), head) if need_Wo else (None, False)
+        dbo = _grad_buffer(b_out, (E,), True) if head and need_bo else (None, False)  # the head's bias, in C
         dparts = [np.empty((E,) + t.data.shape if not stacked else t.data.shape, dtype) if n else None
                   for t, n in zip(parts[0], parts[2])]
         if use_c:
             c = _pointers(gq, *dz, *dy, *[d[0] for d in dg], *[d[0] for d in dbe], *[d[0] for d in db],
-                          dWo[0] if head else None)
+                          dWo[0] if head else None, dbo[0])
             pgq, pdz, pdy = c[0], c[1:1 + L], c[1 + L:1 + 2 * L]
-            pdg, pdbe, pdb, pdWo = c[1 + 2 * L:1 + 3 * L], c[1 + 3 * L:1 + 4 * L], c[1 + 4 * L:1 + 5 * L], c[-1]
+            pdg, pdbe, pdb, pdWo, pdbo = c[1 + 2 * L:1 + 3 * L], c[1 + 3 * L:1 + 4 * L], c[1 + 4 * L:1 + 5 * L], c[-2], c[-1]
 
         def ln_backward(l, e, from_head):
             """dz[l][e] (and this member's dgamma, dbeta, dbias) from dy[l][e] or the head."""
@@ -273,7 +274,7 @@ def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
             if use_c:
                 lib.mh_layer_norm_backward(R, D, e, e + 1, act, NULL if from_head else pdy[l],
                                            pgq if from_head else NULL, pWo if from_head else NULL,
-                                           pdWo if from_head and need_Wo else NULL,
+                                           pdWo if from_head and need_Wo else NULL, pdbo if from_head else NULL,
                                            py[l], ph[l], pr[l], pg[l], pdz[l], pdg[l], pdbe[l], pdb[l])
                 return
             m = slice(e, e + 1)
@@ -318,6 +319,8 @@ def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
                     t._accum(buf.reshape(t.shape))
         if dWo[0] is not None and not dWo[1]:
             W_out._accum(dWo[0].reshape(W_out.shape))
-        if need_bo:
+        if dbo[0] is not None and not dbo[1]:
+            b_out._accum(dbo[0].reshape(b_out.shape))
+        elif need_bo and dbo[0] is None:
             _reduce_into(b_out, gq if ensemble else gq[0])
     return Tensor._make(data, (x,) + tuple(params), backward)

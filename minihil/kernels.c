@@ -186,7 +186,8 @@ void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float
    g may be NULL when head_g and head_w are given (and dx is): the gradient then comes from the
    1-unit layer of mh_layer_norm_forward's head, g[e, r, i] = head_g[e, r] * head_w[e, i]
    (head_g: (E, R), head_w: (E, D)), first written into dx's row; and dhead_w (E, D) or NULL
-   is accumulated: dhead_w[e, i] += sum_r head_g[e, r] * y[e, r, i], the head's weight gradient.
+   is accumulated: dhead_w[e, i] += sum_r head_g[e, r] * y[e, r, i], the head's weight gradient,
+   and so is dhead_b (E,) or NULL: dhead_b[e] += sum_r head_g[e, r] (row by row), its bias's.
    dx: (E, R, D) or NULL; written (not accumulated); it may be g itself (each g[i] is read before
    dx[i] is written, as with the head above), and may alias nothing else.
    dgamma, dbeta: (E, D) or NULL; accumulated (+=), so start them at 0.
@@ -197,7 +198,7 @@ void mh_layer_norm_forward(int R, int D, long lo, long hi, float* x, const float
 MH_CLONES
 void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const float* g,
                             const float* head_g, const float* head_w, float* dhead_w,
-                            const float* y, const float* xhat, const float* rstd,
+                            float* dhead_b, const float* y, const float* xhat, const float* rstd,
                             const float* gamma, float* dx, float* dgamma, float* dbeta,
                             float* dbias) {
     for (int e = e_lo; e < e_hi; e++) {
@@ -221,6 +222,7 @@ void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const flo
 #pragma omp simd
                     for (int i = 0; i < D; i++) dhw[i] += hg * yr[i];
                 }
+                if (dhead_b) dhead_b[e] += hg;
             }
             if (!dx) {  /* dgamma and dbeta only */
                 if (dge) {
@@ -281,12 +283,29 @@ void mh_layer_norm_backward(int R, int D, int e_lo, int e_hi, int act, const flo
    with k1 = 1 - b1, k2 = 1 - b2 and the bias corrections folded in by the caller:
    c2 = 1 / sqrt(1 - b2^t) (a double, as NumPy multiplies by it), neg_lr1 = -lr / (1 - b1^t).
    The operations, their order and precision are those of optim.adam_step_numpy (no fused
-   multiply-add under -std=c99), so both give the same bits. */
+   multiply-add under -std=c99), so both give the same bits.
+   target: NULL, or a flat buffer (n_target,) moved toward the new weights in the same pass,
+   target[i] = target[i] * keep + w[i] * tau for i < n_target (mh_polyak's arithmetic on the
+   weights just written, so the same bits as mh_polyak after this step; RLPD's target critics,
+   whose weights are the first n_target of the critics' optimiser buffer). */
 MH_CLONES
 void mh_adam_step(long lo, long hi, float* w, const float* g, float* m, float* v, float k1,
-                  float k2, double c2, float eps, float neg_lr1) {
+                  float k2, double c2, float eps, float neg_lr1, float* target, long n_target,
+                  float keep, float tau) {
+    const long split = target ? (n_target < lo ? lo : (n_target > hi ? hi : n_target)) : lo;
 #pragma omp simd
-    for (long i = lo; i < hi; i++) {
+    for (long i = lo; i < split; i++) {  /* the weights with a target */
+        float gi = g[i];
+        float mi = m[i] + (gi - m[i]) * k1;
+        float vi = v[i] + (gi * gi - v[i]) * k2;
+        m[i] = mi;
+        v[i] = vi;
+        float wi = w[i] + (mi / ((float)((double)sqrtf(vi) * c2) + eps)) * neg_lr1;
+        w[i] = wi;
+        target[i] = target[i] * keep + wi * tau;
+    }
+#pragma omp simd
+    for (long i = split; i < hi; i++) {
         float gi = g[i];
         float mi = m[i] + (gi - m[i]) * k1;
         float vi = v[i] + (gi * gi - v[i]) * k2;

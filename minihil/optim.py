@@ -160,6 +160,8 @@ class Adam:
         self.m, self.v = np.zeros_like(self._data), np.zeros_like(self._data)
         self._tmp = np.empty_like(self._data)
         self.t = 0
+        self._pointers = None  # the C loop's pointers to the four buffers, made on the first step
+        self._polyak = None
 
     def zero_grad(self):
         for p in self.params:
@@ -179,21 +181,42 @@ class Adam:
                     raise ValueError(f"Adam: parameter {p.name!r} (shape {p.data.shape}) has a non-finite "
                                      f"gradient (nan or inf); no weights were changed")
 
-    def step(self):
+    def step(self, polyak=None):
+        """One Adam step over every parameter (after the checks of _check).
+
+        polyak: None, or (target, tau): then also target <- (1 - tau) target + tau w for the
+            first target.size weights w of this optimiser's flat buffer, in the same pass over
+            them (polyak_arrays' arithmetic on the new weights, so the same bits as calling it
+            right after this step). target: a flat float array (e.g. a flat_span of target
+            networks laid out as these first parameters); tau in [0, 1]."""
+        if polyak is not None:
+            target, tau = polyak
+            if not (isinstance(target, np.ndarray) and target.ndim == 1 and target.dtype == self._data.dtype
+                    and target.size <= self._data.size) or not (_real(tau) and 0.0 <= tau <= 1.0):
+                raise ValueError(f"Adam.step: polyak must be (a flat {self._data.dtype} array of at most "
+                                 f"{self._data.size} values, tau in [0, 1]), got {type(target).__name__} "
+                                 f"{getattr(target, 'shape', '')} and {tau!r}")
         self._check()
         self.t += 1
+        self._polyak = polyak
         split_work(self._step_slice, self._data.size)
 
     def _step_slice(self, lo, hi):
-        """The Adam update of elements lo:hi of the flat buffers, in place (C for float32)."""
+        """The Adam update of elements lo:hi of the flat buffers, in place (C for float32), and
+        the Polyak step of step()'s polyak target over the same elements."""
         k1, k2 = 1 - self.b1, 1 - self.b2
         c2, neg_lr1 = 1 / np.sqrt(1 - self.b2 ** self.t), -self.lr / (1 - self.b1 ** self.t)
-        if kernels.available() and self._data.dtype == np.float32:
-            kernels.lib().mh_adam_step(lo, hi, *map(kernels.ptr, (self._data, self._grad, self.m, self.v)),
-                                       k1, k2, c2, self.eps, neg_lr1)
+        target, tau = self._polyak if self._polyak is not None else (None, 0.0)
+        if kernels.available() and self._data.dtype == np.float32 and kernels.fits(target):
+            if self._pointers is None:  # the buffers are this optimiser's for its whole life
+                self._pointers = [kernels.ptr(a) for a in (self._data, self._grad, self.m, self.v)]
+            kernels.lib().mh_adam_step(lo, hi, *self._pointers, k1, k2, c2, self.eps, neg_lr1, kernels.ptr(target),
+                                       0 if target is None else target.size, 1.0 - tau, tau)
         else:
             adam_step_numpy(*(a[lo:hi] for a in (self._data, self._grad, self.m, self.v, self._tmp)),
                             k1, k2, c2, self.eps, neg_lr1)
+            if target is not None and lo < target.size:
+                polyak_arrays(target[lo:min(hi, target.size)], self._data[lo:min(hi, target.size)], tau)
 
     def state_dict(self):
         """Adam's moments and step count, e.g. for checkpoints: dict of arrays."""

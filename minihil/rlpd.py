@@ -268,11 +268,11 @@ def _check_finite(name, value):
                                  f"observations for huge values, or resume from the last good checkpoint.")
 
 
-def _step(optimizer, name):
-    """optimizer.step(), with nn.Adam's refusal of a non-finite gradient (it raises before
-    changing anything) turned into NonFiniteLossError."""
+def _step(optimizer, name, **options):
+    """optimizer.step(**options), with nn.Adam's refusal of a non-finite gradient (it raises
+    before changing anything) turned into NonFiniteLossError."""
     try:
-        optimizer.step()
+        optimizer.step(**options)
     except ValueError as err:
         raise NonFiniteLossError(f"RLPD: the {name} update was refused: {err}") from err
 
@@ -408,7 +408,9 @@ class RLPDAgent(Policy):
         # from pack_parameters, the critics' the head of critic_opt's): the update is then one C
         # pass over the span, without the per-parameter checks on every critic step.
         spans = [nn.flat_span(ps) for ps in (self._target_params, self._critic_params)]
-        self._polyak_spans = spans if all(a is not None for a in spans) and spans[0].shape == spans[1].shape \
+        head = spans[1] is not None and spans[1].base is self.critic_opt._data and \
+            spans[1].__array_interface__["data"][0] == self.critic_opt._data.__array_interface__["data"][0]
+        self._polyak_target = spans[0] if head and spans[0] is not None and spans[0].shape == spans[1].shape \
             and spans[0].dtype == spans[1].dtype else None
         self.actor_opt = nn.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.temp_opt = nn.Adam([self.log_alpha], lr=cfg.temp_lr)
@@ -544,11 +546,12 @@ class RLPDAgent(Policy):
         _check_finite("the critic loss", loss.data)
         self.critic_opt.zero_grad()
         loss.backward()
-        _step(self.critic_opt, "critic")
-        # the target critics move toward the critics:
-        if self._polyak_spans is not None:
-            nn.polyak_arrays(*self._polyak_spans, cfg.tau)
+        # ... and the target critics move toward the critics (in the same pass over the weights
+        # when they lie at the head of the optimiser's buffer, as __init__ lays them out):
+        if self._polyak_target is not None:
+            _step(self.critic_opt, "critic", polyak=(self._polyak_target, cfg.tau))
         else:
+            _step(self.critic_opt, "critic")
             nn.polyak_update(self._target_params, self._critic_params, cfg.tau)
         self.num_critic_updates += 1
         if not with_metrics:

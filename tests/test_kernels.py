@@ -76,7 +76,8 @@ def test_c_layer_norm_backward_may_write_dx_over_its_input_gradient():
         g_in = g.copy()
         dx = g_in if same else np.empty_like(g)
         dgamma, dbeta, dbias = (np.zeros((E, D), np.float32) for _ in range(3))
-        kernels.lib().mh_layer_norm_backward(R, D, 0, E, 1, p(g_in), p(None), p(None), p(None), p(y), p(xhat),
+        kernels.lib().mh_layer_norm_backward(R, D, 0, E, 1, p(g_in), p(None), p(None), p(None), p(None), p(y),
+                                             p(xhat),
                                              p(rstd), p(gamma), p(dx), p(dgamma), p(dbeta), p(dbias))
         out.append([dx.copy(), dgamma, dbeta, dbias])
     for a, b in zip(*out):
@@ -275,7 +276,7 @@ def test_c_crop_and_decode_of_codes_equals_the_numpy_take_and_decode_bit_for_bit
 
 
 def test_the_agents_polyak_step_moves_every_target_weight_by_tau():
-    """RLPDAgent's Polyak step runs over the flat spans of both sides (one C pass): every target
+    """RLPDAgent's Polyak step runs inside the critics' Adam pass (the target's flat span): every target
     parameter must end at (1 - tau) target + tau critic, the law of optim.polyak_update."""
     agent, batch = _agent_and_batch(3, fused=True)
     tau = agent.config.tau
@@ -286,3 +287,44 @@ def test_the_agents_polyak_step_moves_every_target_weight_by_tau():
         expect = (v * np.float32(1 - tau) + critic[k] * np.float32(tau)).astype(np.float32)
         np.testing.assert_allclose(after[k], expect, rtol=0, atol=1e-7, err_msg=k)
         assert not np.array_equal(after[k], v) or np.array_equal(critic[k], v), k
+
+
+@pytest.mark.parametrize("use_c", [True, False])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_adam_step_with_polyak_equals_the_step_then_polyak_bit_for_bit(use_c, threads, monkeypatch):
+    """Adam.step(polyak=(target, tau)) moves target toward the first target.size new weights in
+    the same pass: the same bits as the step followed by polyak_arrays, on the C path and the
+    NumPy path, in one piece and split over two threads (a split inside and outside the target)."""
+    if use_c and not kernels.available():
+        pytest.skip("minihil._kernels is not built")
+    monkeypatch.setattr(optim, "THREADS", threads)
+    monkeypatch.setattr(optim, "MIN_PARALLEL_SIZE", 16)
+    rng = np.random.default_rng(5)
+    shapes = [(7, 30), (30,), (13,)]  # the target covers the first two parameters (240 of 253 weights)
+    start, grads = [_f32(rng, s) for s in shapes], [[_f32(rng, s) for s in shapes] for _ in range(3)]
+    target0 = _f32(rng, (240,))
+    previous = kernels.use_c(use_c)
+    try:
+        results = []
+        for merged in (True, False):
+            params = [nn.Parameter(w.copy()) for w in start]
+            opt, target = nn.Adam(params, lr=1e-2), target0.copy()
+            for g in grads:
+                opt.zero_grad()
+                for p, gp in zip(params, g):
+                    p.grad = gp
+                if merged:
+                    opt.step(polyak=(target, 0.05))
+                else:
+                    opt.step()
+                    nn.polyak_arrays(target, opt._data[:240], 0.05)
+            results.append([target, opt._data.copy(), opt.m.copy(), opt.v.copy()])
+    finally:
+        kernels.use_c(previous)
+    for a, b in zip(*results):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(results[0][0], target0)
+    with pytest.raises(ValueError, match="polyak"):
+        opt.step(polyak=(np.zeros(254, np.float32), 0.05))  # longer than the buffer
+    with pytest.raises(ValueError, match="polyak"):
+        opt.step(polyak=(target, 1.5))
