@@ -279,23 +279,27 @@ def _set_or_add(t, compute):
 
 def _binary(name, a, b, forward, grad_a, grad_b):
     a_t, b_t = isinstance(a, Tensor), isinstance(b, Tensor)
-    if not a_t:  # a constant: in the other side's dtype
-        a = Tensor(_as_array(a, like=b.data if b_t else None))
-    if not b_t:
-        b = Tensor(_as_array(b, like=a.data if a_t else None))
+    if not (a_t or b_t):  # two constants: arrays in float32 (or a float64 one's dtype)
+        a, b = Tensor(_as_array(a)), Tensor(_as_array(b))
+        a_t = b_t = True
+    # A constant is used as it is (no Tensor wrapper): a Python number next to an array of at
+    # least one axis (NumPy computes with it in the array's dtype, exactly as with a 0-d array of
+    # that dtype), else an array in the other side's dtype.
+    xa = a.data if a_t else a if type(a) in (float, int) and b.data.ndim else _as_array(a, like=b.data)
+    xb = b.data if b_t else b if type(b) in (float, int) and a.data.ndim else _as_array(b, like=a.data)
     try:
-        data = forward(a.data, b.data)
+        data = forward(xa, xb)
     except ValueError:
-        raise ValueError(f"{name}: shapes {a.shape} and {b.shape} do not broadcast") from None
+        raise ValueError(f"{name}: shapes {np.shape(xa)} and {np.shape(xb)} do not broadcast") from None
 
-    need_a, need_b = a.requires_grad, b.requires_grad  # decided now, as the graph is built
+    need_a, need_b = a_t and a.requires_grad, b_t and b.requires_grad  # decided now, as the graph is built
 
     def backward(g):
         if need_a:
-            a._accum(_unbroadcast(grad_a(g, a.data, b.data, data), a.shape))
+            a._accum(_unbroadcast(grad_a(g, xa, xb, data), a.shape))
         if need_b:
-            b._accum(_unbroadcast(grad_b(g, a.data, b.data, data), b.shape))
-    return Tensor._make(data, (a, b), backward)
+            b._accum(_unbroadcast(grad_b(g, xa, xb, data), b.shape))
+    return Tensor._make(data, (a, b) if a_t and b_t else (a,) if a_t else (b,), backward)
 
 
 def add(a, b):
@@ -456,11 +460,19 @@ def _expand_reduced(g, shape, axis, keepdims):
     return g
 
 
+def _spread(g, x, axis, keepdims):
+    """The gradient of a sum over axis, g, given back x's shape: a new array holding g's value(s)
+    repeated along the reduced axes (filled in two C calls: np.broadcast_to is a Python function
+    that costs more than these small arrays)."""
+    out = np.empty(x.shape, g.dtype)
+    np.copyto(out, _expand_reduced(g, x.shape, axis, keepdims))
+    return out
+
+
 def sum_(x, axis=None, keepdims=False):
     x = _tensor(x)
     data = np.asarray(np.add.reduce(x.data, axis=axis, keepdims=keepdims))  # np.sum without its wrapper
-    return Tensor._make(data, (x,), lambda g: x._accum(
-        np.broadcast_to(_expand_reduced(g, x.shape, axis, keepdims), x.shape)))
+    return Tensor._make(data, (x,), lambda g: x._accum(_spread(g, x, axis, keepdims)))
 
 
 def mean(x, axis=None, keepdims=False):
@@ -468,8 +480,7 @@ def mean(x, axis=None, keepdims=False):
     n = math.prod([x.shape[a] for a in _norm_axis(axis, x.ndim)])
     # np.mean's arithmetic (a sum, then one division by n) without its Python wrapper:
     data = np.asarray(np.true_divide(np.add.reduce(x.data, axis=axis, keepdims=keepdims), n))
-    return Tensor._make(data, (x,), lambda g: x._accum(
-        np.broadcast_to(_expand_reduced(g * (1.0 / n), x.shape, axis, keepdims), x.shape)))
+    return Tensor._make(data, (x,), lambda g: x._accum(_spread(g * (1.0 / n), x, axis, keepdims)))
 
 
 def _extreme(x, axis, keepdims, reduce):
@@ -515,7 +526,7 @@ def getitem(x, idx):
     data = x.data[idx]
 
     def backward(g):
-        gx = np.zeros_like(x.data)
+        gx = np.zeros(x.data.shape, x.data.dtype)
         if _is_basic_index(idx):
             gx[idx] = g
         else:

@@ -262,7 +262,7 @@ class _Frozen:
 
 
 def _check_finite(name, value):
-    if not np.all(np.isfinite(value)):
+    if not (math.isfinite(float(value)) if value.size == 1 else np.all(np.isfinite(value))):  # a loss: one float
         raise NonFiniteLossError(f"RLPD: {name} is {np.asarray(value).ravel()[:4]} (not finite); no weights "
                                  f"were changed by this step. Lower the learning rates, check rewards and "
                                  f"observations for huge values, or resume from the last good checkpoint.")

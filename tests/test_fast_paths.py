@@ -152,3 +152,25 @@ def test_the_batch_check_finds_one_non_finite_value_and_passes_huge_finite_ones(
     with np.errstate(over="ignore"):
         assert not np.isfinite(np.add.reduce(huge["obs"].astype(np.float32), axis=None))
     assert agent._check_batch(huge)["obs"].max() == np.float32(3e38)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_constants_in_binary_ops_give_the_bits_of_their_array_in_the_tensors_dtype(dtype):
+    """add/sub/mul/div with a Python number or an array constant use it as it is (no Tensor is
+    made for it): the same values and dtype as with the constant as an array of the tensor's
+    dtype, a gradient only into the tensor, and two constants still make a float32 tensor."""
+    rng = np.random.default_rng(0)
+    x = nn.Tensor(rng.standard_normal((3, 4)).astype(dtype), requires_grad=True)
+    c = rng.standard_normal(4).astype(dtype)
+    for op in (ad.add, ad.sub, ad.mul, ad.div):
+        for k, const in ((0.3, np.asarray(0.3, dtype)), (-2, np.asarray(-2, dtype)), (c, c), (c.tolist(), c)):
+            for args, ref in (((x, k), (x.data, const)), ((k, x), (const, x.data))):
+                y = op(*args)
+                expect = {ad.add: np.add, ad.sub: np.subtract, ad.mul: np.multiply, ad.div: np.divide}[op](*ref)
+                assert y.dtype == dtype and y.requires_grad
+                np.testing.assert_array_equal(y.data, expect)
+    x.grad = None
+    (ad.mul(0.5, x) - ad.div(x, 4)).sum().backward()
+    np.testing.assert_allclose(x.grad, np.full(x.shape, 0.25), rtol=1e-6)
+    both = ad.add(1.5, 2)
+    assert both.dtype == np.float32 and both.data == 3.5 and not both.requires_grad
