@@ -31,6 +31,7 @@ import threading
 import numpy as np
 
 from minihil import kernels  # the C loops of layer_norm (minihil/kernels.c)
+from minihil import optim as _optim  # its MIN_PARALLEL_SIZE, read on each call (tests change it)
 from minihil.optim import split_work  # cuts big elementwise work over two threads
 
 # Whether ops record a graph. Per thread, so that an actor thread acting under no_grad() cannot
@@ -101,7 +102,12 @@ class Tensor:
         if not isinstance(data, np.ndarray):  # NumPy turns 0-d results into scalars
             data = np.asarray(data)
         out.data, out.grad, out._owned, out.name, out._parts = data, None, False, None, None
-        tracked = [p for p in parents if p.requires_grad] if _mode.enabled else ()
+        tracked = None
+        if _mode.enabled:
+            for p in parents:  # a plain loop first: most nodes of a no-grad pass track nothing
+                if p.requires_grad:
+                    tracked = [p for p in parents if p.requires_grad]
+                    break
         if tracked:
             # Which inputs get a gradient is decided here, when the graph is built (each op's
             # backward captured the same flags), even if requires_grad changes before backward().
@@ -374,7 +380,10 @@ def tanh(x):
     x = _tensor(x)
     xf = x.data.reshape(-1)
     y = np.empty_like(xf)
-    split_work(lambda lo, hi: np.tanh(xf[lo:hi], out=y[lo:hi]), xf.size)
+    if xf.size < _optim.MIN_PARALLEL_SIZE:  # one piece: no closure, no views (the policy's (B, A) actions)
+        np.tanh(xf, out=y)
+    else:
+        split_work(lambda lo, hi: np.tanh(xf[lo:hi], out=y[lo:hi]), xf.size)
 
     def backward(g):
         gf = g.reshape(-1)
@@ -384,7 +393,10 @@ def tanh(x):
             np.multiply(y[lo:hi], y[lo:hi], out=d[lo:hi])
             np.subtract(1.0, d[lo:hi], out=d[lo:hi])
             d[lo:hi] *= gf[lo:hi]
-        split_work(rows, y.size)
+        if y.size < _optim.MIN_PARALLEL_SIZE:
+            rows(0, y.size)
+        else:
+            split_work(rows, y.size)
         x._accum(d.reshape(x.shape))
     return Tensor._make(y.reshape(x.shape), (x,), backward)
 
