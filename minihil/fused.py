@@ -196,6 +196,10 @@ def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
         c = _pointers(*h, *y, *rstd, *b3, *g3, *be3, Wo if head else None, q if head else None)
         ph, py, pr, pb, pg, pbe = (c[i * L:(i + 1) * L] for i in range(6))
         pWo, pq = c[-2:]
+        # each layer's C call after its row range: (bias, gamma, beta, eps, act, xhat, rstd, y, head w, head out)
+        tails = [(pb[l], pg[l], pbe[l], eps[l], act, ph[l] if graph else NULL, pr[l], py[l],
+                  pWo if head and l == L - 1 else NULL, pq if head and l == L - 1 else NULL) for l in range(L)]
+        forward_c = lib.mh_layer_norm_forward
 
     def forward(m_lo, m_hi):
         for m in range(m_lo, m_hi):
@@ -205,13 +209,12 @@ def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
                 D = dims[l][1]
                 np.matmul(inp, Ws[l][e], out=h[l][m])                       # (R, D)
                 if use_c:
-                    last = head and l == L - 1
-                    b_, g_, be_, w_ = pb[l], pg[l], pbe[l], pWo if last else NULL
+                    tail = tails[l]
                     if e != m:  # the loop reads member k // R's vectors for row k: shift them to member e
                         s = (e - m) * D  # e > m (members sorted, distinct): still inside their arrays
-                        b_, g_, be_, w_ = (NULL if t is NULL else t + s for t in (b_, g_, be_, w_))
-                    lib.mh_layer_norm_forward(R, D, m * R, (m + 1) * R, ph[l], b_, g_, be_, eps[l], act,
-                                              ph[l] if graph else NULL, pr[l], py[l], w_, pq if last else NULL)
+                        tail = tuple(NULL if t is NULL else t + s for t in tail[:3]) + tail[3:8] + \
+                            (NULL if tail[8] is NULL else tail[8] + s,) + tail[9:]
+                    forward_c(R, D, m * R, (m + 1) * R, ph[l], *tail)
                 else:  # autodiff's NumPy reference on this member's rows (xhat in place of h)
                     o, p = slice(m, m + 1), slice(e, e + 1)
                     if b3[l] is not None:
@@ -267,15 +270,18 @@ def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
                           dWo[0] if head else None, dbo[0])
             pgq, pdz, pdy = c[0], c[1:1 + L], c[1 + L:1 + 2 * L]
             pdg, pdbe, pdb, pdWo, pdbo = c[1 + 2 * L:1 + 3 * L], c[1 + 3 * L:1 + 4 * L], c[1 + 4 * L:1 + 5 * L], c[-2], c[-1]
+            # each layer's C call after its members (g or NULL, head_g, head_w, dhead_w, dhead_b, y, xhat, rstd,
+            # gamma, dx, dgamma, dbeta, dbias): from dy, and (the top layer) from the head
+            rest = [(py[l], ph[l], pr[l], pg[l], pdz[l], pdg[l], pdbe[l], pdb[l]) for l in range(L)]
+            tails = [[(act, pdy[l], NULL, NULL, NULL, NULL) + rest[l],
+                      (act, NULL, pgq, pWo, pdWo if need_Wo else NULL, pdbo) + rest[l]] for l in range(L)]
+            backward_c = lib.mh_layer_norm_backward
 
         def ln_backward(l, e, from_head):
             """dz[l][e] (and this member's dgamma, dbeta, dbias) from dy[l][e] or the head."""
             D = dims[l][1]
             if use_c:
-                lib.mh_layer_norm_backward(R, D, e, e + 1, act, NULL if from_head else pdy[l],
-                                           pgq if from_head else NULL, pWo if from_head else NULL,
-                                           pdWo if from_head and need_Wo else NULL, pdbo if from_head else NULL,
-                                           py[l], ph[l], pr[l], pg[l], pdz[l], pdg[l], pdbe[l], pdb[l])
+                backward_c(R, D, e, e + 1, *tails[l][from_head])
                 return
             m = slice(e, e + 1)
             dx, dgam, dbet, dbias = _layer_norm_backward(dy[l][m], y[l][m], h[l][m], rstd[l][m], g3[l][m], activation,
