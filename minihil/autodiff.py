@@ -156,7 +156,7 @@ class Tensor:
         if grad is None:
             if self.data.size != 1:
                 raise ValueError(f"backward: grad can be omitted only for a scalar, got shape {self.shape}")
-            grad = np.ones_like(self.data)
+            grad = np.ones(self.data.shape, self.data.dtype)
         grad = _as_array(grad, like=self.data)
         if grad.shape != self.shape:
             raise ValueError(f"backward: grad has shape {grad.shape}, expected {self.shape}")
@@ -578,6 +578,8 @@ def concat(tensors, axis=0):
     except ValueError:
         shapes = [t.shape for t in tensors]
         raise ValueError(f"concat: shapes {shapes} do not match outside axis {axis}") from None
+    if not _mode.enabled or not any(t.requires_grad for t in tensors):  # no graph: only the array
+        return Tensor._make(data, (), None)
     edges = [0]
     for t in tensors:
         edges.append(edges[-1] + t.shape[axis])

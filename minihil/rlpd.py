@@ -580,7 +580,7 @@ class RLPDAgent(Policy):
         t_loss.backward()
         _step(self.temp_opt, "temperature")
         return {"loss/actor": float(loss.data), "loss/temperature": float(t_loss.data),
-                "alpha": self.alpha, "policy/entropy": -float(logp.data.mean())}
+                "alpha": self.alpha, "policy/entropy": -float(np.add.reduce(logp.data) / logp.data.size)}  # np.mean's arithmetic
 
     # ------------------------------------------------------------------ checkpoints
     def _modules(self):
