@@ -233,10 +233,10 @@ def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
     if b_out is not None:
         q += (b_out.data if sel is None else b_out.data[sel]).reshape(M, 1, N)
     data = q if ensemble else q.reshape(xshape[:-1] + (N,))          # (E, R, N) or (..., N)
+    if not graph:
+        return Tensor._make(data, (), None)
     params = [t for (W, b, g, be, _) in hidden for t in (W, b, g, be) if t is not None]
     params += [W_out] + ([b_out] if b_out is not None else [])
-    if not graph:
-        return Tensor._make(data, (x,) + tuple(params), None)
 
     need_W, need_b, need_g, need_be, need_gb = plan.need_W, plan.need_b, plan.need_g, plan.need_be, plan.need_gb
     need_Wo, need_bo = plan.need_Wo, plan.need_bo
