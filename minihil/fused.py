@@ -18,6 +18,11 @@ the order and the bookkeeping, which is where a 10-critic update loses time abov
    43 input columns, not a (B, 43) product summed over the ensemble.
 4. One node instead of five (concat's aside), and parameter gradients written straight into the
    parameters' flat gradient buffers (``Parameter._fresh_buffer``).
+5. What depends on the parameters' shapes and flags only (the checks, the sizes, which
+   gradients are needed) is worked out once and kept (``_plan``); each layer's C-call arguments
+   are made once per call, not per member.
+6. ``members=`` evaluates a subset of an ensemble (RLPD's target critics) reading the chosen
+   members' weights in place, where copying them out cost a pass over their weights.
 
 The NumPy path (float64, e.g. gradcheck, or ``MINIHIL_KERNELS=numpy``) runs the same member loop
 with ``autodiff``'s NumPy references of the LayerNorm forward and backward and a plain matrix
