@@ -405,8 +405,8 @@ class RLPDAgent(Policy):
         # once: walking the modules for them on every step cost more than the Polyak update itself.
         self._critic_params, self._target_params = self.critic.parameters(), self.target_critic.parameters()
         # ... and Polyak's two sides as the one flat span each fills in its buffer (the target's
-        # from pack_parameters, the critics' the head of critic_opt's): the update is then one C
-        # pass over the span, without the per-parameter checks on every critic step.
+        # from pack_parameters, the critics' the head of critic_opt's): the Polyak step is then
+        # part of the critics' Adam pass (Adam.step(polyak=...)), without per-parameter checks.
         spans = [nn.flat_span(ps) for ps in (self._target_params, self._critic_params)]
         head = spans[1] is not None and spans[1].base is self.critic_opt._data and \
             spans[1].__array_interface__["data"][0] == self.critic_opt._data.__array_interface__["data"][0]
