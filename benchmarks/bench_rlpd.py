@@ -20,36 +20,40 @@ Configurations: the RLPD defaults (10 critics, ratio 2), the official HIL-SERL c
 PixelEncoder over two 16x16x32 code maps (wrist, side; cropped on every call) and 13 proprio
 values, as ``python -m minihil.train --task flip`` trains it; batch 256 everywhere.
 
-Profile of one update, fourth round (2026-12-16 13:05 UTC, load 6 from other helpers' learning
-runs; 1 BLAS thread, MINIHIL_THREADS=1, obs 40, act 3; each part timed with time.thread_time
-around every call of it, median of 5 x 30 updates; these are CPU times, steadier than wall time
-under load, and the shares are what to read):
-    2 critics, ratio 2 (17.6 ms): GEMMs 9.5 ms (54 %), the C LayerNorm forward 2.0 (11 %; 26
-    member-layer passes) and backward 0.9 (5 %; 14), Adam 0.5, its finiteness check 0.2 and
-    Polyak 0.14 (5 % together), and everything else -- Python bookkeeping and the small NumPy
-    ops of the losses, the tanh-Gaussian, the target and the metrics -- 4.6 ms (26 %).
-    10 critics, ratio 2 (57.9 ms): GEMMs 35.6 (62 %), LayerNorm forward 5.8 (10 %; 74 passes) and
-    backward 5.1 (9 %; 62), Adam 2.2, its check 0.8 and Polyak 1.0 (7 %), the rest 8.3 (14 %).
-    The same 2-critic update with 8-wide layers costs 2.0 ms of "everything else": the fixed
-    Python cost more than doubles at 256-wide layers because the matrix products push the
-    interpreter's own data out of the caches. Measured directly: tanh_gaussian and its backward on
-    (256, 3) arrays take 88 us CPU alone, 125 us right after one (256, 256) GEMM and 414 us after
-    sixteen (8 MB touched) -- so each of the ~75 small nodes per update costs several times its
-    cost in a small benchmark, and on a loaded machine (whose other processes share the L3) more.
+Profile of one update, fifth round (2026-12-16 16:08 UTC, load 4.9 from the lead's learning runs;
+1 BLAS thread, MINIHIL_THREADS=1, obs 40, act 3; each part timed with time.thread_time around
+every call of it, 3 x 30 updates; CPU times, the shares are what to read):
+    2 critics, ratio 2 (13.1 ms): GEMMs 8.1 ms (62 %), the C LayerNorm forward 1.4 (11 %; 24
+    member-layer passes) and backward 0.52 (4 %; 14), Adam with the target critics' Polyak step in
+    its pass 0.36 and its finiteness check 0.11 (4 % together), and everything else -- Python
+    bookkeeping and the small NumPy ops of the losses, the tanh-Gaussian, the target and the
+    metrics -- about 2.6 ms (20 %). (Fourth round, 13:05 UTC at load 6: 17.6 ms, of which the
+    LayerNorm forward 2.0, backward 0.9, Adam, check and Polyak 0.84, everything else 4.6.)
+    10 critics, ratio 2 (41.1 ms): GEMMs 28.2 (68 %), LayerNorm forward 4.2 (10 %) and backward
+    2.8 (7 %), Adam with Polyak 2.0 and its check 0.4 (6 %), the rest 3.5 (9 %).
+    The same 2-critic update with 8-wide layers takes 1.97 ms in all (2.95 ms in the third
+    round): the fixed Python cost. At 256-wide layers that cost about doubles, because the
+    matrix products push the interpreter's own data out of the caches: tanh_gaussian and its
+    backward on (256, 3) arrays take 88 us CPU alone, 125 us right after one (256, 256) GEMM and
+    414 us after sixteen (8 MB touched) -- so each small node costs several times its cost in a
+    small benchmark, and on a loaded machine (whose other processes share the L3) more.
     One C LayerNorm forward over a (256, 256) member-layer, alone in a C loop: 80 us with the
-    earlier exp-based tanh, 61 us with the rational tanh of this round, 34 us without activation;
-    the backward 30 us (35 with the critics' head) -- and about twice that inside an update, where
-    y and xhat come back from memory.
-    Graph: 36 nodes with a backward and 38 without per update (ratio 2); each critic, target critic
-    and actor network is one node (fused.layer_norm_mlp). BLAS calls per update: 162 np.matmul with
-    10 critics and 50 with 2 (the floor below makes 216 and 64: no matrix-vector products for the
-    critics' 1-unit output, computed in the C LayerNorm pass, and only 3 of 43 input columns in the
-    actor step's backward through the critics). 0 page faults (optim.retain_freed_memory).
+    first exp-based tanh, 61 us with the rational tanh of the fourth round, 49 us in the fifth
+    (the tanh on |x|, two rows' sums at once), 34 us without activation; the backward 30 us (35
+    with the critics' head) -- and about 1.3-1.7 times that inside an update.
+    Graph: 36 nodes with a backward and 22 without per update (ratio 2); each critic, target
+    critic and actor network is one node (fused.layer_norm_mlp), and the policy's pass over s'
+    serves both critic steps. BLAS calls per update: 159 np.matmul with 10 critics and 47 with
+    2 (the floor below makes 216 and 64: no matrix-vector products for the critics' 1-unit
+    output, computed in the C LayerNorm pass, one policy pass over s' of 512 rows, and only 3 of
+    43 input columns in the actor step's backward through the critics). 0 page faults
+    (optim.retain_freed_memory).
     History: main at 130dc99 had 20,800 page faults and 37 ms of system time per 10-critic
     update and LayerNorm as 7 + 11 NumPy passes; the first round of issue 13 moved LayerNorm,
     Adam, Polyak and the pixel crop to C; the second fused each MLP into one node (162 instead of
     216 GEMM calls with 10 critics); the third cut Python calls per update from 4,195 to 3,081 (2
-    critics; cProfile). The pixel update before the first round: np.take of the code crop 12 %,
+    critics; cProfile); the fourth made the tanh rational; the fifth is in README. The pixel
+    update before the first round: np.take of the code crop 12 %,
     the uint8 -> float decode 11 %, the embedding's 32-channel small GEMMs ~15 %. See README,
     "Learner speed (issue 13)".
 """
