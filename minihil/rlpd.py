@@ -207,14 +207,14 @@ def _ensemble_subset_forward(ensemble, x, members):
     has no member selection of its own).
     """
     members = [int(m) for m in members]
+    every = members == list(range(ensemble.E))  # all of them, in order
 
     def take(p):
-        return nn.Tensor(p.data[members])
+        return nn.Tensor(p.data if every else p.data[members])
 
     with nn.no_grad():
         fused = ensemble.fused_layers()
         if fused is not None and members == sorted(set(members)):  # one node, the weights read in place (fused.py)
-            every = members == list(range(ensemble.E))
             return ensemble.final_act(nn.layer_norm_mlp(x, *fused, activation=ensemble.activation,
                                                         members=None if every else members))  # (M, B, out)
         h = x
