@@ -319,9 +319,12 @@ class Policy:
         mean, log_std = out[:, :self.act_dim], out[:, self.act_dim:]
         return mean, nn.clip(log_std, self.config.log_std_min, self.config.log_std_max)
 
-    def _sample(self, features, rng):
+    def _sample(self, features, rng, eps=None):
+        """a ~ pi(.|s) and log pi(a|s) (tanh_gaussian), with noise eps (B, A) drawn from rng
+        unless given."""
         mean, log_std = self._policy(features)
-        eps = rng.standard_normal(mean.shape).astype(np.float32)            # (B, A)
+        if eps is None:
+            eps = rng.standard_normal(mean.shape).astype(np.float32)        # (B, A)
         return tanh_gaussian(mean, log_std, eps)
 
     def act(self, obs_features, rng=None, deterministic=False):
@@ -512,29 +515,36 @@ class RLPDAgent(Policy):
         return metrics
 
     def _next_policy(self, minibatches):
-        """For each minibatch: (features of s' (B, D), a' ~ pi(.|s') (B, A), log pi(a'|s') (B,)),
-        from one pass of the policy over the next observations of all of them (no graph). The
-        noise of every minibatch is drawn here, before the critic steps draw their subsets."""
+        """For each minibatch, what the target of Eq. (1) draws: (features of s' (B, D),
+        a' ~ pi(.|s') (B, A), log pi(a'|s') (B,), the target critics' subset (M,)), from one pass
+        of the policy over the next observations of all of them (no graph). The random draws are
+        the critic steps' own, in their order (each minibatch's policy noise, then its subset), so
+        the numbers are those of drawing them step by step."""
+        cfg, eps, subsets = self.config, [], []
+        for mb in minibatches:
+            eps.append(self.rng.standard_normal((len(mb["reward"]), self.act_dim)).astype(np.float32))  # (B, A)
+            subsets.append(sample_min_subset(cfg.num_qs, cfg.num_min_qs, self.rng))
         with nn.no_grad():
             obs = [mb["next_obs"] for mb in minibatches]
             if len(obs) > 1:  # (R B, ...): the minibatches one after the other
                 obs = [{k: np.concatenate([o[k] for o in obs]) for k in obs[0]} if isinstance(obs[0], dict)
                        else np.concatenate(obs)]
             f = self._features(obs[0])                                      # (R B, D)
-            a, logp = self._sample(f, self.rng)  # the current policy, not a target policy
+            # the current policy, not a target policy
+            a, logp = self._sample(f, self.rng, eps[0] if len(eps) == 1 else np.concatenate(eps))
         if len(minibatches) == 1:
-            return [(f, a, logp.data)]
-        cuts = np.cumsum([0] + [len(mb["reward"]) for mb in minibatches])
-        return [(nn.Tensor(f.data[lo:hi]), nn.Tensor(a.data[lo:hi]), logp.data[lo:hi])
-                for lo, hi in zip(cuts[:-1], cuts[1:])]
+            return [(f, a, logp.data, subsets[0])]
+        cuts = np.cumsum([0] + [len(e) for e in eps])
+        return [(nn.Tensor(f.data[lo:hi]), nn.Tensor(a.data[lo:hi]), logp.data[lo:hi], m)
+                for lo, hi, m in zip(cuts[:-1], cuts[1:], subsets)]
 
     def _critic_step(self, mb, next_pi=None, with_metrics=True):
         cfg = self.config
         # ---- ALGO LOGIC: Eq. (1) target, no gradients ----
         with nn.no_grad():
-            # a' ~ pi(.|s') from the current policy, not a target policy (see _next_policy)
-            next_f, next_a, next_logp = next_pi if next_pi is not None else self._next_policy([mb])[0]
-            members = sample_min_subset(cfg.num_qs, cfg.num_min_qs, self.rng)
+            # a' ~ pi(.|s') from the current policy, not a target policy, and RLPD's random subset
+            # of the target critics (sample_min_subset), both drawn by _next_policy
+            next_f, next_a, next_logp, members = next_pi if next_pi is not None else self._next_policy([mb])[0]
             x_next = nn.concat([next_f, next_a], axis=-1)                   # (B, D + A)
             next_q = _ensemble_subset_forward(self.target_critic, x_next, members).data[..., 0]  # (M, B)
         y = target_q(mb["reward"], mb["mask"], next_q, cfg.discount,

@@ -102,22 +102,25 @@ def test_agent_target_uses_the_drawn_subset_and_the_current_policy():
 
 def test_next_actions_of_all_critic_steps_in_one_pass_equal_one_pass_per_step():
     """update() draws a' ~ pi(.|s') for its R critic steps in one policy pass over their next
-    observations (_next_policy): with the same noise, each minibatch's features, actions and
-    log-probabilities are those of a pass over that minibatch alone."""
+    observations (_next_policy), with the random draws of the steps in their order (noise, then
+    the target subset, minibatch after minibatch): each minibatch's features, actions,
+    log-probabilities and subset are those of a pass over that minibatch alone."""
     cfg = small_config(critic_actor_ratio=3)
     agent = RLPDAgent(D, A, cfg, np.random.default_rng(0))
     batch = random_batch(np.random.default_rng(1), 3 * cfg.batch_size)
     minibatches = [{k: np.ascontiguousarray(v[k0::3]) for k, v in batch.items()} for k0 in range(3)]
     state = agent.rng.bit_generator.state
     together = agent._next_policy(minibatches)
-    agent.rng.bit_generator.state = state  # the same noise: drawn for every row, minibatch after minibatch
+    after = agent.rng.bit_generator.state
+    agent.rng.bit_generator.state = state  # the same draws, one step after the other
     alone = [agent._next_policy([mb])[0] for mb in minibatches]
-    assert len(together) == 3
-    for (f, a, logp), (f1, a1, logp1), mb in zip(together, alone, minibatches):
+    assert agent.rng.bit_generator.state == after and len(together) == 3
+    for (f, a, logp, m), (f1, a1, logp1, m1), mb in zip(together, alone, minibatches):
         np.testing.assert_array_equal(f.data, mb["next_obs"])
         np.testing.assert_allclose(a.data, a1.data, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(logp, logp1, rtol=1e-6, atol=1e-6)
-        assert a.shape == (cfg.batch_size, A) and logp.shape == (cfg.batch_size,)
+        np.testing.assert_array_equal(m, m1)
+        assert a.shape == (cfg.batch_size, A) and logp.shape == (cfg.batch_size,) and m.shape == (cfg.num_min_qs,)
     assert not np.allclose(together[0][1].data, together[1][1].data)  # each minibatch its own rows
 
 # ------------------------------------------------------------------ the losses, Eq. (1)-(2)
