@@ -31,6 +31,7 @@ import threading
 import numpy as np
 
 from minihil import kernels  # the C loops of layer_norm (minihil/kernels.c)
+from minihil import optim as _optim  # its MIN_PARALLEL_SIZE, read on each call (tests change it)
 from minihil.optim import split_work  # cuts big elementwise work over two threads
 
 # Whether ops record a graph. Per thread, so that an actor thread acting under no_grad() cannot
@@ -101,7 +102,12 @@ class Tensor:
         if not isinstance(data, np.ndarray):  # NumPy turns 0-d results into scalars
             data = np.asarray(data)
         out.data, out.grad, out._owned, out.name, out._parts = data, None, False, None, None
-        tracked = [p for p in parents if p.requires_grad] if _mode.enabled else ()
+        tracked = None
+        if _mode.enabled:
+            for p in parents:  # a plain loop first: most nodes of a no-grad pass track nothing
+                if p.requires_grad:
+                    tracked = [p for p in parents if p.requires_grad]
+                    break
         if tracked:
             # Which inputs get a gradient is decided here, when the graph is built (each op's
             # backward captured the same flags), even if requires_grad changes before backward().
@@ -150,7 +156,7 @@ class Tensor:
         if grad is None:
             if self.data.size != 1:
                 raise ValueError(f"backward: grad can be omitted only for a scalar, got shape {self.shape}")
-            grad = np.ones_like(self.data)
+            grad = np.ones(self.data.shape, self.data.dtype)
         grad = _as_array(grad, like=self.data)
         if grad.shape != self.shape:
             raise ValueError(f"backward: grad has shape {grad.shape}, expected {self.shape}")
@@ -279,23 +285,27 @@ def _set_or_add(t, compute):
 
 def _binary(name, a, b, forward, grad_a, grad_b):
     a_t, b_t = isinstance(a, Tensor), isinstance(b, Tensor)
-    if not a_t:  # a constant: in the other side's dtype
-        a = Tensor(_as_array(a, like=b.data if b_t else None))
-    if not b_t:
-        b = Tensor(_as_array(b, like=a.data if a_t else None))
+    if not (a_t or b_t):  # two constants: arrays in float32 (or a float64 one's dtype)
+        a, b = Tensor(_as_array(a)), Tensor(_as_array(b))
+        a_t = b_t = True
+    # A constant is used as it is (no Tensor wrapper): a Python number next to an array of at
+    # least one axis (NumPy computes with it in the array's dtype, exactly as with a 0-d array of
+    # that dtype), else an array in the other side's dtype.
+    xa = a.data if a_t else a if type(a) in (float, int) and b.data.ndim else _as_array(a, like=b.data)
+    xb = b.data if b_t else b if type(b) in (float, int) and a.data.ndim else _as_array(b, like=a.data)
     try:
-        data = forward(a.data, b.data)
+        data = forward(xa, xb)
     except ValueError:
-        raise ValueError(f"{name}: shapes {a.shape} and {b.shape} do not broadcast") from None
+        raise ValueError(f"{name}: shapes {np.shape(xa)} and {np.shape(xb)} do not broadcast") from None
 
-    need_a, need_b = a.requires_grad, b.requires_grad  # decided now, as the graph is built
+    need_a, need_b = a_t and a.requires_grad, b_t and b.requires_grad  # decided now, as the graph is built
 
     def backward(g):
         if need_a:
-            a._accum(_unbroadcast(grad_a(g, a.data, b.data, data), a.shape))
+            a._accum(_unbroadcast(grad_a(g, xa, xb, data), a.shape))
         if need_b:
-            b._accum(_unbroadcast(grad_b(g, a.data, b.data, data), b.shape))
-    return Tensor._make(data, (a, b), backward)
+            b._accum(_unbroadcast(grad_b(g, xa, xb, data), b.shape))
+    return Tensor._make(data, (a, b) if a_t and b_t else (a,) if a_t else (b,), backward)
 
 
 def add(a, b):
@@ -370,7 +380,10 @@ def tanh(x):
     x = _tensor(x)
     xf = x.data.reshape(-1)
     y = np.empty_like(xf)
-    split_work(lambda lo, hi: np.tanh(xf[lo:hi], out=y[lo:hi]), xf.size)
+    if xf.size < _optim.MIN_PARALLEL_SIZE:  # one piece: no closure, no views (the policy's (B, A) actions)
+        np.tanh(xf, out=y)
+    else:
+        split_work(lambda lo, hi: np.tanh(xf[lo:hi], out=y[lo:hi]), xf.size)
 
     def backward(g):
         gf = g.reshape(-1)
@@ -380,7 +393,10 @@ def tanh(x):
             np.multiply(y[lo:hi], y[lo:hi], out=d[lo:hi])
             np.subtract(1.0, d[lo:hi], out=d[lo:hi])
             d[lo:hi] *= gf[lo:hi]
-        split_work(rows, y.size)
+        if y.size < _optim.MIN_PARALLEL_SIZE:
+            rows(0, y.size)
+        else:
+            split_work(rows, y.size)
         x._accum(d.reshape(x.shape))
     return Tensor._make(y.reshape(x.shape), (x,), backward)
 
@@ -456,11 +472,19 @@ def _expand_reduced(g, shape, axis, keepdims):
     return g
 
 
+def _spread(g, x, axis, keepdims):
+    """The gradient of a sum over axis, g, given back x's shape: a new array holding g's value(s)
+    repeated along the reduced axes (filled in two C calls: np.broadcast_to is a Python function
+    that costs more than these small arrays)."""
+    out = np.empty(x.shape, g.dtype)
+    np.copyto(out, _expand_reduced(g, x.shape, axis, keepdims))
+    return out
+
+
 def sum_(x, axis=None, keepdims=False):
     x = _tensor(x)
     data = np.asarray(np.add.reduce(x.data, axis=axis, keepdims=keepdims))  # np.sum without its wrapper
-    return Tensor._make(data, (x,), lambda g: x._accum(
-        np.broadcast_to(_expand_reduced(g, x.shape, axis, keepdims), x.shape)))
+    return Tensor._make(data, (x,), lambda g: x._accum(_spread(g, x, axis, keepdims)))
 
 
 def mean(x, axis=None, keepdims=False):
@@ -468,8 +492,7 @@ def mean(x, axis=None, keepdims=False):
     n = math.prod([x.shape[a] for a in _norm_axis(axis, x.ndim)])
     # np.mean's arithmetic (a sum, then one division by n) without its Python wrapper:
     data = np.asarray(np.true_divide(np.add.reduce(x.data, axis=axis, keepdims=keepdims), n))
-    return Tensor._make(data, (x,), lambda g: x._accum(
-        np.broadcast_to(_expand_reduced(g * (1.0 / n), x.shape, axis, keepdims), x.shape)))
+    return Tensor._make(data, (x,), lambda g: x._accum(_spread(g * (1.0 / n), x, axis, keepdims)))
 
 
 def _extreme(x, axis, keepdims, reduce):
@@ -515,7 +538,7 @@ def getitem(x, idx):
     data = x.data[idx]
 
     def backward(g):
-        gx = np.zeros_like(x.data)
+        gx = np.zeros(x.data.shape, x.data.dtype)
         if _is_basic_index(idx):
             gx[idx] = g
         else:
@@ -555,6 +578,8 @@ def concat(tensors, axis=0):
     except ValueError:
         shapes = [t.shape for t in tensors]
         raise ValueError(f"concat: shapes {shapes} do not match outside axis {axis}") from None
+    if not _mode.enabled or not any(t.requires_grad for t in tensors):  # no graph: only the array
+        return Tensor._make(data, (), None)
     edges = [0]
     for t in tensors:
         edges.append(edges[-1] + t.shape[axis])
@@ -834,7 +859,7 @@ def _layer_norm_backward(g, y, xhat, rstd, g3, activation, use_c, need_x, need_g
         def members(lo, hi):  # each thread owns whole members (it adds into their rows of dg, db)
             kernels.lib().mh_layer_norm_backward(
                 R, D, lo, hi, _ACT_CODES[activation],
-                *map(kernels.ptr, (g, None, None, None, y, xhat, rstd, g3, dx, dg, db, dbias)))
+                *map(kernels.ptr, (g, None, None, None, None, y, xhat, rstd, g3, dx, dg, db, dbias)))
         split_work(members, E, y.size)
         return dx, dg, db, dbias
     gz = _activation_grad(g, y, activation) if activation is not None else g

@@ -202,19 +202,21 @@ def _ensemble_subset_forward(ensemble, x, members):
     """Evaluate only the ensemble members ``members`` of an nn.EnsembleMLP (no graph is built).
 
     The target of Eq. (1) needs 2 of the 10 target critics; evaluating only those costs a fifth of
-    a full forward. x: (B, in) -> (len(members), B, out). Uses the MLP's layer lists directly
-    (nn.EnsembleMLP has no member selection of its own).
+    a full forward. x: (B, in) -> (len(members), B, out). The fused node reads the members' weights
+    in place (``members=``); the plain path copies them out of the MLP's layer lists (nn.EnsembleMLP
+    has no member selection of its own).
     """
-    # All of them, in order: no copies of the weights.
-    every = len(members) == ensemble.E and np.array_equal(members, np.arange(ensemble.E))
+    members = [int(m) for m in members]
+    every = members == list(range(ensemble.E))  # all of them, in order
 
     def take(p):
         return nn.Tensor(p.data if every else p.data[members])
 
     with nn.no_grad():
-        fused = ensemble.fused_layers(take)
-        if fused is not None:  # one node for the whole subset (minihil/fused.py)
-            return ensemble.final_act(nn.layer_norm_mlp(x, *fused, activation=ensemble.activation))  # (M, B, out)
+        fused = ensemble.fused_layers()
+        if fused is not None and members == sorted(set(members)):  # one node, the weights read in place (fused.py)
+            return ensemble.final_act(nn.layer_norm_mlp(x, *fused, activation=ensemble.activation,
+                                                        members=None if every else members))  # (M, B, out)
         h = x
         for k, layer in enumerate(ensemble.layers):
             W = take(layer.W)
@@ -260,17 +262,17 @@ class _Frozen:
 
 
 def _check_finite(name, value):
-    if not np.all(np.isfinite(value)):
+    if not (math.isfinite(float(value)) if value.size == 1 else np.all(np.isfinite(value))):  # a loss: one float
         raise NonFiniteLossError(f"RLPD: {name} is {np.asarray(value).ravel()[:4]} (not finite); no weights "
                                  f"were changed by this step. Lower the learning rates, check rewards and "
                                  f"observations for huge values, or resume from the last good checkpoint.")
 
 
-def _step(optimizer, name):
-    """optimizer.step(), with nn.Adam's refusal of a non-finite gradient (it raises before
-    changing anything) turned into NonFiniteLossError."""
+def _step(optimizer, name, **options):
+    """optimizer.step(**options), with nn.Adam's refusal of a non-finite gradient (it raises
+    before changing anything) turned into NonFiniteLossError."""
     try:
-        optimizer.step()
+        optimizer.step(**options)
     except ValueError as err:
         raise NonFiniteLossError(f"RLPD: the {name} update was refused: {err}") from err
 
@@ -317,9 +319,12 @@ class Policy:
         mean, log_std = out[:, :self.act_dim], out[:, self.act_dim:]
         return mean, nn.clip(log_std, self.config.log_std_min, self.config.log_std_max)
 
-    def _sample(self, features, rng):
+    def _sample(self, features, rng, eps=None):
+        """a ~ pi(.|s) and log pi(a|s) (tanh_gaussian), with noise eps (B, A) drawn from rng
+        unless given."""
         mean, log_std = self._policy(features)
-        eps = rng.standard_normal(mean.shape).astype(np.float32)            # (B, A)
+        if eps is None:
+            eps = rng.standard_normal(mean.shape).astype(np.float32)        # (B, A)
         return tanh_gaussian(mean, log_std, eps)
 
     def act(self, obs_features, rng=None, deterministic=False):
@@ -398,14 +403,17 @@ class RLPDAgent(Policy):
 
         encoder_params = [] if encoder is None else list(encoder.parameters())
         self.critic_opt = nn.Adam(self.critic.parameters() + encoder_params, lr=cfg.critic_lr)
+        self._encoder_params = encoder_params  # a trained encoder (features change in every critic step)
         # The same Parameter objects for the whole run (loading copies into them in place), listed
         # once: walking the modules for them on every step cost more than the Polyak update itself.
         self._critic_params, self._target_params = self.critic.parameters(), self.target_critic.parameters()
         # ... and Polyak's two sides as the one flat span each fills in its buffer (the target's
-        # from pack_parameters, the critics' the head of critic_opt's): the update is then one C
-        # pass over the span, without the per-parameter checks on every critic step.
+        # from pack_parameters, the critics' the head of critic_opt's): the Polyak step is then
+        # part of the critics' Adam pass (Adam.step(polyak=...)), without per-parameter checks.
         spans = [nn.flat_span(ps) for ps in (self._target_params, self._critic_params)]
-        self._polyak_spans = spans if all(a is not None for a in spans) and spans[0].shape == spans[1].shape \
+        head = spans[1] is not None and spans[1].base is self.critic_opt._data and \
+            spans[1].__array_interface__["data"][0] == self.critic_opt._data.__array_interface__["data"][0]
+        self._polyak_target = spans[0] if head and spans[0] is not None and spans[0].shape == spans[1].shape \
             and spans[0].dtype == spans[1].dtype else None
         self.actor_opt = nn.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.temp_opt = nn.Adam([self.log_alpha], lr=cfg.temp_lr)
@@ -485,7 +493,8 @@ class RLPDAgent(Policy):
                 symmetric batch (demo rows first, RL rows last) gives every minibatch half of each;
                 the actor uses the last minibatch. Sample ``rows_per_update`` rows per call.
         Returns: dict of floats: loss/critic, loss/actor, loss/temperature, alpha, q/mean, q/std
-            (spread over the ensemble), q/target, policy/entropy.
+            (spread over the ensemble), q/target, policy/entropy (the critic's of the last
+            critic step).
         Raises: ValueError on a malformed batch (nothing changes); NonFiniteLossError
             (a FloatingPointError) when a loss or gradient is not finite, before that step changes
             any weight (earlier steps of the same call stay applied; the loop falls back to its
@@ -493,26 +502,53 @@ class RLPDAgent(Policy):
         """
         b = self._check_batch(batch)
         R = self.config.critic_actor_ratio
+        minibatches = [{key: self._rows(v, slice(k, None, R)) for key, v in b.items()} for k in range(R)]
+        # The actor is the same in all R critic steps, so without a trained encoder a' ~ pi(.|s')
+        # of every minibatch comes from one pass of the policy over all of them (fewer, larger
+        # matrix products); a trained encoder changes in every critic step, which then makes its own.
+        next_pi = [None] * R if self._encoder_params else self._next_policy(minibatches)
         metrics = {}
-        for k in range(R):
-            rows = slice(k, None, R)
-            mb = {key: self._rows(v, rows) for key, v in b.items()}
-            metrics.update(self._critic_step(mb))
-        metrics.update(self._actor_step(mb))
+        for k, mb in enumerate(minibatches):  # the metrics are the last critic step's
+            metrics.update(self._critic_step(mb, next_pi[k], with_metrics=k == R - 1))
+        metrics.update(self._actor_step(minibatches[-1]))
         self.num_updates += 1
         return metrics
 
-    def _critic_step(self, mb):
+    def _next_policy(self, minibatches):
+        """For each minibatch, what the target of Eq. (1) draws: (features of s' (B, D),
+        a' ~ pi(.|s') (B, A), log pi(a'|s') (B,), the target critics' subset (M,)), from one pass
+        of the policy over the next observations of all of them (no graph). The random draws are
+        the critic steps' own, in their order (each minibatch's policy noise, then its subset), so
+        the numbers are those of drawing them step by step."""
+        cfg, eps, subsets = self.config, [], []
+        for mb in minibatches:
+            eps.append(self.rng.standard_normal((len(mb["reward"]), self.act_dim)).astype(np.float32))  # (B, A)
+            subsets.append(sample_min_subset(cfg.num_qs, cfg.num_min_qs, self.rng))
+        with nn.no_grad():
+            obs = [mb["next_obs"] for mb in minibatches]
+            if len(obs) > 1:  # (R B, ...): the minibatches one after the other
+                obs = [{k: np.concatenate([o[k] for o in obs]) for k in obs[0]} if isinstance(obs[0], dict)
+                       else np.concatenate(obs)]
+            f = self._features(obs[0])                                      # (R B, D)
+            # the current policy, not a target policy
+            a, logp = self._sample(f, self.rng, eps[0] if len(eps) == 1 else np.concatenate(eps))
+        if len(minibatches) == 1:
+            return [(f, a, logp.data, subsets[0])]
+        cuts = np.cumsum([0] + [len(e) for e in eps])
+        return [(nn.Tensor(f.data[lo:hi]), nn.Tensor(a.data[lo:hi]), logp.data[lo:hi], m)
+                for lo, hi, m in zip(cuts[:-1], cuts[1:], subsets)]
+
+    def _critic_step(self, mb, next_pi=None, with_metrics=True):
         cfg = self.config
         # ---- ALGO LOGIC: Eq. (1) target, no gradients ----
         with nn.no_grad():
-            next_f = self._features(mb["next_obs"])
-            next_a, next_logp = self._sample(next_f, self.rng)  # the current policy, not a target policy
-            members = sample_min_subset(cfg.num_qs, cfg.num_min_qs, self.rng)
+            # a' ~ pi(.|s') from the current policy, not a target policy, and RLPD's random subset
+            # of the target critics (sample_min_subset), both drawn by _next_policy
+            next_f, next_a, next_logp, members = next_pi if next_pi is not None else self._next_policy([mb])[0]
             x_next = nn.concat([next_f, next_a], axis=-1)                   # (B, D + A)
             next_q = _ensemble_subset_forward(self.target_critic, x_next, members).data[..., 0]  # (M, B)
         y = target_q(mb["reward"], mb["mask"], next_q, cfg.discount,
-                     next_logp.data, self.alpha, cfg.backup_entropy)        # (B,)
+                     next_logp, self.alpha, cfg.backup_entropy)             # (B,)
         # ---- Eq. (1) loss ----
         q = self._q(self.critic, self._features(mb["obs"]), nn.Tensor(mb["action"]))  # (E, B)
         loss = critic_loss(q, y)
@@ -520,13 +556,16 @@ class RLPDAgent(Policy):
         _check_finite("the critic loss", loss.data)
         self.critic_opt.zero_grad()
         loss.backward()
-        _step(self.critic_opt, "critic")
-        # the target critics move toward the critics:
-        if self._polyak_spans is not None:
-            nn.polyak_arrays(*self._polyak_spans, cfg.tau)
+        # ... and the target critics move toward the critics (in the same pass over the weights
+        # when they lie at the head of the optimiser's buffer, as __init__ lays them out):
+        if self._polyak_target is not None:
+            _step(self.critic_opt, "critic", polyak=(self._polyak_target, cfg.tau))
         else:
+            _step(self.critic_opt, "critic")
             nn.polyak_update(self._target_params, self._critic_params, cfg.tau)
         self.num_critic_updates += 1
+        if not with_metrics:
+            return {}
         q_mean, q_std = _ensemble_stats(q.data)
         return {"loss/critic": float(loss.data), "q/mean": q_mean, "q/std": q_std,
                 "q/target": float(np.add.reduce(y) / y.size)}
@@ -551,7 +590,7 @@ class RLPDAgent(Policy):
         t_loss.backward()
         _step(self.temp_opt, "temperature")
         return {"loss/actor": float(loss.data), "loss/temperature": float(t_loss.data),
-                "alpha": self.alpha, "policy/entropy": -float(logp.data.mean())}
+                "alpha": self.alpha, "policy/entropy": -float(np.add.reduce(logp.data) / logp.data.size)}  # np.mean's arithmetic
 
     # ------------------------------------------------------------------ checkpoints
     def _modules(self):
