@@ -107,8 +107,9 @@ class EpisodeLog:
         ``rewarded`` (runs on a learned reward only): whether the reward classifier ended the
         episode on a success. An episode it rewarded that the simulator's ground truth calls a
         failure is "unconfirmed": a policy that learns to fool its classifier shows up here first
-        (README, "The grasp critic and pick_insert"). Only the simulator knows; a real robot cannot
-        tell, which is why the paper checks its classifiers by hand."""
+        (README, "The grasp critic and pick_insert"). Only a simulator can tell; on a real robot the
+        paper's operators "collect extra data to address any false negative and false positive
+        issues with the reward classifier" (Section 3.5, "Training Process")."""
         if length <= 0:
             raise ValueError(f"an episode has at least one step, got length={length}")
         if rewarded is not None:
