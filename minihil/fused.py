@@ -136,7 +136,8 @@ def _plan(hidden, out, activation):
     arrays = [None if t is None else t.data for t in tensors]
     use_c = kernels.available()
     key = (activation, use_c, tuple(map(id, arrays)), tuple(t is not None and t.requires_grad for t in tensors),
-           tuple(h[4] for h in hidden))
+           tuple(h[4] for h in hidden), tuple(None if a is None else a.shape for a in arrays))  # (shapes: an
+    # array reshaped in place keeps its identity)
     hit = _PLANS.get(key)
     if hit is not None and all(r is None if a is None else r() is a for r, a in zip(hit[0], arrays)):
         return hit[1]
@@ -179,11 +180,19 @@ def layer_norm_mlp(x, hidden, out, activation="tanh", members=None):
     if members is None:
         sel, M = None, E
     else:
-        sel = [int(e) for e in members]
+        chosen = np.asarray(members)
+        if chosen.ndim != 1 or chosen.dtype.kind not in "iu":  # (not bools, floats or strings: no silent int())
+            raise ValueError(f"layer_norm_mlp: members must be a list of integer member indices, got {members!r}")
+        sel = chosen.tolist()
         M = len(sel)
-        if not ensemble or graph or not sel or not all(0 <= a < b for a, b in zip(sel, sel[1:] + [E])):
-            raise ValueError(f"layer_norm_mlp: members {list(members)} must be sorted, distinct members of an "
-                             f"ensemble of {E}" + (", under no_grad" if graph else ""))
+        if not ensemble:
+            raise ValueError(f"layer_norm_mlp: members= needs an ensemble (weights (E, in, out)), got weights "
+                             f"{Ws[0].shape}")
+        if graph:
+            raise ValueError("layer_norm_mlp: members= evaluates without a graph (under no_grad, as RLPD's target "
+                             "critics), but a gradient was asked for")
+        if not sel or not all(0 <= a < b for a, b in zip(sel, sel[1:] + [E])):
+            raise ValueError(f"layer_norm_mlp: members {sel} must be sorted, distinct members of an ensemble of {E}")
         if len(xshape) == 3:
             raise ValueError(f"layer_norm_mlp: members need an input (B, in) shared by every member, got {xshape}")
     stacked = ensemble and len(xshape) == 3

@@ -161,6 +161,7 @@ class Adam:
         self._tmp = np.empty_like(self._data)
         self.t = 0
         self._pointers = None  # the C loop's pointers to the four buffers, made on the first step
+        self._moments = (self.m, self.v)  # the m and v the pointers are of
         self._polyak = None
 
     def zero_grad(self):
@@ -181,6 +182,23 @@ class Adam:
                     raise ValueError(f"Adam: parameter {p.name!r} (shape {p.data.shape}) has a non-finite "
                                      f"gradient (nan or inf); no weights were changed")
 
+    def _check_moments(self):
+        """m and v replaced by a caller (opt.m = ...) are used if they fit the flat buffer, and the C
+        loop's pointers follow them; anything else is refused before a weight changes."""
+        if self._moments[0] is self.m and self._moments[1] is self.v:
+            return
+        for name in ("m", "v"):
+            a = getattr(self, name)
+            if not (isinstance(a, np.ndarray) and a.shape == self._data.shape and a.dtype == self._data.dtype
+                    and a.flags.c_contiguous and a.flags.writeable):
+                raise ValueError(f"Adam: {name} must be a writeable, contiguous {self._data.dtype} array of shape "
+                                 f"{self._data.shape} (as state_dict/load_state_dict keep it), got "
+                                 f"{type(a).__name__} {getattr(a, 'shape', '')} {getattr(a, 'dtype', '')}")
+        self._moments, self._pointers = (self.m, self.v), None
+
+    def __getstate__(self):  # (copy.deepcopy: the C loop's pointers are not copied; a copy makes its own)
+        return {**self.__dict__, "_pointers": None, "_polyak": None}
+
     def step(self, polyak=None):
         """One Adam step over every parameter (after the checks of _check).
 
@@ -190,13 +208,19 @@ class Adam:
             right after this step). target: a flat float array (e.g. a flat_span of target
             networks laid out as these first parameters); tau in [0, 1]."""
         if polyak is not None:
+            if not (isinstance(polyak, tuple) and len(polyak) == 2):
+                raise ValueError(f"Adam.step: polyak must be a pair (target, tau), got {polyak!r:.80}")
             target, tau = polyak
             if not (isinstance(target, np.ndarray) and target.ndim == 1 and target.dtype == self._data.dtype
-                    and target.size <= self._data.size) or not (_real(tau) and 0.0 <= tau <= 1.0):
-                raise ValueError(f"Adam.step: polyak must be (a flat {self._data.dtype} array of at most "
+                    and target.size <= self._data.size and target.flags.writeable) \
+                    or not (_real(tau) and 0.0 <= tau <= 1.0):
+                raise ValueError(f"Adam.step: polyak must be (a flat, writeable {self._data.dtype} array of at most "
                                  f"{self._data.size} values, tau in [0, 1]), got {type(target).__name__} "
-                                 f"{getattr(target, 'shape', '')} and {tau!r}")
+                                 f"{getattr(target, 'shape', '')} {getattr(target, 'dtype', '')}"
+                                 f"{'' if getattr(target, 'flags', None) is None or target.flags.writeable else ' read-only'}"
+                                 f" and {tau!r}")
         self._check()
+        self._check_moments()
         self.t += 1
         self._polyak = polyak
         split_work(self._step_slice, self._data.size)
@@ -208,7 +232,7 @@ class Adam:
         c2, neg_lr1 = 1 / np.sqrt(1 - self.b2 ** self.t), -self.lr / (1 - self.b1 ** self.t)
         target, tau = self._polyak if self._polyak is not None else (None, 0.0)
         if kernels.available() and self._data.dtype == np.float32 and kernels.fits(target):
-            if self._pointers is None:  # the buffers are this optimiser's for its whole life
+            if self._pointers is None:  # made once; _check_moments drops them when m or v is replaced
                 self._pointers = [kernels.ptr(a) for a in (self._data, self._grad, self.m, self.v)]
             kernels.lib().mh_adam_step(lo, hi, *self._pointers, k1, k2, c2, self.eps, neg_lr1, kernels.ptr(target),
                                        0 if target is None else target.size, 1.0 - tau, tau)
@@ -290,6 +314,8 @@ def polyak_arrays(t, s, tau):
     made them once (RLPDAgent, on the flat spans of its target critics and critics)."""
     if not 0.0 <= tau <= 1.0:
         raise ValueError(f"polyak_arrays: tau must be in [0, 1], got {tau}")
+    if not t.flags.writeable:  # (the C loop would write through a read-only buffer)
+        raise ValueError("polyak_arrays: the target array is read-only")
     if kernels.available() and kernels.fits(t, s) and t.size >= MIN_PARALLEL_SIZE:
         split_work(lambda lo, hi: kernels.lib().mh_polyak(lo, hi, kernels.ptr(t), kernels.ptr(s),
                                                           1.0 - tau, tau), t.size)

@@ -203,11 +203,17 @@ def test_members_give_the_full_ensembles_rows_bit_for_bit_and_check_their_argume
             full = layer_norm_mlp(x, hidden, out).data
             for members in ([1, 3], [0, 2, 3, 4], [4], [0, 1, 2, 3, 4]):
                 np.testing.assert_array_equal(layer_norm_mlp(x, hidden, out, members=members).data, full[members])
-            for bad in ([3, 1], [2, 2], [5], [-1, 2], []):
+            for bad in ([3, 1], [2, 2], [5], [-1, 2], np.array([], np.int64)):
                 with pytest.raises(ValueError, match="sorted, distinct members"):
+                    layer_norm_mlp(x, hidden, out, members=bad)
+            for bad in ([0.9, 2.7], np.array([False, True]), [True], "13", 3, [], [[1, 2]]):  # no silent int()
+                with pytest.raises(ValueError, match="integer member indices"):
                     layer_norm_mlp(x, hidden, out, members=bad)
         with pytest.raises(ValueError, match="under no_grad"):  # the parameters need gradients: a graph
             layer_norm_mlp(x, hidden, out, members=[1, 3])
+        one_hidden, one_out = layers(None, [9, 16, 1], 8, dtype=np.float32)
+        with nn.no_grad(), pytest.raises(ValueError, match="needs an ensemble"):
+            layer_norm_mlp(x, one_hidden, one_out, members=[0])
     finally:
         kernels.use_c(previous)
 
@@ -232,6 +238,13 @@ def test_the_kept_plan_follows_new_arrays_flags_and_networks():
     assert W.grad is None and hidden[0][2].grad is not None
     for seed in range(60):  # other sizes each time: a plan taken for a dead network's would not fit
         check(*layers(2 + seed % 3, [5, 6 + seed % 4, 1 + seed % 2], 100 + seed))
+    square, square_out = layers(None, [5, 6, 4, 1], 7)
+    check(square, square_out)
+    W2 = square[1][0]
+    W2.data.shape = (4, 6)  # reshaped in place: the same array, another layout (it was (6, 4))
+    with pytest.raises(ValueError):  # as the unfused nodes refuse it; before: the kept plan read the old layout
+        with nn.no_grad():
+            layer_norm_mlp(x, square, square_out)
 
 
 def test_a_kept_plan_is_never_taken_for_other_arrays_at_the_same_addresses():

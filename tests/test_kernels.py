@@ -328,3 +328,45 @@ def test_adam_step_with_polyak_equals_the_step_then_polyak_bit_for_bit(use_c, th
         opt.step(polyak=(np.zeros(254, np.float32), 0.05))  # longer than the buffer
     with pytest.raises(ValueError, match="polyak"):
         opt.step(polyak=(target, 1.5))
+
+
+@pytest.mark.parametrize("use_c", [True, False])
+def test_adam_refuses_read_only_targets_and_bad_moments_and_follows_replaced_ones(use_c):
+    """A hostile review's probes: a read-only Polyak target (the C loop wrote through it: a
+    segfault for a read-only memory map), m and v replaced by the caller (the C loop kept
+    updating the old arrays), and a deep copy of an optimiser after its first step (its C pointers
+    could not be copied: a TypeError). Each refusal changes no weight."""
+    if use_c and not kernels.available():
+        pytest.skip("minihil._kernels is not built")
+    import copy
+    rng = np.random.default_rng(6)
+    previous = kernels.use_c(use_c)
+    try:
+        params = [nn.Parameter(_f32(rng, (40,)))]
+        opt = nn.Adam(params, lr=1e-2)
+
+        def step(**kwargs):
+            opt.zero_grad()
+            params[0].grad = np.ones(40, np.float32)
+            opt.step(**kwargs)
+        step()
+        before = (opt._data.copy(), opt.t)
+        frozen = np.zeros(40, np.float32)
+        frozen.flags.writeable = False
+        for bad, why in (((frozen, 0.5), "read-only"), ((frozen,), "pair"), (0.5, "pair")):
+            with pytest.raises(ValueError, match=why):
+                step(polyak=bad)
+        with pytest.raises(ValueError, match="read-only"):
+            nn.polyak_arrays(frozen, np.ones(40, np.float32), 0.5)
+        np.testing.assert_array_equal(opt._data, before[0])
+        assert opt.t == before[1]
+        twin = copy.deepcopy(opt)  # (after a step: the C pointers are not copied, the copy makes its own)
+        opt.m, opt.v = np.zeros_like(opt.m), np.zeros_like(opt.v)  # replaced: the step must use these
+        step()
+        assert np.all(opt.m > 0) and np.all(opt.v > 0)
+        assert twin._pointers is None and twin.t == opt.t - 1  # (a copy of the state, e.g. a snapshot)
+        opt.m = np.zeros(3, np.float32)  # too short: the C loop would write past it
+        with pytest.raises(ValueError, match="m must be"):
+            step()
+    finally:
+        kernels.use_c(previous)
