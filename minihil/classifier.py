@@ -250,6 +250,21 @@ def policy_frames(run_dir, views, episodes, rng, backbone, task=None, log=None):
     return data
 
 
+def hard_policy_runs(text):
+    """The run folders of ``--hard-policy A,B,...`` (spaces around each stripped); ValueError for a
+    list that names none, or one folder twice (its policy would be rolled out twice)."""
+    runs = [r.strip() for r in text.split(",") if r.strip()]
+    if text.strip() and not runs:
+        raise ValueError(f"--hard-policy {text!r} names no run folder; expected RUN or RUN1,RUN2")
+    seen = {}
+    for r in runs:
+        real = os.path.realpath(r)
+        if real in seen:
+            raise ValueError(f"--hard-policy lists the run folder {seen[real]!r} twice (also as {r!r})")
+        seen[real] = r
+    return runs
+
+
 def check_policy_run(run_dir, task=None):
     """Refuse, before any work, a ``--hard-policy`` folder that is not a finished or checkpointed
     RLPD run from pixels (of ``task``). Returns its TrainConfig."""
@@ -260,6 +275,11 @@ def check_policy_run(run_dir, task=None):
                          f"RLPD run trained with --obs pixels (its policy must see the cameras)")
     if task is not None and cfg.task != task:
         raise ValueError(f"--hard-policy {run_dir}: a {cfg.task} run, not {task}")
+    from minihil import wiring
+    try:  # its policy file too, now, not after minutes of collecting
+        wiring.load_policy(run_dir)
+    except ValueError as err:
+        raise ValueError(f"--hard-policy {run_dir}: {err}") from None
     return cfg
 
 
@@ -344,7 +364,7 @@ def run(cfg, argv=None, log=print):
         raise ValueError(f"unknown task {cfg.task!r}; known tasks: {', '.join(DEFAULT_VIEWS)}")
     views = tuple(v for v in cfg.views.split(",") if v) or DEFAULT_VIEWS[cfg.task]
     check_wander(cfg.wander)  # now, not after minutes of collecting
-    hard_runs = [r for r in cfg.hard_policy.split(",") if r]
+    hard_runs = hard_policy_runs(cfg.hard_policy)
     for run_dir in hard_runs:
         check_policy_run(run_dir, cfg.task)
     rng = np.random.default_rng(cfg.seed)

@@ -205,7 +205,7 @@ def log_episodes(run, message: dict, steps: int) -> None:
     for success, length, itv, by_reward in zip(message["episode/success"], message["episode/length"],
                                                message["episode/intervened_steps"], rewarded):
         run.log.add(steps, bool(success), int(length), int(itv), rewarded=by_reward)
-    warning = run.log.fooled_warning()
+    warning = run.log.fooled_warning(run.cfg.task, run.dir)
     if warning:
         print(f"train: {warning}", flush=True)
 

@@ -127,9 +127,10 @@ class EpisodeLog:
         self._append(row)
         return row
 
-    def fooled_warning(self, threshold: float = 0.75):
-        """A warning (once a run) when at least ``threshold`` of the last 20 episodes ended on a
-        classifier success the simulator does not confirm; else None.
+    def fooled_warning(self, task: str = "TASK", run_dir: str = "RUN", threshold: float = 0.75):
+        """A warning (once a session: a resumed run counts its episodes afresh, as they are not in
+        metrics.csv) when at least ``threshold`` of the last 20 episodes ended on a classifier
+        success the simulator does not confirm; else None.
 
         Why 0.75: an honest classifier has unconfirmed successes too. flip's fires while the
         pancake, turned over, is still sliding (the simulator counts it at rest only): up to 12 of
@@ -142,7 +143,7 @@ class EpisodeLog:
         return (f"warning: {int(sum(values))} of the last {len(values)} episodes ended on a reward-classifier "
                 f"success that the simulator does not confirm: the policy may be fooling its classifier. Look "
                 f"at rollout frames; remake the classifier with its false positives (python -m "
-                f"minihil.classifier --task TASK --hard-examples --hard-policy RUN) and train again")
+                f"minihil.classifier --task {task} --hard-examples --hard-policy {run_dir}) and train again")
 
     def _append(self, row):
         """Add one line to the CSV as each episode ends, so the file can be watched live."""

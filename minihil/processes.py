@@ -31,8 +31,8 @@ import time
 
 from minihil import runfolder, transport
 from minihil.loop import TrainingStopped
-from minihil.settings import RESUMABLE, TrainConfig
-from minihil.viewer import VIEWER_GONE_EXIT
+from minihil.settings import PEOPLE, RESUMABLE, TrainConfig
+from minihil.viewer import VIEWER_GONE_EXIT, check_display
 
 MAX_RESTARTS = 3     # restarts of one child before the supervisor gives up
 STOP_GRACE_S = 5.0   # how long a child may take to exit after SIGTERM
@@ -114,6 +114,8 @@ def supervise(cfg: TrainConfig, poll_s: float = 0.2) -> dict:
     """Run the resolved ``cfg`` as a learner and ``cfg.actors`` actor processes; returns eval.json's
     dict (the checkpoint's counters with ``eval_trials`` 0). TrainingStopped when a child cannot go on."""
     run_dir = cfg.resume or cfg.out
+    if cfg.human in PEOPLE:  # the actors open a viewer each: say now if none can (not per restart)
+        check_display()
     address = f"{transport.DEFAULT_HOST}:{free_port()}"
     env = dict(os.environ, **{transport.AUTHKEY_ENV: secrets.token_hex(32)})  # the children's key
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):

@@ -173,6 +173,21 @@ def glfw_connection():
     return glfw.get_x11_display() or None
 
 
+def check_display() -> None:
+    """ValueError, saying what to do, when the viewer could not open a window here (Linux with no
+    DISPLAY, or a local DISPLAY with no X server behind it); checked before any work."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # (the viewer's thread would fail to open a window and leave us waiting for it)
+        raise ValueError("the MuJoCo viewer needs a display and DISPLAY is not set; without a "
+                         "screen run under Xvfb: Xvfb :99 & then DISPLAY=:99 MUJOCO_GL=glfw ...")
+    local = re.fullmatch(r":(\d+)(\.\d+)?", os.environ.get("DISPLAY", ""))
+    if local and not os.path.exists(f"/tmp/.X11-unix/X{local.group(1)}"):
+        # (GLFW would fail in MuJoCo's C code, which ends the process with no message)
+        raise ValueError(f"the MuJoCo viewer needs a display, and no X server runs on "
+                         f"DISPLAY={os.environ['DISPLAY']} (no /tmp/.X11-unix/X{local.group(1)}); "
+                         f"start one (headless: Xvfb {local.group(0)} &) or set DISPLAY to yours")
+
+
 # ----------------------------------------------------------------------------------------------
 # The viewer
 
@@ -197,16 +212,7 @@ class Viewer:
         self.keys = queue.SimpleQueue()   # (time.perf_counter() of the press, GLFW code)
         self.x = None  # the XWatch of the real viewer on X
         if launch is None:  # tests pass a stand-in
-            if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-                # (the viewer's thread would fail to open a window and leave us waiting for it)
-                raise ValueError("the MuJoCo viewer needs a display and DISPLAY is not set; without a "
-                                 "screen run under Xvfb: Xvfb :99 & then DISPLAY=:99 MUJOCO_GL=glfw ...")
-            local = re.fullmatch(r":(\d+)(\.\d+)?", os.environ.get("DISPLAY", ""))
-            if local and not os.path.exists(f"/tmp/.X11-unix/X{local.group(1)}"):
-                # (GLFW would fail in MuJoCo's C code, which ends the process with no message)
-                raise ValueError(f"the MuJoCo viewer needs a display, and no X server runs on "
-                                 f"DISPLAY={os.environ['DISPLAY']} (no /tmp/.X11-unix/X{local.group(1)}); "
-                                 f"start one (headless: Xvfb {local.group(0)} &) or set DISPLAY to yours")
+            check_display()
             import mujoco.viewer
             launch = mujoco.viewer.launch_passive
             self.x = watch_x()

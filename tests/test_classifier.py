@@ -246,6 +246,20 @@ def test_hard_policy_refuses_wrong_runs_before_any_work(tmp_path, monkeypatch):
         classifier.run(classifier.ClassifierConfig(task="insert", hard_policy=str(state_run)), argv=[])
     with pytest.raises(ValueError, match="a flip run, not insert"):  # every run of a list is checked first
         classifier.run(classifier.ClassifierConfig(task="insert", hard_policy=f",{state_run}"), argv=[])
+    (state_run / "config.json").write_text('{"train": {"task": "insert", "obs": "pixels"}}')
+    with pytest.raises(ValueError, match="neither policy.npz nor checkpoint/actor.npz"):  # no policy: before the work
+        classifier.run(classifier.ClassifierConfig(task="insert", hard_policy=str(state_run)), argv=[])
+
+
+def test_hard_policy_lists_are_stripped_and_refuse_repeats_and_empty_names(tmp_path):
+    (tmp_path / "a").mkdir()
+    assert classifier.hard_policy_runs(f" {tmp_path}/a , b,") == [f"{tmp_path}/a", "b"]
+    assert classifier.hard_policy_runs("") == []
+    with pytest.raises(ValueError, match="names no run folder"):
+        classifier.hard_policy_runs(",, ")
+    for twice in (f"{tmp_path}/a,{tmp_path}/a/", f"{tmp_path}/a,{tmp_path}/a/../a"):
+        with pytest.raises(ValueError, match="twice"):
+            classifier.hard_policy_runs(twice)
     with pytest.raises(ValueError, match=r"wander.*in \[0, 1\]"):
         classifier.run(classifier.ClassifierConfig(task="insert", wander=1.5), argv=[])
 

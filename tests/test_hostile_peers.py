@@ -359,3 +359,19 @@ def test_a_key_file_must_be_a_regular_file_and_a_fifo_does_not_hang(tmp_path):
     big.chmod(stat.S_IRUSR | stat.S_IWUSR)
     with pytest.raises(ValueError, match="longer than"):
         tp.load_authkey(big)
+
+
+def test_processes_with_a_person_and_no_x_server_says_so_before_spawning(tmp_path, monkeypatch, capsys):
+    """A hostile review: DISPLAY naming no X server with --human keyboard --processes made each
+    actor fail on its viewer and be restarted three times (four messages, then "every actor
+    process has died"). Now the command says it once, before any child is started."""
+    from minihil import processes
+    monkeypatch.setenv("DISPLAY", ":77")
+    monkeypatch.setattr(processes.os.path, "exists",
+                        lambda p, real=os.path.exists: False if p == "/tmp/.X11-unix/X77" else real(p))
+    monkeypatch.setattr(processes, "spawn", lambda *a, **k: pytest.fail("a child was spawned"))
+    code = train.main(["--task", "insert", "--obs", "state", "--human", "keyboard", "--processes", "--demos", "1",
+                       "--steps", "40", "--hidden", "16", "--batch-size", "8", "--eval-trials", "0", "--no-gif",
+                       "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code == 1 and "no X server runs on DISPLAY=:77" in err, err

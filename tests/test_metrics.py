@@ -155,7 +155,8 @@ def test_log_episodes_reads_the_classifier_end_from_the_last_reward(tmp_path, ca
                "episode/success": np.array([False]), "episode/length": np.array([3]),
                "episode/intervened_steps": np.array([0])}
     for reward, expected in (("classifier", 1.0), ("env", None)):
-        run = SimpleNamespace(cfg=SimpleNamespace(reward=reward), log=EpisodeLog(tmp_path / f"{reward}.csv", dt=0.1))
+        run = SimpleNamespace(cfg=SimpleNamespace(reward=reward, task="flip"), dir="runs/x",
+                              log=EpisodeLog(tmp_path / f"{reward}.csv", dt=0.1))
         for k in range(20):
             log_episodes(run, message, 3 * (k + 1))
         assert run.log.unconfirmed.mean() == expected and len(run.log.rows) == 20
@@ -163,3 +164,4 @@ def test_log_episodes_reads_the_classifier_end_from_the_last_reward(tmp_path, ca
         assert ("unconfirmed(20) 1.00" in line) == (reward == "classifier"), line
     out = capsys.readouterr().out
     assert out.count("the policy may be fooling its classifier") == 1, out
+    assert "--task flip --hard-examples --hard-policy runs/x" in out, out
