@@ -184,13 +184,12 @@ sys.exit(train.main(sys.argv[2:]))
 """
 
 
-def test_processes_ends_the_run_when_the_learner_refuses_an_actor(tmp_path):
-    """A real learner and supervisor, an actor that lies: the learner refuses its first batch, the
-    actor exits with REFUSED_EXIT saying why, and the supervisor ends the run instead of
-    restarting it (a new one would send the same). Before: the actor resent it for ever."""
-    p = subprocess.Popen([sys.executable, "-c", SUPERVISOR, LIAR, "--task", "insert", "--obs", "state", "--demos", "1",
-                          "--batch-size", "8", "--num-qs", "2", "--hidden", "16", "--steps", "100", "--eval-trials",
-                          "0", "--no-gif", "--processes", "--out", str(tmp_path / "run")],
+def supervised_run(actor_script, tmp_path):
+    """A tiny insert run with --processes whose actors run ``actor_script`` (SUPERVISOR); returns
+    its exit code and output."""
+    p = subprocess.Popen([sys.executable, "-c", SUPERVISOR, actor_script, "--task", "insert", "--obs", "state",
+                          "--demos", "1", "--batch-size", "8", "--num-qs", "2", "--hidden", "16", "--steps", "100",
+                          "--eval-trials", "0", "--no-gif", "--processes", "--out", str(tmp_path / "run")],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         out = p.communicate(timeout=90)[0]
@@ -198,7 +197,15 @@ def test_processes_ends_the_run_when_the_learner_refuses_an_actor(tmp_path):
         if p.poll() is None:  # (its children get SIGTERM when it dies: PR_SET_PDEATHSIG)
             p.kill()
             p.wait()
-    assert p.returncode == 1, out[-3000:]
+    return p.returncode, out
+
+
+def test_processes_ends_the_run_when_the_learner_refuses_an_actor(tmp_path):
+    """A real learner and supervisor, an actor that lies: the learner refuses its first batch, the
+    actor exits with REFUSED_EXIT saying why, and the supervisor ends the run instead of
+    restarting it (a new one would send the same). Before: the actor resent it for ever."""
+    code, out = supervised_run(LIAR, tmp_path)
+    assert code == 1, out[-3000:]
     assert "refused batch 1: ReplayBuffer.add: mask must be 0 or 1, got 0.5" in out, out[-3000:]
     assert "actor-0 ended with exit code 3: the learner refused it" in out, out[-3000:]
     assert out.count("spawned minihil.actor") == 1, out[-3000:]   # not restarted
@@ -219,17 +226,8 @@ def test_processes_ends_the_run_when_an_actors_viewer_is_gone(tmp_path):
     """A person's viewer closed in an actor process: the actor says so and exits with
     VIEWER_GONE_EXIT, and the supervisor ends the run (a restart would open a new window for
     nobody). Before: a traceback, and the supervisor restarted it."""
-    p = subprocess.Popen([sys.executable, "-c", SUPERVISOR, GONE, "--task", "insert", "--obs", "state", "--demos", "1",
-                          "--batch-size", "8", "--num-qs", "2", "--hidden", "16", "--steps", "100", "--eval-trials",
-                          "0", "--no-gif", "--processes", "--out", str(tmp_path / "run")],
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        out = p.communicate(timeout=90)[0]
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    assert p.returncode == 1, out[-3000:]
+    code, out = supervised_run(GONE, tmp_path)
+    assert code == 1, out[-3000:]
     assert "minihil.actor: the viewer window was closed" in out and "Traceback" not in out, out[-3000:]
     assert "actor-0's viewer was closed" in out and "--resume" in out, out[-3000:]
     assert out.count("spawned minihil.actor") == 1, out[-3000:]   # not restarted
