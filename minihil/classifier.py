@@ -1,4 +1,4 @@
-"""``python -m minihil.classifier --task {flip,insert,pick_insert}``: the learned reward (HIL-SERL Sections 3.3, 3.5).
+"""``python -m minihil.classifier --task {flip,insert,pick_insert,handover}``: the learned reward (HIL-SERL Sections 3.3, 3.5).
 
 Collects labelled frames and trains the task's reward classifier (the model, its file format and
 its use as the reward are in ``minihil/reward.py``; their names are re-exported here).
@@ -311,9 +311,9 @@ def merge(a, b):
 class ClassifierConfig:
     """Settings of ``python -m minihil.classifier`` (every field is a command-line flag)."""
     task: str = "flip"
-    """task: flip, insert or pick_insert"""
+    """task: flip, insert, pick_insert or handover"""
     views: str = ""
-    """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist,wrist2, pick_insert: side)"""
+    """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist,wrist2, pick_insert: side,wrist, handover: side,left_wrist)"""
     positives: int = cli.field(200, low=1)
     """success frames to collect (the paper: about 200)"""
     negatives: int = cli.field(1000, low=1)
