@@ -313,7 +313,7 @@ class ClassifierConfig:
     task: str = "flip"
     """task: flip, insert, pick_insert or handover"""
     views: str = ""
-    """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist,wrist2, pick_insert: side,wrist, handover: side,left_wrist)"""
+    """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist,wrist2, pick_insert: side,wrist, handover: side,left_wrist,right_wrist)"""
     positives: int = cli.field(200, low=1)
     """success frames to collect (the paper: about 200)"""
     negatives: int = cli.field(1000, low=1)

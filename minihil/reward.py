@@ -33,7 +33,7 @@ from minihil.spaces import Box
 # slot: a wrist-only classifier called 541 of 823 frames a success, a wrist + wrist2 one 60 of
 # 1,002 (other rollouts of the same policy): the second view resolves the depth.
 DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("side", "wrist"),
-                 "handover": ("side", "left_wrist")}
+                 "handover": ("side", "left_wrist", "right_wrist")}
 # pick_insert: the paper's "USB Grasp-Insertion" table names side_1 only. Two pixel runs here
 # learnt to fool side-only classifiers: the first held the part in front of the slot (where the
 # side view shows a seated part), the second, on a classifier remade with those frames, let go
@@ -45,6 +45,8 @@ DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert
 # is about a pixel. A side-only classifier made at 08:21 UTC on 2026-12-16 fired on the expert's
 # "placed, still gripped" frames in 6 of 6 episodes, ending them before the release, so no demo
 # could be collected. The left wrist camera, which the policy sees too, shows the fingers open.
+# The right wrist was added after a pixel run's episodes were rewarded with the bar in the left
+# basket and the right gripper shut on air (not a success: both must be open; README, issue 15).
 POLICY_CAMERAS = ("wrist", "side")  # what the policy sees with pixels (the env's default cameras)
 TASK_POLICY_CAMERAS = {"handover": ("left_wrist", "right_wrist", "side")}   # two wrists (wrist_1, wrist_2)
 DEFAULT_THRESHOLD = 0.75
