@@ -37,6 +37,10 @@ OBS_DEFAULTS = {"reward": ("env", "classifier"), "utd": (1.0, 0.5), "num_qs": (N
 #     A task without an entry gets the paper's budget.
 LAPTOP_STEPS = {"flip": (6_000, 6_000), "insert": (6_000, 10_000), "pick_insert": (50_000, 50_000)}
 LAPTOP_DEFAULTS = {"utd": (0.5, 0.5), "num_qs": (2, 2)}
+# Where a task needs more than that on a laptop, (state, pixels) again. handover from state learns
+# with RLPD's 10 critics at one update per transition (seeds 0-2: README "Two arms and handover")
+# and not with 2 at 0.5 (0.13 and 0.00 on seeds 0 and 1); about an hour on one core.
+LAPTOP_TASK_DEFAULTS = {"handover": {"utd": (1.0, 0.5), "num_qs": (10, 2)}}
 # The scripted human's schedule (hil.InterventionSchedule) per task, where it is not ITV_DEFAULTS.
 # handover: its expert needs ~80 of the 200 steps, so a cap of 20 intervened steps never carried
 # an episode to success (seed 0: 0 of 215 training episodes, README "Two arms and handover"); so
@@ -58,6 +62,7 @@ def preset_defaults(preset: str, task: str, pixels: bool) -> dict:
     values["steps"] = PAPER_STEPS[task]
     if preset == "laptop":
         values.update({name: by_obs[pixels] for name, by_obs in LAPTOP_DEFAULTS.items()})
+        values.update({name: by_obs[pixels] for name, by_obs in LAPTOP_TASK_DEFAULTS.get(task, {}).items()})
         values["steps"] = LAPTOP_STEPS.get(task, (PAPER_STEPS[task],) * 2)[pixels]
     return values
 
@@ -78,7 +83,7 @@ class TrainConfig:
     steps: typing.Optional[int] = cli.field(None, low=0)
     """online env transitions (interventions included); default --preset's: laptop flip 6000, insert 6000 (state) or 10000 (pixels), pick_insert 50000, handover 43000; paper flip 25000, insert 32000, pick_insert 50000, handover 43000"""
     preset: str = "laptop"
-    """what fills --steps, --utd and --num-qs when they are not given: laptop (2 critics, 0.5 updates per transition and short budgets, measured to learn in minutes on a 2-core CPU, README Defaults) or paper (the paper's budgets, and RLPD's 10 critics at 1 update per transition with state)"""
+    """what fills --steps, --utd and --num-qs when they are not given: laptop (2 critics, 0.5 updates per transition and short budgets, measured to learn in minutes on a 2-core CPU, README Defaults; handover from state: 10 critics at 1, with which it learns) or paper (the paper's budgets, and RLPD's 10 critics at 1 update per transition with state)"""
     demos: int = cli.field(20, low=0, high=10_000)
     """successful expert demonstrations put in the demo buffer before training"""
     demos_from: typing.Optional[str] = None
@@ -96,7 +101,7 @@ class TrainConfig:
     eval_trials: int = cli.field(100, low=0, high=100_000)
     """evaluation episodes after training, on seeds never used in training (0: no evaluation; a later --resume RUN --eval-trials N evaluates the finished run)"""
     utd: typing.Optional[float] = cli.field(None, low=0, low_open=True, high=100)
-    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional; with --processes a cap (at most that many). Default 0.5 (--preset laptop); --preset paper: 1.0 with state, 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
+    """update-to-data ratio: agent updates per online transition (each is critic_actor_ratio critic steps); may be fractional; with --processes a cap (at most that many). Default 0.5 (--preset laptop; handover from state 1.0); --preset paper: 1.0 with state, 0.5 with pixels, where an update costs far more (6000 pixel transitions of flip at utd 0.5 took 18 minutes on this 2-core machine, README Figures)"""
     learning_starts: int = cli.field(100, low=0)
     """online transitions before the first update"""
     random_steps: int = cli.field(0, low=0)
@@ -106,7 +111,7 @@ class TrainConfig:
     augment: str = "codes"
     """random crop of the camera views on every update (pixels): codes (shift the cached backbone feature map by up to one cell, i.e. 4 px: cheap, the default), pixels (the paper's crop of the images with 4-px edge padding, then the frozen backbone on every batch: a flip run took 6x the wall time, README Figures; the buffers then hold images), none (no augmentation)"""
     num_qs: typing.Optional[int] = cli.field(None, low=2, high=100)
-    """critics in the ensemble; default 2, the ensemble of the official HIL-SERL code, so that a run fits a laptop CPU; --preset paper: RLPDConfig's 10 (RLPD) with state, 2 with pixels"""
+    """critics in the ensemble; default 2, the ensemble of the official HIL-SERL code, so that a run fits a laptop CPU (handover from state: 10, with which it learns); --preset paper: RLPDConfig's 10 (RLPD) with state, 2 with pixels"""
     num_min_qs: typing.Optional[int] = cli.field(None, low=1, high=100)
     """critics in the random subset whose minimum makes the target (Eq. 1); default RLPDConfig's 2; --num-min-qs equal to --num-qs takes the minimum over the whole ensemble"""
     hidden: typing.Optional[int] = cli.field(None, low=1, high=8192)

@@ -75,6 +75,18 @@ def test_laptop_preset_is_the_default_and_given_flags_win():
         train.resolve(train.TrainConfig(preset="fast"))
 
 
+def test_laptop_handover_from_state_takes_ten_critics_at_one_update_per_transition():
+    """settings.LAPTOP_TASK_DEFAULTS: handover from state, and only from state, gets RLPD's ensemble."""
+    state = train.resolve(train.TrainConfig(task="handover", obs="state"))
+    assert (state.steps, state.num_qs, state.utd) == (43_000, 10, 1.0)
+    pixels = train.resolve(train.TrainConfig(task="handover"))
+    assert (pixels.steps, pixels.num_qs, pixels.utd) == (43_000, 2, 0.5)
+    given = train.resolve(train.TrainConfig(task="handover", obs="state", num_qs=2, utd=0.5))
+    assert (given.num_qs, given.utd) == (2, 0.5)
+    other = train.resolve(train.TrainConfig(task="pick_insert", obs="state"))
+    assert (other.num_qs, other.utd) == (2, 0.5)
+
+
 def test_num_min_qs_reaches_the_agent_and_is_checked():
     cfg = train.resolve(train.TrainConfig(task="flip", obs="state", num_qs=4, num_min_qs=4))
     assert train.agent_config(cfg).num_min_qs == 4
