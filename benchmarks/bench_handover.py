@@ -7,8 +7,11 @@ grippers forced open once, after the handover began.
     python benchmarks/bench_handover.py --run RUN --episodes 100 --out probe.json
 
 Each episode is played twice on the same start (evaluation seeds, never used in training): once
-undisturbed, once disturbed. "The handover began" is the first step at which both grippers
-pinch the bar (closed, both pads on it); 1-3 steps later (random, the probe's own generator,
+undisturbed, once disturbed. "The handover began" is the first step at which the left gripper
+pinches the bar (closed, both pads on it): the scripted expert closes it while the right still
+holds the bar, a learnt policy may swap the two grippers within one step (seen on seed 0 of
+`--num-qs 10 --utd 1`: at no step boundary did both hold the bar, so a probe that waited for both
+disturbed 1 episode of 100). 1-3 steps later (random, the probe's own generator,
 ``--seed``) both grippers are forced open (``HandoverEnv.set_gripper(side, False)``), once per
 episode: the bar falls between the arms. Success is the simulator's (bar flat in the left
 basket, both grippers open). ``regrasped``: disturbed episodes in which some gripper pinched the
@@ -31,9 +34,14 @@ def _pinched(s, side):
     return s[side]["closed"] and s[side]["pads"] == 2
 
 
+def handover_began(s):
+    """The receiving (left) hand has the bar, whether or not the right still holds it."""
+    return _pinched(s, "left")
+
+
 def episode(env, act, seed, disturb_rng=None, reset_expert=None):
-    """One episode; with ``disturb_rng`` both grippers are forced open 1-3 steps after both first
-    pinch the bar. Returns (success, steps, disturbed, regrasped)."""
+    """One episode; with ``disturb_rng`` both grippers are forced open 1-3 steps after the left
+    first pinches the bar. Returns (success, steps, disturbed, regrasped)."""
     obs, _ = env.reset(seed=int(seed))
     if reset_expert is not None:
         reset_expert()
@@ -42,7 +50,7 @@ def episode(env, act, seed, disturb_rng=None, reset_expert=None):
         if disturb_rng is not None:
             s = env.expert_state()
             if not disturbed:
-                if at is None and _pinched(s, "left") and _pinched(s, "right"):
+                if at is None and handover_began(s):
                     at = t + int(disturb_rng.integers(1, 4))
                 if at is not None and t >= at:
                     for side in ("left", "right"):

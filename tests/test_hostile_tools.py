@@ -261,6 +261,40 @@ def test_the_probes_refuse_a_folder_that_is_not_a_run(name, tmp_path, monkeypatc
     sys.modules.pop("bench_grasp", None)
 
 
+class SwapEnv:
+    """A stand-in for HandoverEnv whose 'policy' swaps the grippers within one step (right holds the
+    bar on steps 2-4, left from step 5 on, never both at a step boundary), as a learnt policy did."""
+    max_steps, dt = 12, 0.1
+
+    def reset(self, seed=None):
+        self.t, self.forced = 0, []
+        return {}, {}
+
+    def expert_state(self):
+        left, right = self.t >= 5 and not self.forced, 2 <= self.t <= 4
+        return {"left": {"closed": left, "pads": 2 * left}, "right": {"closed": right, "pads": 2 * right}}
+
+    def set_gripper(self, side, closed):
+        self.forced.append((self.t, side, closed))
+
+    def step(self, action):
+        self.t += 1
+        done = self.t == 10
+        return {}, 0.0, done, False, {"success": done and not self.forced}
+
+
+def test_the_handover_probe_disturbs_a_policy_that_swaps_the_grippers_in_one_step(monkeypatch):
+    probe = bench("bench_handover", monkeypatch)
+    env = SwapEnv()
+    ok, steps, disturbed, _ = probe.episode(env, lambda obs: None, 0)
+    assert (ok, steps, disturbed, env.forced) == (True, 10, False, [])
+    ok, _, disturbed, _ = probe.episode(env, lambda obs: None, 0, np.random.default_rng(0))
+    assert disturbed and not ok
+    (t, _, _), *_ = env.forced
+    assert 6 <= t <= 8 and {(side, closed) for _, side, closed in env.forced} == {("left", False), ("right", False)}
+    sys.modules.pop("bench_grasp", None)
+
+
 def test_human_names_itself_as_the_command(capsys):
     with pytest.raises(SystemExit):
         human.main(["--episodes", "0"])
