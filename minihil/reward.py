@@ -39,7 +39,8 @@ DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert
 # side view shows a seated part), the second, on a classifier remade with those frames, let go
 # of the part tilted on the slot's mouth (12 of 12 of its rollouts ended on a false positive,
 # 2026-12-16 16:00 UTC). The file shipped since sees the wrist too (the policy sees it) and was
-# trained with both runs' frames as hard negatives (README, issue 9).
+# trained with both runs' frames as hard negatives (README, issue 9); a third run fooled that one
+# as well (the part let go beside the mouth), and its frames were added (20:19 UTC).
 # handover: the paper's table names "side" only, but at 64x64 the side view cannot tell the left
 # gripper closed on the bar in the basket (not yet a success) from open (success): the finger gap
 # is about a pixel. A side-only classifier made at 08:21 UTC on 2026-12-16 fired on the expert's
