@@ -15,10 +15,11 @@ so a solution cannot drift from what the tests and the training runs use. Comman
 
 ``make`` copies the repository (``git ls-files``; the package tree when it is not a git checkout),
 replaces each selected region by a ``raise NotImplementedError("assignment NAME: ...")`` at the
-region's indentation (the file still imports), plants the bug of a selected bug hunt (a text patch
-of the copy), writes an empty answer sheet for an experiment, a student README and a record of
-what was selected (``assignments/selected.json``). It leaves out the instructor guide
-(``assignments/README.md``, which holds the answers) and the filled answer sheets.
+region's indentation (the file still imports), plants the bug of a selected bug hunt (text
+replacements of the copy, read from ``assignments/bughunts.json``), writes an empty answer sheet
+for an experiment, a student README and a record of what was selected (``assignments/selected.json``).
+It leaves out what would give answers away: the instructor guide (``assignments/README.md``), the
+bug hunts' plants and the filled answer sheets.
 
 ``check`` grades the code that ``import minihil`` finds (run it from the copy's root, or after
 ``pip install -e .`` of the copy): each assignment's checks (``minihil/graders.py``, with the
@@ -28,7 +29,6 @@ that exercise the region, then a score. Exit code 0 only when everything selecte
 Layer 3 (a command): nothing in minihil imports this module.
 """
 import argparse
-import base64
 import json
 import os
 import re
@@ -45,6 +45,7 @@ BEGIN = re.compile(r"^(\s*)# BEGIN ASSIGNMENT ([a-z0-9][a-z0-9-]*)\s*$")
 END = re.compile(r"^(\s*)# END ASSIGNMENT ([a-z0-9][a-z0-9-]*)\s*$")
 SELECTED = os.path.join("assignments", "selected.json")   # written into a copy by make
 GUIDE = os.path.join("assignments", "README.md")           # the instructor guide: never copied
+PLANTS = os.path.join("assignments", "bughunts.json")       # the bug hunts' bugs: never copied
 ANSWERS = os.path.join("assignments", "answers")           # filled answer sheets: never copied
 SOURCE_EXTENSIONS = (".py", ".c", ".h")
 # Files whose text shows markers as examples, never regions: the command itself and its tests.
@@ -96,11 +97,37 @@ def stub_regions(text, names, path="<text>"):
     return "\n".join(lines)
 
 
+def load_plants(names, root=ROOT):
+    """The text replacements that plant the selected bug hunts' bugs: {path: [(old, new), ...]}.
+    They live in the instructor's ``assignments/bughunts.json``, which no copy holds, so a student
+    cannot read the bug out of the copy's own files."""
+    hunts = [n for n in names if graders.ASSIGNMENTS[n].kind == "bughunt"]
+    if not hunts:
+        return {}
+    path = os.path.join(root, PLANTS)
+    try:
+        with open(path, encoding="utf-8") as f:
+            plants = json.load(f)
+    except FileNotFoundError:
+        raise AssignmentError(f"make: {PLANTS} is missing: bug hunts are made from the instructor's "
+                              f"repository, not from a student copy") from None
+    except json.JSONDecodeError as err:
+        raise AssignmentError(f"make: {PLANTS} is not valid JSON ({err})") from None
+    patches = {}
+    for n in hunts:
+        pairs = plants.get(n)
+        if not isinstance(pairs, dict) or not pairs or not all(
+                isinstance(p, list) and all(isinstance(x, list) and len(x) == 2 and all(isinstance(s, str) for s in x)
+                                            for x in p) for p in pairs.values()):
+            raise AssignmentError(f"make: {PLANTS} has no plant for {n}: expected {{\"{n}\": {{path: [[old, new], ...]}}}}")
+        for file, replacements in pairs.items():
+            patches.setdefault(file, []).extend(tuple(x) for x in replacements)
+    return patches
+
+
 def apply_patch(text, patch, path):
-    """Plant a bug hunt's bug: each (old, new) pair (base64, so that the grader's source does not
-    spell the bug out) must occur exactly once in ``text``."""
-    for old64, new64 in patch:
-        old, new = base64.b64decode(old64).decode(), base64.b64decode(new64).decode()
+    """Plant a bug hunt's bug: each (old, new) text pair must occur exactly once in ``text``."""
+    for old, new in patch:
         if text.count(old) != 1:
             raise AssignmentError(f"{path}: the bug hunt's patch does not apply (its text occurs {text.count(old)} "
                                   f"times, expected once): the source changed or another selected assignment "
@@ -191,14 +218,11 @@ def make(out, only=None, root=ROOT, log=print):
             raise AssignmentError(f"make: assignment {n} has no BEGIN/END ASSIGNMENT region in the source")
         if not os.path.exists(os.path.join(root, "assignments", f"{n}.md")):
             raise AssignmentError(f"make: the handout assignments/{n}.md of {n} is missing")
-    patches = {}
-    for n in names:
-        for path, pairs in graders.ASSIGNMENTS[n].patch.items():
-            patches.setdefault(path, []).extend(pairs)
+    patches = load_plants(names, root)
     # Build every stubbed and patched text first: a patch that does not apply writes nothing.
     texts = {}
     for path in source_files(root):
-        if path.startswith(ANSWERS + "/") or path == GUIDE:
+        if path.startswith(ANSWERS + "/") or path in (GUIDE, PLANTS):
             continue
         if path.endswith(SOURCE_EXTENSIONS) or path in patches:
             with open(os.path.join(root, path), encoding="utf-8") as f:
@@ -283,8 +307,8 @@ def list_assignments(root=ROOT, log=print):
     regions = all_regions(root)
     for n, a in graders.ASSIGNMENTS.items():
         where = ", ".join(f"{p}:{b}-{e}" for p, b, e in regions.get(n, []))
-        if a.patch:
-            where = "a bug planted in " + ", ".join(sorted(a.patch))
+        if a.kind == "bughunt":
+            where = f"a planted bug (the instructor's {PLANTS})"
         if a.answer_sheet:
             where += f"{', ' if where else ''}{ANSWERS}/{n}.md (answer sheet)"
         log(f"{n:22s} {a.kind:10s} {a.paper:38s} {len(a.checks)} checks + {len(a.tests)} tests; {where}")

@@ -10,7 +10,6 @@ property), so the grader is not the solution written twice.
 Layer 3, with ``assignments.py``: only that command imports this module. The minihil modules a
 check needs are imported inside it, so that ``list`` and ``make`` stay quick.
 """
-import base64
 import contextlib
 import dataclasses
 import io
@@ -44,8 +43,6 @@ class Assignment:
     tests: list = dataclasses.field(default_factory=list)
     needs: tuple = ()
     """assignments whose code these checks run (their stubs make these checks fail too)."""
-    patch: dict = dataclasses.field(default_factory=dict)
-    """bughunt: {path: [(old, new) base64 text pairs]} applied to the copy."""
     answer_sheet: str = ""
     """experiment: the empty answer sheet make writes to assignments/answers/NAME.md."""
 
@@ -65,10 +62,6 @@ def close(case, got, expected, law, atol=1e-6, rtol=1e-5):
 def expect(condition, message):
     if not condition:
         raise Fail(message)
-
-
-def b64(text):
-    return base64.b64encode(text.encode()).decode()
 
 
 # ============================================ running ============================================
@@ -946,15 +939,10 @@ def _all():
           "", [ens_step_moves_only_its_member, ens_rlpd_gradient],
           ["tests/test_rlpd.py::test_ensemble_members_are_independent",
            "tests/test_nn_modules.py::test_ensemble_mlp_gradcheck_and_members_are_independent"],
-          needs=("matmul-backward",),
-          patch={"minihil/nn.py": [(b64("        return EnsembleLinear(self.E, i, o, rng)\n"),
-                                    b64("        return EnsembleLinear(self.E, i, o, rng) if o > 1 else Linear(i, o, rng)\n"))],
-                 "minihil/rlpd.py": [(b64("p.data if every else p.data[members]"),
-                                      b64("p.data if every or p.ndim < 3 else p.data[members]"))]}),
+          needs=("matmul-backward",)),
         A("bughunt-adjoint", "bug hunt: end-effector twists that go astray", "HIL-SERL appendix, the adjoint", "bughunt",
           "", [adj_definition, adj_same_motion, adj_pure_rotation],
-          ["tests/test_se3.py::test_adjoint_maps_body_twist_to_base_twist_by_finite_differences"],
-          patch={"minihil/se3.py": [(b64("    Ad[:3, 3:] = skew(p) @ R\n"), b64("    Ad[3:, :3] = skew(p) @ R\n"))]}),
+          ["tests/test_se3.py::test_adjoint_maps_body_twist_to_base_twist_by_finite_differences"]),
     ]
     return {a.name: a for a in items}
 

@@ -7,7 +7,9 @@ They get the repository's compiled extensions copied in, instead of a build, to 
 `test_a_copy_installs_with_the_readme_commands` does the real `pip install -e` and runs only with
 MINIHIL_TEST_INSTALL=1 (it builds the extensions and fetches dependencies: minutes).
 """
+import base64
 import glob
+import json
 import os
 import re
 import shutil
@@ -152,12 +154,40 @@ def test_the_copy_holds_no_answers(graded):
             assert f.read() == g.read(), f"make changed minihil/{own}"
 
 
+@pytest.mark.parametrize("name", BUGHUNTS)
+def test_a_bug_hunt_copy_does_not_spell_out_its_bug(graded, name):
+    """The plants stay with the instructor, and the copy's own text does not name the bug either."""
+    jobs, _ = graded
+    copy = jobs[name][0]
+    assert not os.path.exists(os.path.join(copy, assignments.PLANTS)), "the bug hunts' plants were copied"
+    with open(os.path.join(ROOT, assignments.PLANTS), encoding="utf-8") as f:
+        plants = json.load(f)[name]
+    for path, pairs in plants.items():
+        with open(os.path.join(copy, path), encoding="utf-8") as f:
+            text = f.read()
+        for old, new in pairs:
+            assert old not in text and (not new or new in text), f"{path}: the plant {new!r} is not in place"
+    every_file = "".join(open(os.path.join(d, f), encoding="utf-8", errors="replace").read()
+                         for d, _, files in os.walk(copy) for f in files if f.endswith((".py", ".md", ".json")))
+    for path, pairs in plants.items():
+        for old, new in pairs:
+            if "bug" in old.lower() or "secretly" in old.lower():  # a sentence that names the bug
+                assert old not in every_file, f"the copy still says: {old!r}"
+    for planted in (new for pairs in plants.values() for _, new in pairs if new.strip()):
+        assert every_file.count(planted) == 1, f"the bug {planted!r} appears outside its file (e.g. in the grader)"
+        assert base64.b64encode(planted.encode()).decode() not in every_file, f"the bug {planted!r} is in the copy, base64"
+
+
 def test_make_refuses_what_it_cannot_do(tmp_path):
     with pytest.raises(assignments.AssignmentError, match="unknown assignment"):
         assignments.make(str(tmp_path / "a"), ["no-such-thing"], log=lambda *a: None)
     with pytest.raises(assignments.AssignmentError, match="patch does not apply"):
         assignments.make(str(tmp_path / "b"), ["se3-adjoint", "bughunt-adjoint"], log=lambda *a: None)
     assert not os.path.exists(tmp_path / "b"), "a refused make must write nothing"
+    student = make_copy(tmp_path / "student", ["matmul-backward"])  # a student copy cannot make a bug hunt
+    with pytest.raises(assignments.AssignmentError, match="bughunts.json is missing"):
+        assignments.make(str(tmp_path / "c"), ["bughunt-adjoint"], root=str(student), log=lambda *a: None)
+    assert not os.path.exists(tmp_path / "c")
     (tmp_path / "c").mkdir()
     (tmp_path / "c" / "keep.txt").write_text("mine")
     with pytest.raises(assignments.AssignmentError, match="not an empty folder"):
