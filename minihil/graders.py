@@ -45,6 +45,8 @@ class Assignment:
     """assignments whose code these checks run (their stubs make these checks fail too)."""
     answer_sheet: str = ""
     """experiment: the empty answer sheet make writes to assignments/answers/NAME.md."""
+    law: str = ""
+    """the equation in full; a failed check's message that does not show it gets it appended."""
 
 
 def close(case, got, expected, law, atol=1e-6, rtol=1e-5):
@@ -73,7 +75,14 @@ def _describe(err):
     return f"{type(err).__name__}{where}: {err}"
 
 
-def run_check(fn, name):
+def with_law(message, law):
+    """A failure message ends with the equation it is about (a check's own text may leave it out)."""
+    if law and law.split("\n")[0] not in message:
+        return f"{message}\n{law}"
+    return message
+
+
+def run_check(fn, name, law=""):
     """-> (ok, label, message) for one check function."""
     label = (fn.__doc__ or fn.__name__).strip().split("\n")[0]
     try:
@@ -87,9 +96,9 @@ def run_check(fn, name):
             return False, label, f"needs assignment {other.group(1)} first (its stub raised: {text})"
         return False, label, f"not implemented yet: {text}"
     except AssertionError as err:
-        return False, label, str(err) or _describe(err)
+        return False, label, with_law(str(err) or _describe(err), law)
     except Exception as err:  # a crash in the student's code is a failed check, with its location
-        return False, label, _describe(err)
+        return False, label, with_law(_describe(err), law)
     return True, label, ""
 
 
@@ -135,7 +144,8 @@ def run_tests(nodeids, root, name=""):
 
 
 def run_checks(assignment, root):
-    return [run_check(fn, assignment.name) for fn in assignment.checks] + run_tests(assignment.tests, root, assignment.name)
+    return ([run_check(fn, assignment.name, assignment.law) for fn in assignment.checks]
+            + run_tests(assignment.tests, root, assignment.name))
 
 
 # ====================================== matmul-backward ==========================================
@@ -278,7 +288,8 @@ def ln_matches_c():
 
 # ======================================== rlpd-target ============================================
 
-EQ1 = "HIL-SERL Eq. (1): y = r + gamma * mask * min_{k in K} Q_target_k(s', a'), K a random subset of num_min_qs of the num_qs critics"
+EQ1 = ("HIL-SERL Eq. (1)'s target y = r + gamma * E_{a'~pi} Q_target(s', a'), as RLPD implements it:\n"
+       "  y = r + gamma * mask * min_{k in K} Q_target_k(s', a'), K a random subset of num_min_qs of the num_qs critics")
 
 
 def subset_properties():
@@ -349,7 +360,8 @@ def target_entropy_backup():
 
 # ======================================== rlpd-actor =============================================
 
-EQ2 = "HIL-SERL Eq. (2): L_pi = mean_B[ alpha * log pi(a|s) - mean_E Q_E(s, a) ]"
+EQ2 = ("HIL-SERL Eq. (2) L_pi = -E_s[ E_{a~pi} Q(s, a) + alpha H(pi(.|s)) ], as RLPD implements it:\n"
+       "  L_pi = mean_B[ alpha * log pi(a|s) - mean_E Q_E(s, a) ] (-log pi estimates H; the mean over the E critics)")
 TEMP = "SAC's temperature loss: L(alpha) = alpha * (H - target_entropy), H = -mean(log pi) held constant"
 
 
@@ -392,9 +404,9 @@ def temperature_direction():
 
 # ======================================== tanh-gaussian ==========================================
 
-TANH = ("a = tanh(u), u = mean + exp(log_std) * eps;  log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2)],\n"
+TANH = ("HIL-SERL Eq. (2)'s policy, tanh-squashed: a = tanh(u), u = mean + exp(log_std) * eps;\n"
+        "  log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2)],\n"
         "  with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) (finite for large |u|)")
-
 
 def _reference_logp(mean, log_std, eps):
     u = mean + np.exp(log_std) * eps
@@ -546,8 +558,9 @@ def route_episode():
 
 # ========================================== impedance ============================================
 
-IMP = ("HIL-SERL appendix (Robot Controller): F = -kp * clip(e, -delta, delta) - kd * clip(de, -2 delta f, 2 delta f) + F_ff,\n"
-       "  so |F_i| <= kp_i delta_i + 2 kd_i delta_i f + |F_ff_i|")
+IMP = ("HIL-SERL appendix (Robot Controller): F = kp e + kd de + F_ff with |e| <= delta, bounded by kp delta + 2 kd delta f;\n"
+       "  minihil's form (assignments/impedance.md): F = -kp * clip(e, -delta, delta) - kd * clip(de, -2 delta f, 2 delta f) + F_ff,\n"
+       "  the de clip being minihil's, so |F_i| <= kp_i delta_i + 2 kd_i delta_i f + |F_ff_i|")
 GAINS = dict(kp=np.r_[np.full(3, 1000.0), np.full(3, 50.0)], kd=np.r_[np.full(3, 60.0), np.full(3, 2.0)],
              delta=np.r_[np.full(3, 0.01), np.full(3, 0.05)], f_ctrl=1000.0)
 
@@ -879,70 +892,70 @@ def _all():
           [matmul_plain, matmul_stacked, matmul_shared_weight, matmul_shared_input, matmul_accumulates, matmul_only_needed,
            matmul_gradcheck_linear],
           ["tests/test_autodiff.py::test_matmul_gradcheck_plain_stacked_and_broadcast", "tests/test_autodiff.py::test_linear_gradcheck",
-           "tests/test_nn_modules.py::test_ensemble_linear_gradcheck_shared_and_stacked_input"]),
+           "tests/test_nn_modules.py::test_ensemble_linear_gradcheck_shared_and_stacked_input"], law=MATMUL_LAW),
         A("layernorm-backward", "the backward of LayerNorm (the NumPy reference of the C kernel)", "LayerNorm (Ba et al.), RLPD's critic change",
           "code", "write dgamma, dbeta and the rows' dx of the LayerNorm backward",
           [ln_shared, ln_members, ln_activations, ln_matches_c],
           ["tests/test_autodiff.py::test_layer_norm_gradcheck",
            "tests/test_autodiff.py::test_fused_layer_norm_activation_gradcheck_and_matches_separate_ops",
-           "tests/test_nn_modules.py::test_layer_norm_module_gradcheck_shared_and_per_member"], needs=("matmul-backward",)),
+           "tests/test_nn_modules.py::test_layer_norm_module_gradcheck_shared_and_per_member"], needs=("matmul-backward",), law=LN_LAW),
         A("rlpd-target", "Eq. (1)'s target with RLPD's random-subset minimum", "HIL-SERL Eq. (1)", "code",
           "draw the target critics' subset and compute y = r + gamma * mask * min over it",
           [subset_properties, subset_uniform, subset_seeded, target_loop, target_masks, target_entropy_backup],
           ["tests/test_rlpd.py::test_target_matches_brute_force_loop", "tests/test_rlpd.py::test_mask_zero_on_termination_and_one_on_time_limit",
            "tests/test_rlpd.py::test_subset_draw_distinct_uniform_and_deterministic",
            "tests/test_rlpd.py::test_agent_target_uses_the_drawn_subset_and_the_current_policy"],
-          needs=("matmul-backward", "tanh-gaussian")),
+          needs=("matmul-backward", "tanh-gaussian"), law=EQ1),
         A("rlpd-actor", "Eq. (2)'s actor loss and the temperature loss", "HIL-SERL Eq. (2), SAC's temperature", "code",
           "write the actor loss mean(alpha * logp - mean_E Q) and the temperature loss alpha * (H - target)",
           [actor_value_and_grad, temperature_value, temperature_direction],
           ["tests/test_rlpd.py::test_losses_match_their_formulas", "tests/test_rlpd.py::test_actor_moves_toward_higher_q_on_a_one_dimensional_bandit"],
-          needs=("matmul-backward", "tanh-gaussian", "rlpd-target")),
+          needs=("matmul-backward", "tanh-gaussian", "rlpd-target"), law=EQ2 + "\n" + TEMP),
         A("tanh-gaussian", "the tanh-squashed Gaussian policy and its log-probability", "HIL-SERL Eq. (2)'s policy (change of variables)",
           "code", "sample a = tanh(mean + std * eps) and its log pi with the stable tanh correction",
           [tanh_action_and_logp, tanh_tails, tanh_gradcheck],
           ["tests/test_rlpd.py::test_tanh_gaussian_logp_matches_change_of_variables_and_stays_finite",
-           "tests/test_rlpd.py::test_tanh_gaussian_gradient_check"]),
+           "tests/test_rlpd.py::test_tanh_gaussian_gradient_check"], law=TANH),
         A("symmetric-sampling", "symmetric sampling: half of every batch from the demos", "HIL-SERL Sec. 3.1 / RLPD", "code",
           "draw B/2 rows from each buffer and concatenate every field, demo rows first",
           [sym_halves, sym_rows_aligned, sym_seeded_and_uniform, sym_extras],
-          ["tests/test_buffers.py::test_symmetric_sampling_takes_exactly_half_from_each"]),
+          ["tests/test_buffers.py::test_symmetric_sampling_takes_exactly_half_from_each"], law=SYM),
         A("intervention-routing", "routing interventions to the demo and RL buffers", "HIL-SERL Sec. 3.4", "code",
           "return the names of the buffers a transition goes to",
           [route_rule, route_episode],
           ["tests/test_hil.py::test_route_transition_follows_the_paper",
            "tests/test_hil.py::test_route_batch_sends_interventions_to_both_buffers_and_policy_steps_to_rl_only",
-           "tests/test_hil.py::test_learner_ingest_fills_the_demo_buffer_with_exactly_the_interventions"]),
+           "tests/test_hil.py::test_learner_ingest_fills_the_demo_buffer_with_exactly_the_interventions"], law=ROUTE),
         A("impedance", "the impedance law with reference limiting, and its force bound", "HIL-SERL appendix, Robot Controller", "code",
           "return F = -kp * clip(e) - kd * clip(de) + F_ff (the NumPy reference of controller.c)",
           [imp_spring, imp_reference_limit, imp_damping_and_ff, imp_bound],
           ["tests/test_controller.py::test_impedance_and_torque_laws_c_match_numpy",
            "tests/test_controller.py::test_force_bound_holds_by_construction_for_any_error",
-           "tests/test_controller.py::test_c_loop_matches_numpy_loop_on_test_arm"]),
+           "tests/test_controller.py::test_c_loop_matches_numpy_loop_on_test_arm"], law=IMP),
         A("se3-adjoint", "the adjoint of a pose, for (v, w) twists", "HIL-SERL appendix, proprioception and actions", "code",
           "build the 6x6 adjoint [[R, [p] R], [0, R]] of T for (v, w) twists",
           [adj_definition, adj_same_motion, adj_pure_rotation, adj_composition],
           ["tests/test_se3.py::test_adjoint_maps_body_twist_to_base_twist_by_finite_differences",
-           "tests/test_se3.py::test_the_check_catches_the_wrong_block_order"]),
+           "tests/test_se3.py::test_the_check_catches_the_wrong_block_order"], law=ADJ),
         A("double-dqn", "Eq. (3)'s double-DQN target of the grasp critic", "HIL-SERL Eq. (3)", "code",
           "compute y = r + gamma * mask * Q_target(s', argmax Q_online(s', .)) (and plain DQN's max)",
           [dqn_by_hand, dqn_bias],
           ["tests/test_dqn.py::test_double_dqn_target_against_brute_force_where_argmax_differ",
            "tests/test_dqn.py::test_grasp_agent_learns_a_one_step_bandit"],
-          needs=("matmul-backward", "tanh-gaussian", "rlpd-target", "rlpd-actor")),
+          needs=("matmul-backward", "tanh-gaussian", "rlpd-target", "rlpd-actor"), law=EQ3),
         A("reward-threshold", "the reward classifier's threshold against false positives (an experiment)", "HIL-SERL Sec. 3.5",
           "experiment", "return 1.0 where predict_proba(obs) >= self.threshold, else 0.0",
           [threshold_code, sheet_numbers(root), sheet_threshold(root), sheet_explanation(root)],
           ["tests/test_classifier.py::test_probabilities_reward_threshold_and_single_observations"],
-          answer_sheet=sheet),
+          answer_sheet=sheet, law=THRESH),
         A("bughunt-ensemble", "bug hunt: a critic ensemble that is not what it seems", "RLPD's ensemble (HIL-SERL Sec. 3.1)", "bughunt",
           "", [ens_step_moves_only_its_member, ens_rlpd_gradient],
           ["tests/test_rlpd.py::test_ensemble_members_are_independent",
            "tests/test_nn_modules.py::test_ensemble_mlp_gradcheck_and_members_are_independent"],
-          needs=("matmul-backward",)),
+          needs=("matmul-backward",), law=ENS),
         A("bughunt-adjoint", "bug hunt: end-effector twists that go astray", "HIL-SERL appendix, the adjoint", "bughunt",
           "", [adj_definition, adj_same_motion, adj_pure_rotation],
-          ["tests/test_se3.py::test_adjoint_maps_body_twist_to_base_twist_by_finite_differences"]),
+          ["tests/test_se3.py::test_adjoint_maps_body_twist_to_base_twist_by_finite_differences"], law=ADJ),
     ]
     return {a.name: a for a in items}
 

@@ -81,12 +81,26 @@ def graded(tmp_path_factory):
 
 def test_there_are_enough_assignments_over_enough_of_the_paper():
     assert len(NAMES) >= 10 and len(BUGHUNTS) >= 2
-    papers = {graders.ASSIGNMENTS[n].paper for n in NAMES}
-    assert len(papers) >= 8, papers
+    # the paper's equations and laws: distinct laws that cite HIL-SERL (matmul and LayerNorm are the
+    # engine's; the two bug hunts repeat laws the code assignments teach)
+    laws = {graders.ASSIGNMENTS[n].law.split(":")[0] for n in CODE if "HIL-SERL" in graders.ASSIGNMENTS[n].law}
+    assert len(laws) >= 8, sorted(laws)
     regions = assignments.all_regions()
     assert set(regions) == set(CODE), "every code assignment has a region in the source, and only they do"
     for n in NAMES:
         assert os.path.exists(os.path.join(ROOT, "assignments", f"{n}.md")), f"handout of {n} missing"
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_the_handout_says_what_a_right_answer_prints(name):
+    with open(os.path.join(ROOT, "assignments", f"{name}.md"), encoding="utf-8") as f:
+        text = f.read()
+    for part in ("## What to", "## Hints", "## Checking", "python -m minihil.assignments"):
+        assert part in text, f"assignments/{name}.md has no {part!r}"
+    right = re.findall(r"(?:Right: `|`[\w-]+: )(\d+)/(\d+)\s+checks\s+passed`", text)
+    a = graders.ASSIGNMENTS[name]
+    n = len(a.checks) + len(a.tests)
+    assert right == [(str(n), str(n))], f"assignments/{name}.md should say Right: `{n}/{n} checks passed`, says {right}"
 
 
 def test_the_solution_passes_every_check(graded):
@@ -229,6 +243,26 @@ def test_a_wrong_answer_gets_expected_and_got(tmp_path):
     code, output = grade(copy, "rlpd-target")
     block = sections(output)["rlpd-target"][2]
     assert code == 1 and "row 0 terminated (mask 0)" in block and "expected 1, got" in block and "Eq. (1)" in block, block
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_every_failure_message_names_the_equation(name):
+    """A check whose own message leaves the law out (or a crash in the student's code) still ends
+    with the assignment's equation."""
+    a = graders.ASSIGNMENTS[name]
+    assert a.law, f"{name} has no law to show"
+
+    def terse():
+        raise graders.Fail("case 3: expected 1, got 2")
+
+    def crash():
+        return {}["no such key"]
+
+    for fn in (terse, crash):
+        ok, _, message = graders.run_check(fn, name, a.law)
+        assert not ok and message.endswith(a.law), message
+    ok, _, message = graders.run_check(lambda: graders.expect(False, f"case 4: wrong\n{a.law}"), name, a.law)
+    assert message.count(a.law.split("\n")[0]) == 1, "the law is shown twice"
 
 
 @pytest.mark.skipif(os.environ.get("MINIHIL_TEST_INSTALL") != "1",

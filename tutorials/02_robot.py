@@ -36,12 +36,14 @@ np.set_printoptions(precision=4, suppress=True)
 # %% [markdown]
 # ## 1. The impedance law and its bound
 #
-#     F = -kp * clip(e, -delta, delta) - kd * de + F_ff,      e = pose - reference
+#     F = -kp * clip(e, -delta, delta) - kd * clip(de, -2 delta f, 2 delta f) + F_ff,   e = pose - reference
 #
 # Without the clip, a reference 10 cm inside a table would push with kp * 0.1 = 100 N. With it the
 # spring never pushes harder than kp * delta, however far away the reference is; the paper bounds
-# the whole law by |F| <= kp * delta + 2 * kd * delta * f (f = 1 kHz). Let us jump the reference
-# by more and more, with the arm at rest (de = 0).
+# the whole law by |F| <= kp * delta + 2 * kd * delta * f (f = 1 kHz). (The paper's de is the rate
+# of the clipped error, at most 2 delta f; minihil measures the velocity, so it clips de to that
+# too -- a clip of its own that only binds at impacts.) Let us jump the reference by more and more,
+# with the arm at rest (de = 0).
 
 # %%
 p = controller.ControllerParams()
