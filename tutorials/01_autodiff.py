@@ -14,7 +14,8 @@
 #   node's `backward` once, after all of its consumers have contributed to its gradient.
 #
 # Run this file as a plain script (`python tutorials/01_autodiff.py`) or cell by cell in an editor
-# that understands `# %%` cells. It takes a few seconds. Set MINIHIL_QUICK=1 to shrink it further.
+# that understands `# %%` cells. It takes about a second on a 2-core laptop (0.8 s, 16 Dec 2026, at
+# load 2; 0.4 s with MINIHIL_QUICK=1, which shrinks it further).
 
 # %%
 import os

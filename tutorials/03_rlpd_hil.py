@@ -17,8 +17,8 @@
 # 6. a short training run with `python -m minihil.train`, and its learning curves.
 #
 # The code is in `minihil/rlpd.py`, `minihil/buffers.py` and `minihil/hil.py`. Run this file as a
-# plain script or cell by cell. It takes about a minute on a 2-core laptop (41 s, 16 Dec 2026, at
-# load 1; several times that on a busy machine); MINIHIL_QUICK=1 shrinks the run to a few seconds.
+# plain script or cell by cell. It takes under a minute on a 2-core laptop (25 s, 16 Dec 2026, at
+# load 2; several times that on a busy machine); MINIHIL_QUICK=1 shrinks the run to a few seconds.
 
 # %%
 import csv
@@ -246,7 +246,7 @@ run_dir = os.path.abspath(os.path.join(OUT, "rlpd_insert_run"))
 if QUICK:  # seconds: tiny networks, a few hundred steps, 2 evaluation episodes
     args = ["--steps", "300", "--demos", "2", "--eval-trials", "2", "--num-qs", "2", "--hidden", "32",
             "--batch-size", "32", "--log-every", "100", "--no-gif"]
-else:      # 2-5 minutes on 2 cores with train's default (--preset laptop: 2 critics of 256x256, 0.5 updates per transition)
+else:      # under a minute on 2 cores with train's default (--preset laptop: 2 critics of 256x256, 0.5 updates per transition)
     args = ["--steps", "3000", "--eval-trials", "20", "--log-every", "500"]
 cmd = [sys.executable, "-m", "minihil.train", "--task", "insert", "--obs", "state", "--seed", "0",
        "--out", run_dir, "--overwrite", *args]  # --overwrite: a rerun replaces the tutorial's own run
@@ -269,9 +269,10 @@ print("learning curves:", os.path.join(run_dir, "learning_curves.png"))
 # Expected output: a progress line per `log-every` steps and a `learning_curves.png` with the
 # running success rate, cycle time and intervention rate. With MINIHIL_QUICK=1 the policy has had
 # a few hundred updates and will rarely succeed. Without MINIHIL_QUICK, 3,000 transitions (a
-# tenth of the paper's budget, half of train's default) take 2-5 minutes and evaluate at about 0.9
-# (0.90 over 20 trials on seed 0, measured 16 Dec 2026 at load 30; 257 s of training); the
-# default 6,000 reach 0.99-1.00 on seeds 0-2 (README "Defaults").
+# tenth of the paper's budget, half of train's default) take under a minute and evaluate at
+# 0.9-1.0 (seed 0: 1.00 over 20 trials, 24 s of training, 16 Dec 2026 at load 2; 0.90 earlier
+# that day at load 30 with 257 s); the 20-episode training success passes 0.5 after about 2,000
+# transitions. The default 6,000 reach 0.99-1.00 on seeds 0-2 (README "Defaults").
 #
 # Questions for the reader:
 #

@@ -17,8 +17,8 @@
 # (`python -m minihil.pretrain`; the weights ship in `minihil/weights/`). This tutorial shows what
 # the backbone sees, the random-crop augmentation, and trains a reward classifier.
 #
-# It takes about 3 minutes on a 2-core laptop (154 s, 16 Dec 2026, at load 1), most of it the
-# short pixel run of section 5. Set `MINIHIL_QUICK=1` for a run of a few seconds (no pixel run);
+# It takes about 2-3 minutes on a 2-core laptop (121 s, 16 Dec 2026, at load 2; 154 s earlier at
+# load 1 on older code), most of it the short pixel run of section 5 (89 s of training). Set `MINIHIL_QUICK=1` for a run of a few seconds (no pixel run);
 # images go to `MINIHIL_TUTORIAL_OUT`.
 
 # %%
@@ -179,10 +179,11 @@ for i in order:
 # `CachedFeaturesEnv` turns each camera image into codes as it is recorded, `PixelEncoder`
 # (built with `augment_rng` on the learner) crops and embeds them on every update, and the
 # classifier's `reward(next_obs)` replaces the simulator's reward. The run below is a third of
-# the README's 6,000-transition run (which evaluated 1.00): about 4 minutes on a 2-core laptop,
+# the README's 6,000-transition run (which evaluated 1.00): 1.5-4 minutes on a 2-core laptop,
 # with a progress line every few seconds. Expected result: the policy is only starting to flip,
-# about 0.1 success (0.13 over 100 trials on seed 0, measured 2026-12-16 at load 3; 20 trials
-# here, so expect 0.0-0.3); the learning curves in `04_pixels_run/` show the running success
+# about 0.1-0.3 success (0.13 over 100 trials on seed 0 at load 3; 0.30 over this cell's 20
+# trials, 89 s of training, at load 2; both 2026-12-16; with 20 trials expect 0.0-0.4); the
+# training success of the progress lines stays near 0.05; the learning curves in `04_pixels_run/` show the running success
 # starting to rise. Continue it with `python -m minihil.train --resume tutorial_out/04_pixels_run
 # --steps 6000` to see it reach the README's figure.
 
@@ -240,6 +241,11 @@ for t in range(insert_env.max_steps):
     if terminated or truncated:
         break
 insert_env.close()
+
+# %% [markdown]
+# Expected output (env seed 3): p(success) about 0 while the tip is 11-14 mm above the bottom,
+# 0.02 at 5 mm, and 1.00 at the step the simulator counts success (0.1 mm): the shipped
+# classifier switches within the last 5 mm of travel.
 
 # %% [markdown]
 # ## Questions

@@ -15,8 +15,8 @@
 # 5. one update of the combined agent, and a short run on `pick_insert`.
 #
 # The code is in `minihil/dqn.py` (the equations and the agent) and `minihil/pick_insert.py` (the
-# gripper and the task). It takes about a minute on a 2-core laptop (65 s, 16 Dec 2026, at load 1);
-# MINIHIL_QUICK=1 shrinks the run to a few seconds.
+# gripper and the task). It takes about a minute on a 2-core laptop (43 s, 16 Dec 2026, at load 2;
+# 65 s earlier at load 1 on older code); MINIHIL_QUICK=1 shrinks the run to a few seconds.
 
 # %%
 import json
@@ -158,6 +158,12 @@ print("action for one observation (twist, then the gripper):", agent.act(batch["
 # gripper is learnt by the grasp critic). The full budget is 50,000 transitions (the paper's); see
 # README "Figures" for what has been measured. `--no-grasp-critic` runs the ablation: the gripper
 # becomes a seventh continuous RLPD dimension.
+#
+# Expected result: 3,000 transitions are 6% of the budget, so the policy has not learnt the task:
+# the training success of the progress lines stays about 0.05 (the scripted human's corrections
+# finish a few episodes), and the evaluation gives 0.00 over 20 trials (seed 0, 39 s of training,
+# 16 Dec 2026, load 2). The run shows the pieces working together (the grasp settings and the
+# `loss/grasp` column), not a learnt policy; the README's full runs reach 0.74-1.00 on seeds 0-2.
 
 # %%
 steps = 150 if QUICK else 3000

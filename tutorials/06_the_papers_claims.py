@@ -17,7 +17,7 @@
 # 5. draws one analysis figure (the funnel) and asks what it shows.
 #
 # The code is in `minihil/experiments.py`, `minihil/hgdagger.py`, `minihil/analysis.py` and
-# `minihil/plot.py`. It takes about 15 seconds on a 2-core laptop (13 s, 16 Dec 2026, at load 1);
+# `minihil/plot.py`. It takes about 15 seconds on a 2-core laptop (10 s, 16 Dec 2026, at load 2);
 # MINIHIL_QUICK=1 shrinks everything further.
 
 # %%
@@ -70,6 +70,11 @@ print("second call:", again)
 assert again == ["skipped"] * len(experiments.CELLS)
 
 # %% [markdown]
+# Expected output: a progress line per cell, the table (seed 0, 16 Dec 2026: every RLPD cell and
+# HG-DAgger 0.00, BC 0.30 over 10 trials -- a few hundred updates teach RLPD nothing yet, while
+# BC has fitted its 20 demos), and `second call: ['skipped', ...]` five times.
+
+# %% [markdown]
 # ## 3. The paper, the README's table, and this one
 #
 # Paper (Table 1(b), real robot, RAM insertion; success %): HG-DAgger 29, BC 12, HIL-SERL without
@@ -102,7 +107,7 @@ w = np.array([1.0, -2.0, 0.5])
 q_fn = lambda o, a: o.sum(axis=1) + a @ w  # noqa: E731
 var, _ = analysis.q_variance(q_fn, np.zeros((4, 2)), np.zeros((4, 3)), rng, c=0.2, samples=100)
 print("Monte Carlo (100 samples):", np.round(var, 4), " exact:", round(0.2 ** 2 / 3 * np.sum(w ** 2), 4))
-# Expected output: four estimates within roughly 20% of 0.07.
+# Expected output: four estimates within roughly 20% of 0.07 (seed 0: 0.0753 0.0714 0.0668 0.0766).
 
 # %% [markdown]
 # A state is "critical" when a small change of action changes Q a lot: there the policy's choice
@@ -118,6 +123,12 @@ for c in report.get("critical_states", {}).get("checkpoints", []):
               f"corr(Q, Var) {c['corr_q_var'] if c['corr_q_var'] is None else round(c['corr_q_var'], 2)}")
 
 # %% [markdown]
+# Expected output: three checkpoints (100, 200, 300) with a mean Var[Q] of order 1e-4 and a mean Q
+# that rises from below 0 towards +0.2 (seed 0: 1.4e-4, 6.6e-5, 6.9e-5; -0.46, +0.17, +0.21;
+# corr(Q, Var) 0.33, 0.62, 0.28). Critics this young have not found the funnel yet: the README's
+# figures from a full run show high variance at high Q near the slot.
+
+# %% [markdown]
 # ## 5. The funnel
 #
 # `funnel.png` holds one heatmap per stage of training, for HIL-SERL and (below) the HG-DAgger run
@@ -130,13 +141,19 @@ for name, stages in report["funnel"]["runs"].items():
 print("figure:", os.path.join(OUT, "analysis", "funnel.png"))
 
 # %% [markdown]
+# Expected output: a "top10" share per stage for each run, between about 0.25 and 0.65 (seed 0:
+# HIL-SERL 0.26, 0.63, 0.31; HG-DAgger 0.58, 0.43, 0.38). With three hundred transitions the
+# shares move up and down; the funnel (a share that grows as training goes on) needs a full run.
+
+# %% [markdown]
 # ## Questions
 #
 # 1. In the README's table HG-DAgger does worse than BC on the same demonstrations. Look at the
 #    scripted expert in `minihil/human.py`: which of its actions depend on a hidden mode rather than
 #    on the state, and what does a mean-squared-error regression learn from two different labels
 #    at one state?
-# 2. Eq. (4) clips the noisy action to [-1, 1]. What would the variance of the linear critic be
+# 2. `analysis.q_variance` clips the noisy action to [-1, 1], the range of the actions the critic
+#    was trained on (the paper's Eq. (4) does not say). What would the variance of the linear critic be
 #    at a = (1, 1, 1)? (Hint: half of the noise is cut away.)
 # 3. The paper's flip task had no interventions at all. Why can a person not correct a toss, and
 #    what would HG-DAgger then reduce to?

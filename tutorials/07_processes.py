@@ -19,7 +19,7 @@
 #
 # The code is in `minihil/transport.py` (the wire), `minihil/roles.py` (the two roles) and
 # `minihil/processes.py` (`python -m minihil.train --processes`, which starts and watches both).
-# It takes under a minute on a 2-core laptop (44 s, 16 Dec 2026, at load 1); MINIHIL_QUICK=1
+# It takes under a minute on a 2-core laptop (29 s, 16 Dec 2026, at load 2); MINIHIL_QUICK=1
 # shrinks the run to a few seconds.
 
 # %%
@@ -155,6 +155,12 @@ print("step   updates  updates/transition")
 for r in rows:
     print(f"{int(r['step']):5d}  {int(r['updates']):7d}  {r['updates_per_transition']:.2f}")
 assert rows[-1]["step"] == steps and rows[-1]["updates"] <= 0.5 * steps  # never more than the cap
+
+# %% [markdown]
+# Expected output: updates/transition about 0.4 in the first interval (the learner waits for
+# `--learning-starts` transitions before its first update), then 0.50 in every later one, which
+# is the cap `--utd 0.5` (seed 0, 16 Dec 2026: 0.39, then 0.50 five times; 1,448 updates for
+# 3,000 transitions).
 
 # %% [markdown]
 # Questions for the reader:
