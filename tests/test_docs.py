@@ -2,7 +2,9 @@
 
 README.md, ARCHITECTURE.md, the tutorials and the assignments' handouts and guide name files
 (`minihil/dqn.py`), commands with flags (`python -m minihil.train --task flip --num-qs 2`), dotted names (`minihil.nn.Tensor`) and, in
-ARCHITECTURE.md's per-module sections, functions (`save_checkpoint(run_dir, ...)`). Each test
+ARCHITECTURE.md's per-module sections, functions (`save_checkpoint(run_dir, ...)`); in every doc,
+data files with their folder (`minihil/weights/backbone.npz`), short dotted names
+(`reward.load_classifier`, `Tensor._accum`) and calls of our own names (`impedance_wrench(...)`). Each test
 below collects one kind of name from the text and checks it against the code, so a doc that
 names a renamed flag or a deleted file fails CI and says which name, where.
 """
@@ -15,6 +17,7 @@ import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -24,7 +27,8 @@ DOCS = ["README.md", "ARCHITECTURE.md"] + sorted(
 # Where a bare file name (`optim.py`) may live.
 SEARCH_DIRS = ["", "minihil", "tests", "benchmarks", "tutorials"]
 # Files a user or a run creates; the docs name them but the repository does not hold them.
-CREATED = re.compile(r"(^|/)(runs|RUN|DIR|my_\w+|demos|out)/|^(demos|my_demos|rollout|eval)\.|\{|<|\*")
+CREATED = re.compile(r"(^|/)(runs|RUN|DIR|my_\w+|demos|out|checkpoint)/|^(demos|my_demos|rollout|eval)\.|\{|<|\*"
+                     r"|^assignments/selected\.json$")
 
 
 def doc_text(name: str) -> str:
@@ -65,6 +69,18 @@ def file_exists(path: str) -> bool:
     if "/" in path:
         return os.path.exists(os.path.join(ROOT, path))
     return any(os.path.exists(os.path.join(ROOT, d, path)) for d in SEARCH_DIRS)
+
+
+# Data and text files the repository holds, named with their folder (`minihil/weights/backbone.npz`,
+# `assignments/answers/reward-threshold.md`); a bare `results.md` is a run's output, not checked.
+DATA_FILE = re.compile(r"(?<![\w./-])((?:[\w-]+/)+[\w.-]+\.(?:md|npz|json|txt|toml|csv|png))\b")
+
+
+def test_every_named_data_file_exists():
+    found = sorted({(doc, p) for doc, s in locations() for p in DATA_FILE.findall(s) if not CREATED.search(p)})
+    assert len(found) > 5, "the docs should name the weights and the handouts; the scan found almost none"
+    missing = [f"{doc}: `{p}`" for doc, p in found if not os.path.exists(os.path.join(ROOT, p))]
+    assert not missing, "data files named in the docs that do not exist:\n" + "\n".join(missing)
 
 
 def test_every_named_file_exists():
@@ -254,3 +270,85 @@ def test_architecture_functions_exist():
             continue
         missing.append(f"ARCHITECTURE.md, section `{module_name}`: `{name}(...)`")
     assert not missing, "functions named in ARCHITECTURE.md that do not exist:\n" + "\n".join(missing)
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. short names in every doc: `reward.load_classifier`, `Tensor._accum`, `impedance_wrench(...)`
+
+# Calls the docs show that are not minihil's (the standard library's, named for what they do).
+NOT_OURS = {"recv_bytes"}
+
+
+def _namespace():
+    mods = {m.__name__.split(".")[-1]: m for m in minihil_modules() if m.__name__ != "minihil"}
+    classes = {}
+    for m in mods.values():
+        for k, v in vars(m).items():
+            if isinstance(v, type) and getattr(v, "__module__", "").startswith("minihil"):
+                classes.setdefault(k, v)
+    sources = {}
+    for n, m in mods.items():
+        with open(m.__file__, encoding="utf-8") as f:
+            sources[n] = f.read()
+    return mods, classes, sources
+
+
+def _attribute_exists(obj, attr, source):
+    """obj.attr, or (obj a module used as an instance's name, e.g. `env.step`) a class of it has
+    attr, or the source sets it on instances (`self.attr = ...`)."""
+    if hasattr(obj, attr):
+        return True
+    if isinstance(obj, type):
+        return bool(re.search(rf"\bself\.{re.escape(attr)}\s*(=|:)", source))
+    classes = [v for v in vars(obj).values() if isinstance(v, type)]
+    return any(hasattr(c, attr) for c in classes) or bool(re.search(rf"\bself\.{re.escape(attr)}\s*(=|:)", source))
+
+
+def test_every_short_dotted_name_exists():
+    """`module.name` (a minihil module by its short name) and `Class.attr` (a minihil class) in the
+    README, ARCHITECTURE.md, the tutorials, the handouts and the guide."""
+    mods, classes, sources = _namespace()
+    checked, missing = 0, []
+    for doc, s in locations():
+        for name in re.findall(r"(?<![\w./-])([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)+)(?![\w/-])", s):
+            head, *rest = name.split(".")
+            if re.search(r"\.(py|c|h|so|md|npz|json|csv|png|gif|txt)$", name):
+                continue  # a file name, checked above
+            if head in mods:
+                obj, source = mods[head], sources[head]
+            elif head in classes:
+                obj = classes[head]
+                source = sources.get(obj.__module__.split(".")[-1], "")
+            else:
+                continue
+            checked += 1
+            for attr in rest:
+                if not _attribute_exists(obj, attr, source):
+                    missing.append(f"{doc}: `{name}` (no {attr!r} in {getattr(obj, '__name__', obj)})")
+                    break
+                obj = getattr(obj, attr, None)
+                if obj is None:
+                    break  # an instance attribute: nothing further to walk
+    assert checked > 50, f"the scan found only {checked} short dotted names"
+    assert not missing, "names in the docs that do not exist:\n" + "\n".join(sorted(set(missing)))
+
+
+def test_every_named_call_exists():
+    """`name(...)` spans whose name is an identifier of ours (snake_case with an underscore, or a
+    CapWords class) name something defined in minihil (a function, class, method or attribute)."""
+    import builtins
+
+    mods, classes, sources = _namespace()
+
+    def known(name):
+        if name in NOT_OURS or hasattr(builtins, name) or hasattr(np, name):
+            return True
+        if any(hasattr(m, name) for m in mods.values()) or any(hasattr(c, name) for c in classes.values()):
+            return True
+        return any(re.search(rf"\bdef {name}\b|\bself\.{name}\b|\b{name}=", s) for s in sources.values())
+
+    calls = sorted({(doc, n) for doc, s in locations() for n in re.findall(r"(?<![\w.])([A-Za-z_]\w*)\(", s)
+                    if "_" in n.strip("_") or n[:1].isupper()})
+    assert len(calls) > 50, f"the scan found only {len(calls)} calls"
+    missing = [f"{doc}: `{n}(...)`" for doc, n in calls if not known(n)]
+    assert not missing, "calls named in the docs that minihil does not define:\n" + "\n".join(missing)
