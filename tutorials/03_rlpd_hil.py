@@ -271,7 +271,7 @@ print("learning curves:", os.path.join(run_dir, "learning_curves.png"))
 # a few hundred updates and will rarely succeed. Without MINIHIL_QUICK, 3,000 transitions (a
 # tenth of the paper's budget, half of train's default) take under a minute and evaluate at
 # 0.9-1.0 (seed 0: 1.00 over 20 trials, 24 s of training, 16 Dec 2026 at load 2; 0.90 earlier
-# that day at load 30 with 257 s); the 20-episode training success passes 0.5 after about 2,000
+# that day at load 30 with 257 s); the 20-episode training success passes 0.5 after 2,000-2,500
 # transitions. The default 6,000 reach 0.99-1.00 on seeds 0-2 (README "Defaults").
 #
 # Questions for the reader:
