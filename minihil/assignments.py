@@ -29,12 +29,15 @@ that exercise the region, then a score. Exit code 0 only when everything selecte
 Layer 3 (a command): nothing in minihil imports this module.
 """
 import argparse
+import glob
 import json
+import math
 import os
 import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 import minihil
@@ -48,6 +51,7 @@ GUIDE = os.path.join("assignments", "README.md")           # the instructor guid
 PLANTS = os.path.join("assignments", "bughunts.json")       # the bug hunts' bugs: never copied
 ANSWERS = os.path.join("assignments", "answers")           # filled answer sheets: never copied
 SOURCE_EXTENSIONS = (".py", ".c", ".h")
+GRADE_TIMEOUT_S = 300.0   # per assignment; every one grades in seconds (benchmarks/bench_teaching.py)
 # Files whose text shows markers as examples, never regions: the command itself and its tests.
 NOT_REGIONS = ("minihil/assignments.py", "minihil/graders.py")
 
@@ -207,9 +211,13 @@ def make(out, only=None, root=ROOT, log=print):
     """Write a student copy of the repository at ``out`` (a new or empty folder). Returns the
     selected names. Refuses (AssignmentError) before writing anything when the request is bad."""
     names = resolve(only)
+    if os.path.exists(os.path.join(root, SELECTED)):
+        raise AssignmentError(f"make: {root} is a student copy ({SELECTED}); make copies from the instructor's "
+                              f"repository, whose solutions a copy no longer holds")
     if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
         raise AssignmentError(f"make: {out} exists and is not an empty folder; give a new path")
-    if os.path.abspath(out).startswith(os.path.abspath(root) + os.sep):
+    real_out, real_root = os.path.realpath(out), os.path.realpath(root)
+    if real_out == real_root or real_out.startswith(real_root + os.sep):
         raise AssignmentError(f"make: {out} is inside the repository {root}; give a path outside it")
     regions = all_regions(root)
     for n in names:
@@ -241,6 +249,16 @@ def make(out, only=None, root=ROOT, log=print):
             texts[os.path.join(ANSWERS, f"{n}.md")] = graders.ASSIGNMENTS[n].answer_sheet
     texts[GUIDE] = student_readme(names)
     texts[SELECTED] = json.dumps({"assignments": names, "made_from": commit(root)}, indent=1) + "\n"
+    existed = os.path.isdir(out)
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe = os.path.join(out, ".minihil-make")
+        open(probe, "w").close()
+        os.remove(probe)
+    except OSError as err:
+        if not existed and os.path.isdir(out):
+            shutil.rmtree(out, ignore_errors=True)
+        raise AssignmentError(f"make: cannot write into {out} ({err.strerror or err}); give a folder you can create") from None
     for path, text in texts.items():
         dest = os.path.join(out, path)
         os.makedirs(os.path.dirname(dest) or ".", exist_ok=True)
@@ -255,33 +273,70 @@ def make(out, only=None, root=ROOT, log=print):
 
 
 def commit(root):
-    done = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True) \
-        if shutil.which("git") else None
-    return done.stdout.strip() if done is not None and done.returncode == 0 else None
+    """The commit a copy is made from (with "+changes" when the working tree differs from it)."""
+    if not shutil.which("git"):
+        return None
+    done = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True)
+    if done.returncode != 0:
+        return None
+    dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()
+    return done.stdout.strip() + ("+changes" if dirty else "")
 
 
 # ============================================ check ==============================================
 
 def selected_here(root=ROOT):
-    """The assignments a copy was made with (assignments/selected.json), else every assignment."""
+    """The assignments a copy was made with (assignments/selected.json), else every assignment.
+    Raises AssignmentError for a file that is not what make wrote."""
     path = os.path.join(root, SELECTED)
-    if os.path.exists(path):
+    if not os.path.exists(path):
+        return list(graders.ASSIGNMENTS)
+    expected = (f'expected {{"assignments": ["name", ...]}} as make wrote it; or name the assignments: '
+                f'python -m minihil.assignments check NAME ...')
+    try:
         with open(path, encoding="utf-8") as f:
-            return list(json.load(f)["assignments"])
-    return list(graders.ASSIGNMENTS)
+            data = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise AssignmentError(f"{SELECTED} cannot be read ({err}); {expected}") from None
+    names = data.get("assignments") if isinstance(data, dict) else None
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise AssignmentError(f"{SELECTED} lists no assignments ({str(data)[:80]}); {expected}")
+    return resolve(names)
 
 
-def check(names=None, root=ROOT, log=print):
-    """Grade the assignments ``names`` (default: the copy's selection). Returns (passed, total,
-    {name: (passed, total, seconds)})."""
+def grade_in_child(name, root, timeout=GRADE_TIMEOUT_S):
+    """One assignment's outcomes [(ok, label, message)], graded by ``python -m minihil.graders`` in
+    a fresh Python that imports the code at ``root``: a student's sys.exit, os._exit, crash or
+    endless loop ends that process only, and is a failed assignment rather than a pass or a hang."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    with tempfile.TemporaryDirectory(prefix="minihil-grade-") as scratch:
+        result = os.path.join(scratch, "result.json")
+        sys.stdout.flush()
+        try:
+            done = subprocess.run([sys.executable, "-m", "minihil.graders", name, root, result], env=env, cwd=root,
+                                  stdin=subprocess.DEVNULL, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return [(False, "grading", f"stopped after {timeout:g} s: the code did not finish (an endless loop?); "
+                                       f"`check --timeout S` allows longer")]
+        if not os.path.exists(result):
+            return [(False, "grading", f"the grading process ended (exit code {done.returncode}) before every check "
+                                       f"had run: does the code call sys.exit or os._exit, or crash Python?")]
+        with open(result, encoding="utf-8") as f:
+            return [tuple(o) for o in json.load(f)]
+
+
+def check(names=None, root=ROOT, log=print, timeout=GRADE_TIMEOUT_S):
+    """Grade the assignments ``names`` (default: the copy's selection) of the code at ``root``,
+    each in a process of its own. Returns (passed, total, {name: (passed, total, seconds)})."""
     names = resolve(names) if names else selected_here(root)
-    log(f"grading the code of {root} ({minihil.__file__})")
+    log(f"grading the code of {root}")
     results = {}
     for n in names:
         a = graders.ASSIGNMENTS[n]
         log(f"\n== {n}: {a.title} ({a.paper}) ==")
         t0 = time.perf_counter()
-        outcomes = graders.run_checks(a, root)
+        outcomes = grade_in_child(n, root, timeout)
         said = set()
         for ok, label, message in outcomes:
             stub = re.search(r"(NotImplementedError: |not implemented yet: |its stub raised: )(assignment [\w-]+)", message)
@@ -301,6 +356,88 @@ def check(names=None, root=ROOT, log=print):
     log(f"\nscore: {complete}/{len(results)} assignments complete, {passed}/{total} checks passed "
         f"({100.0 * passed / max(total, 1):.0f}%)")
     return passed, total, results
+
+
+# ============================================ grade ==============================================
+
+def transplant(submission, copy, names, log=print, root=ROOT):
+    """Carry a submission's answers into a fresh copy made from the instructor's repository: the
+    bodies of the selected regions, an experiment's answer sheet, and for a bug hunt the minihil
+    files its bug was planted in. Nothing else of the submission is used: not its tests, not its
+    grader, not its selected.json. Returns {name: problem} for answers that could not be found
+    (those assignments keep their stub and fail)."""
+    problems = {}
+    by_file = {}
+    for name, spans in all_regions(copy).items():
+        if name in names:
+            for path, _, _ in spans:
+                by_file.setdefault(path, set()).add(name)
+    for path, wanted in sorted(by_file.items()):
+        theirs_path = os.path.join(submission, path)
+        try:
+            with open(theirs_path, encoding="utf-8") as f:
+                theirs = f.read()
+            their_regions = find_regions(theirs, path)
+        except (OSError, UnicodeDecodeError, AssignmentError) as err:
+            for n in wanted:
+                problems[n] = f"{path}: {err}"
+            continue
+        with open(os.path.join(copy, path), encoding="utf-8") as f:
+            ours = f.read()
+        our_lines, their_lines = ours.split("\n"), theirs.split("\n")
+        pairs = []  # (our region, their region) of the same name, in order
+        for name in sorted(wanted):
+            mine = [r for r in find_regions(ours, path) if r[0] == name]
+            them = [r for r in their_regions if r[0] == name]
+            if len(mine) != len(them):
+                problems[name] = (f"{path}: the submission has {len(them)} region(s) {name} where the assignment "
+                                  f"has {len(mine)} (were its BEGIN/END lines removed or copied?)")
+                continue
+            pairs += zip(mine, them)
+        for (_, begin, end, _), (_, their_begin, their_end, _) in sorted(pairs, key=lambda p: -p[0][1]):
+            our_lines[begin + 1:end] = their_lines[their_begin + 1:their_end]  # bottom up: line numbers hold
+        with open(os.path.join(copy, path), "w", encoding="utf-8") as f:
+            f.write("\n".join(our_lines))
+    for n in names:
+        a = graders.ASSIGNMENTS[n]
+        if a.answer_sheet:
+            sheet = os.path.join(ANSWERS, f"{n}.md")
+            if os.path.exists(os.path.join(submission, sheet)):
+                shutil.copyfile(os.path.join(submission, sheet), os.path.join(copy, sheet))
+            else:
+                problems[n] = f"{sheet} is missing from the submission"
+        if a.kind == "bughunt":
+            for path in sorted(load_plants([n], root)):
+                if path.startswith("minihil/"):
+                    if os.path.exists(os.path.join(submission, path)):
+                        shutil.copyfile(os.path.join(submission, path), os.path.join(copy, path))
+                    else:
+                        problems[n] = f"{path} is missing from the submission"
+    for n, why in problems.items():
+        log(f"note: {n}: {why}")
+    return problems
+
+
+def grade(submission, names=None, root=ROOT, log=print, timeout=GRADE_TIMEOUT_S):
+    """Grade a student's submission as an instructor: a fresh copy of this repository with the
+    same selection, the submission's answers carried in (``transplant``), then ``check`` there.
+    What the student changed outside the regions (tests, grader, selected.json) cannot change
+    the grade. Returns what ``check`` returns."""
+    if not os.path.isdir(submission):
+        raise AssignmentError(f"grade: {submission} is not a folder (expected a student copy made by make)")
+    if names:
+        names = resolve(names)
+    else:
+        names = selected_here(submission)
+        log(f"grade: the assignments {', '.join(names)} (the submission's {SELECTED}; name them to grade others)")
+    with tempfile.TemporaryDirectory(prefix="minihil-submission-") as scratch:
+        copy = os.path.join(scratch, "copy")
+        make(copy, names, root=root, log=lambda *a: None)
+        for so in glob.glob(os.path.join(root, "minihil", "*.so")):  # the built C modules, as installed here
+            shutil.copy2(so, os.path.join(copy, "minihil"))
+        transplant(submission, copy, names, log, root)
+        log(f"grade: {submission}'s answers in a fresh copy of {root} at {copy}")
+        return check(names, root=copy, log=log, timeout=timeout)
 
 
 def list_assignments(root=ROOT, log=print):
@@ -324,15 +461,26 @@ def main(argv=None):
                         help="these assignments (default: all but the bug hunts, which need a copy of their own)")
     p_check = sub.add_parser("check", help="grade the assignments of this copy (or the named ones)")
     p_check.add_argument("names", nargs="*", metavar="NAME", help="assignments to grade (default: the copy's)")
+    p_grade = sub.add_parser("grade", help="(instructors) grade a submitted copy: its answers only, in a fresh copy")
+    p_grade.add_argument("submission", help="the student's folder (a copy made by make, with their answers)")
+    p_grade.add_argument("names", nargs="*", metavar="NAME", help="assignments to grade (default: the submission's)")
+    for p in (p_check, p_grade):
+        p.add_argument("--timeout", type=float, default=GRADE_TIMEOUT_S, metavar="S",
+                       help=f"seconds one assignment may take before it fails (default {GRADE_TIMEOUT_S:g})")
     args = parser.parse_args(argv)
+    if args.command in ("check", "grade") and not (args.timeout > 0 and math.isfinite(args.timeout)):
+        parser.error(f"--timeout must be a positive number of seconds, got {args.timeout}")
     try:
         if args.command == "list":
             list_assignments()
         elif args.command == "make":
             make(args.out, args.only)
+        elif args.command == "check":
+            passed, total, _ = check(args.names, timeout=args.timeout)
+            return 0 if passed == total and total > 0 else 1
         else:
-            passed, total, _ = check(args.names)
-            return 0 if passed == total else 1
+            passed, total, _ = grade(args.submission, args.names, timeout=args.timeout)
+            return 0 if passed == total and total > 0 else 1
     except AssignmentError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -68,11 +68,14 @@ def expect(condition, message):
 
 # ============================================ running ============================================
 
+def _where(err):
+    frames = [f for f in traceback.extract_tb(err.__traceback__) if f"{os.sep}minihil{os.sep}" in f.filename]
+    return f" at {os.path.relpath(frames[-1].filename)}:{frames[-1].lineno}" if frames else ""
+
+
 def _describe(err):
     """A line for an unexpected exception: its type, message and the minihil line that raised it."""
-    frames = [f for f in traceback.extract_tb(err.__traceback__) if f"{os.sep}minihil{os.sep}" in f.filename]
-    where = f" at {os.path.relpath(frames[-1].filename)}:{frames[-1].lineno}" if frames else ""
-    return f"{type(err).__name__}{where}: {err}"
+    return f"{type(err).__name__}{_where(err)}: {err}"
 
 
 def with_law(message, law):
@@ -99,6 +102,8 @@ def run_check(fn, name, law=""):
         return False, label, with_law(str(err) or _describe(err), law)
     except Exception as err:  # a crash in the student's code is a failed check, with its location
         return False, label, with_law(_describe(err), law)
+    except SystemExit as err:  # sys.exit() in the student's code must not end the grading as a pass
+        return False, label, f"the code called sys.exit({err.code!r}) during this check{_where(err)}; return a value instead"
     return True, label, ""
 
 
@@ -783,22 +788,30 @@ def read_sheet(root, name="reward-threshold"):
         raise Fail(f"{path} is missing: copy the answer sheet's template from the handout assignments/{name}.md")
     with open(path, encoding="utf-8") as f:
         text = f.read()
-    values = dict(re.findall(r"^\s*([\w.]+)\s*=\s*(\S+)\s*$", text, flags=re.M))
+    answers, explanation = text.split("## Explanation", 1) if "## Explanation" in text else (text, "")
+    where = os.path.relpath(path, root)
+    pairs = re.findall(r"^\s*([\w.]+)\s*=\s*(\S+)\s*$", answers, flags=re.M)  # numbers above the explanation only
+    twice = sorted({k for k, _ in pairs if k in SHEET_KEYS and sum(k == j for j, _ in pairs) > 1})
+    if twice:
+        raise Fail(f"{where}: {', '.join(twice)} answered more than once; keep one line each")
+    values = dict(pairs)
     missing = [k for k in SHEET_KEYS if k not in values or values[k] == "?"]
     if missing:
-        raise Fail(f"{os.path.relpath(path, root)}: fill in {', '.join(missing)} (lines `name = number`)")
+        raise Fail(f"{where}: fill in {', '.join(missing)} (lines `name = number`, above '## Explanation')")
     try:
         numbers = {k: float(values[k]) for k in SHEET_KEYS}
     except ValueError as err:
-        raise Fail(f"{os.path.relpath(path, root)}: every answer must be a number ({err})") from None
-    explanation = text.split("## Explanation", 1)[1] if "## Explanation" in text else ""
+        raise Fail(f"{where}: every answer must be a number ({err})") from None
+    odd = [f"{k} = {values[k]}" for k in SHEET_KEYS if not math.isfinite(numbers[k])]
+    if odd:
+        raise Fail(f"{where}: every answer must be a finite number, not {', '.join(odd)}")
     explanation = re.sub(r"<!--.*?-->", "", explanation, flags=re.S)
     return numbers, explanation
 
 
 def sheet_numbers(root):
     def check():
-        """your answer sheet's counts match the experiment (rerun here, about 15 s)"""
+        """your answer sheet's counts match the experiment (rerun here, a few seconds)"""
         numbers, _ = read_sheet(root)
         measured = threshold_experiment()
         wrong = [f"{k}: yours {numbers[k]:g}, measured {measured[k]}" for k in measured if abs(numbers[k] - measured[k]) > 0.5]
@@ -961,3 +974,21 @@ def _all():
 
 
 ASSIGNMENTS = _all()
+
+
+def main(argv=None):
+    """``python -m minihil.graders NAME ROOT RESULT``: grade one assignment of the code at ROOT and
+    write its outcomes to RESULT (JSON). ``assignments.check`` runs this in a fresh process per
+    assignment, so student code that exits, hangs or changes module state cannot end, stall or
+    fake the grading of the others; the result file appears only when every check has run."""
+    import json
+    import sys
+    name, root, result = argv if argv is not None else sys.argv[1:]
+    outcomes = run_checks(ASSIGNMENTS[name], root)
+    with open(result + ".part", "w", encoding="utf-8") as f:
+        json.dump([[bool(ok), str(label), str(message)] for ok, label, message in outcomes], f)
+    os.replace(result + ".part", result)
+
+
+if __name__ == "__main__":
+    main()

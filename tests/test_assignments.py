@@ -198,10 +198,22 @@ def test_make_refuses_what_it_cannot_do(tmp_path):
     with pytest.raises(assignments.AssignmentError, match="patch does not apply"):
         assignments.make(str(tmp_path / "b"), ["se3-adjoint", "bughunt-adjoint"], log=lambda *a: None)
     assert not os.path.exists(tmp_path / "b"), "a refused make must write nothing"
-    student = make_copy(tmp_path / "student", ["matmul-backward"])  # a student copy cannot make a bug hunt
+    student = make_copy(tmp_path / "student", ["matmul-backward"])  # a student copy makes no copies
+    with pytest.raises(assignments.AssignmentError, match="is a student copy"):
+        assignments.make(str(tmp_path / "c"), ["se3-adjoint"], root=str(student), log=lambda *a: None)
+    os.remove(os.path.join(student, assignments.SELECTED))  # even unmarked, it has no plants
     with pytest.raises(assignments.AssignmentError, match="bughunts.json is missing"):
         assignments.make(str(tmp_path / "c"), ["bughunt-adjoint"], root=str(student), log=lambda *a: None)
     assert not os.path.exists(tmp_path / "c")
+    (tmp_path / "afile").write_text("x")
+    for bad in (tmp_path / "afile" / "sub", "/proc/minihil-no-such/copy"):
+        with pytest.raises(assignments.AssignmentError, match="cannot write into|not an empty folder"):
+            assignments.make(str(bad), ["impedance"], log=lambda *a: None)
+    link = tmp_path / "link"
+    link.symlink_to(ROOT)
+    with pytest.raises(assignments.AssignmentError, match="inside the repository"):
+        assignments.make(str(link / "student_copy_test"), ["impedance"], log=lambda *a: None)
+    assert not os.path.exists(os.path.join(ROOT, "student_copy_test"))
     (tmp_path / "c").mkdir()
     (tmp_path / "c" / "keep.txt").write_text("mine")
     with pytest.raises(assignments.AssignmentError, match="not an empty folder"):
@@ -263,6 +275,82 @@ def test_every_failure_message_names_the_equation(name):
         assert not ok and message.endswith(a.law), message
     ok, _, message = graders.run_check(lambda: graders.expect(False, f"case 4: wrong\n{a.law}"), name, a.law)
     assert message.count(a.law.split("\n")[0]) == 1, "the law is shown twice"
+
+
+def _put(copy, path, name, body):
+    """Write ``body`` (lines at the region's indentation) into region ``name`` of ``path``."""
+    full = os.path.join(copy, path)
+    with open(full) as f:
+        text = f.read()
+    (_, begin, end, indent), = [r for r in assignments.find_regions(text, path) if r[0] == name]
+    lines = text.split("\n")
+    lines[begin + 1:end] = [indent + line for line in body]
+    with open(full, "w") as f:
+        f.write("\n".join(lines))
+
+
+@pytest.mark.parametrize("body,said", [(["import sys", "sys.exit(0)"], "sys.exit(0)"),
+                                       (["import os", "os._exit(0)"], "exit code 0"),
+                                       (["while True:", "    pass"], "stopped after 3 s")])
+def test_code_that_exits_or_hangs_fails_its_assignment_and_the_grading_goes_on(tmp_path, body, said):
+    copy = make_copy(tmp_path / "copy", ["se3-adjoint", "intervention-routing"])
+    _put(copy, "minihil/se3.py", "se3-adjoint", body)
+    _put(copy, "minihil/hil.py", "intervention-routing", ['return ("demo", "rl") if intervened else ("rl",)'])
+    env = dict(os.environ, PYTHONPATH=str(copy))
+    done = subprocess.run([sys.executable, "-m", "minihil.assignments", "check", "--timeout", "3"], cwd=copy, env=env,
+                          capture_output=True, text=True, timeout=120)
+    out = sections(done.stdout)
+    assert done.returncode == 1 and said in out["se3-adjoint"][2] and out["se3-adjoint"][0] < out["se3-adjoint"][1], done.stdout
+    assert out["intervention-routing"][0] == out["intervention-routing"][1] == 5, "the next assignment was not graded"
+
+
+def test_a_damaged_selection_is_refused_clearly(tmp_path):
+    copy = make_copy(tmp_path / "copy", ["se3-adjoint"])
+    env = dict(os.environ, PYTHONPATH=str(copy))
+    for text in ("not json", "[1, 2]", '{"assignments": []}', '{"assignments": ["nope"]}'):
+        with open(os.path.join(copy, assignments.SELECTED), "w") as f:
+            f.write(text)
+        done = subprocess.run([sys.executable, "-m", "minihil.assignments", "check"], cwd=copy, env=env,
+                              capture_output=True, text=True, timeout=60)
+        assert done.returncode == 2 and "Traceback" not in done.stderr, (text, done.stderr)
+        assert "selected.json" in done.stderr or "unknown assignment" in done.stderr, (text, done.stderr)
+
+
+def test_an_answer_sheet_of_nan_or_repeated_answers_fails(tmp_path):
+    sheet = os.path.join(tmp_path, "assignments", "answers", "reward-threshold.md")
+    os.makedirs(os.path.dirname(sheet))
+    numbers = {k: "nan" if k.startswith("fp") else "1" for k in graders.SHEET_KEYS}
+    for text, said in (("\n".join(f"{k} = {v}" for k, v in numbers.items()), "finite"),
+                       ("\n".join(f"{k} = 1" for k in graders.SHEET_KEYS) + "\nsuccesses = 2\n", "more than once"),
+                       ("\n".join(f"{k} = 1" for k in graders.SHEET_KEYS if k != "successes")
+                        + "\n## Explanation\nsuccesses = 9\n", "fill in successes")):
+        with open(sheet, "w") as f:
+            f.write(text)
+        with pytest.raises(graders.Fail, match=said):
+            graders.read_sheet(str(tmp_path))
+
+
+def test_grade_uses_only_the_submissions_answers(tmp_path):
+    """A submission that fakes its grader, its tests and its selection is graded on its regions alone."""
+    sub = make_copy(tmp_path / "sub", ["se3-adjoint", "intervention-routing"])
+    with open(os.path.join(ROOT, "minihil", "se3.py")) as f:
+        solution = f.read()
+    (_, begin, end, _), = [r for r in assignments.find_regions(solution) if r[0] == "se3-adjoint"]
+    body = solution.split("\n")[begin + 1:end]
+    _put(sub, "minihil/se3.py", "se3-adjoint", [line.strip() and line[4:] or line for line in body])
+    with open(os.path.join(sub, "minihil", "graders.py"), "a") as f:
+        f.write("\nrun_check = lambda fn, name, law='': (True, 'faked', '')\nrun_tests = lambda *a, **k: []\n")
+    with open(os.path.join(sub, "tests", "conftest.py"), "a") as f:
+        f.write("\nimport pytest\n@pytest.hookimpl(hookwrapper=True)\ndef pytest_runtest_makereport(item, call):\n"
+                "    out = yield\n    out.get_result().outcome = 'passed'\n")
+    with open(os.path.join(sub, assignments.SELECTED), "w") as f:
+        f.write('{"assignments": ["se3-adjoint"]}')
+    lines = []
+    passed, total, results = assignments.grade(str(sub), ["se3-adjoint", "intervention-routing"], log=lines.append)
+    assert results["se3-adjoint"][:2] == (6, 6), "\n".join(lines)
+    assert results["intervention-routing"][0] == 0, "the faked grader or tests counted"
+    with pytest.raises(assignments.AssignmentError, match="not a folder"):
+        assignments.grade(str(tmp_path / "nothing"), log=lines.append)
 
 
 @pytest.mark.skipif(os.environ.get("MINIHIL_TEST_INSTALL") != "1",
