@@ -12,6 +12,7 @@ so a solution cannot drift from what the tests and the training runs use. Comman
     python -m minihil.assignments list                      # the assignments, their regions, checks
     python -m minihil.assignments make OUT [--only NAME...]   # a student copy of the repository
     python -m minihil.assignments check [NAME...]             # grade (run inside a copy, or here)
+    python -m minihil.assignments grade SUBMISSION [NAME...]  # (instructors) a submission's answers only
 
 ``make`` copies the repository (``git ls-files``; the package tree when it is not a git checkout),
 replaces each selected region by a ``raise NotImplementedError("assignment NAME: ...")`` at the
@@ -24,7 +25,10 @@ bug hunts' plants and the filled answer sheets.
 ``check`` grades the code that ``import minihil`` finds (run it from the copy's root, or after
 ``pip install -e .`` of the copy): each assignment's checks (``minihil/graders.py``, with the
 case, expected and got, and the paper's equation in every message) and the repository's own tests
-that exercise the region, then a score. Exit code 0 only when everything selected passes.
+that exercise the region, in a Python process per assignment (``python -m minihil.graders``), then
+a score. Exit code 0 only when everything selected passes. ``grade`` is the instructor's: it
+carries a submission's answers (region bodies, answer sheets, a bug hunt's planted files) into a
+fresh copy of this repository and checks that, so nothing else the student changed counts.
 
 Layer 3 (a command): nothing in minihil imports this module.
 """

@@ -981,9 +981,15 @@ def main(argv=None):
     write its outcomes to RESULT (JSON). ``assignments.check`` runs this in a fresh process per
     assignment, so student code that exits, hangs or changes module state cannot end, stall or
     fake the grading of the others; the result file appears only when every check has run."""
+    import argparse
     import json
-    import sys
-    name, root, result = argv if argv is not None else sys.argv[1:]
+    parser = argparse.ArgumentParser(prog="python -m minihil.graders",
+                                     description="grade one assignment in this process (assignments.check runs it)")
+    parser.add_argument("name", choices=sorted(ASSIGNMENTS), metavar="NAME", help="the assignment")
+    parser.add_argument("root", help="the folder whose minihil is graded (it must be the one imported)")
+    parser.add_argument("result", help="where to write the outcomes (JSON), once every check has run")
+    args = parser.parse_args(argv)
+    name, root, result = args.name, args.root, args.result
     outcomes = run_checks(ASSIGNMENTS[name], root)
     with open(result + ".part", "w", encoding="utf-8") as f:
         json.dump([[bool(ok), str(label), str(message)] for ok, label, message in outcomes], f)
