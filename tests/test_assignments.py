@@ -125,6 +125,22 @@ def test_a_stub_fails_its_grader_clearly_and_breaks_nothing_else(graded, name):
     assert found[other][0] == found[other][1], f"stubbing {name} broke {other}:\n{found[other][2]}"
 
 
+def test_a_stubbed_copy_passes_the_repository_tests_its_stub_does_not_reach(graded):
+    """Beyond the graders: in each one-assignment copy, a test file that does not go through the
+    stubbed region passes as it does here (the frames' tests; the buffers' for se3-adjoint's copy)."""
+    jobs, _ = graded
+
+    def run(name):
+        tests = "tests/test_buffers.py" if name == "se3-adjoint" else "tests/test_se3.py"
+        done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", tests], cwd=jobs[name][0],
+                              env=dict(os.environ, PYTHONPATH=str(jobs[name][0])), capture_output=True, text=True, timeout=300)
+        return name, tests, done
+
+    with ThreadPoolExecutor(2) as pool:
+        for name, tests, done in pool.map(run, CODE):
+            assert done.returncode == 0 and " passed" in done.stdout, f"{name}'s copy fails {tests}:\n{done.stdout[-1500:]}"
+
+
 def test_every_stub_keeps_its_file_importable(graded):
     """In the copy with every stub, each assignment fails by its own stub and every module imports."""
     jobs, results = graded
