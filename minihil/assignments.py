@@ -39,6 +39,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -296,8 +297,8 @@ def selected_here(root=ROOT):
     path = os.path.join(root, SELECTED)
     if not os.path.exists(path):
         return list(graders.ASSIGNMENTS)
-    expected = (f'expected {{"assignments": ["name", ...]}} as make wrote it; or name the assignments: '
-                f'python -m minihil.assignments check NAME ...')
+    expected = (f'expected {{"assignments": ["name", ...]}} as make wrote it; or name the assignments '
+                f'on the command line (check NAME ..., grade SUBMISSION NAME ...)')
     try:
         with open(path, encoding="utf-8") as f:
             data = json.load(f)
@@ -317,17 +318,36 @@ def grade_in_child(name, root, timeout=GRADE_TIMEOUT_S):
     with tempfile.TemporaryDirectory(prefix="minihil-grade-") as scratch:
         result = os.path.join(scratch, "result.json")
         sys.stdout.flush()
+        # A session of its own, so that whatever the student's code starts is killed with it.
+        child = subprocess.Popen([sys.executable, "-m", "minihil.graders", name, root, result], env=env, cwd=root,
+                                 stdin=subprocess.DEVNULL, start_new_session=True)
         try:
-            done = subprocess.run([sys.executable, "-m", "minihil.graders", name, root, result], env=env, cwd=root,
-                                  stdin=subprocess.DEVNULL, timeout=timeout)
+            code = child.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
+            code = None
+        finally:
+            try:
+                os.killpg(child.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            child.wait()
+        if code is None:
             return [(False, "grading", f"stopped after {timeout:g} s: the code did not finish (an endless loop?); "
-                                       f"`check --timeout S` allows longer")]
-        if not os.path.exists(result):
-            return [(False, "grading", f"the grading process ended (exit code {done.returncode}) before every check "
+                                       f"`--timeout S` allows longer")]
+        try:
+            with open(result, encoding="utf-8") as f:
+                outcomes = json.load(f)
+            if not (isinstance(outcomes, list) and outcomes and all(
+                    isinstance(o, list) and len(o) == 3 and isinstance(o[0], bool) and all(isinstance(s, str) for s in o[1:])
+                    for o in outcomes)):
+                raise ValueError("not a list of [passed, label, message]")
+        except FileNotFoundError:
+            return [(False, "grading", f"the grading process ended (exit code {code}) before every check "
                                        f"had run: does the code call sys.exit or os._exit, or crash Python?")]
-        with open(result, encoding="utf-8") as f:
-            return [tuple(o) for o in json.load(f)]
+        except (OSError, UnicodeDecodeError, ValueError) as err:  # JSONDecodeError is a ValueError
+            return [(False, "grading", f"the grading process's result file is damaged ({err}): was it written by "
+                                       f"the code under test?")]
+        return [tuple(o) for o in outcomes]
 
 
 def check(names=None, root=ROOT, log=print, timeout=GRADE_TIMEOUT_S):
@@ -364,12 +384,41 @@ def check(names=None, root=ROOT, log=print, timeout=GRADE_TIMEOUT_S):
 
 # ============================================ grade ==============================================
 
+SUBMITTED_FILE_LIMIT = 8 * 2**20   # bytes: a region's file or an answer sheet larger than this is refused
+
+
+def submitted_text(submission, path):
+    """The text of ``path`` in a submission, read only if it is a regular file of the submission
+    itself: not a symlink (which could point at the instructor's solution or at /dev/zero), not a
+    folder, pipe or device, not over SUBMITTED_FILE_LIMIT. Raises AssignmentError saying which."""
+    full = os.path.join(submission, path)
+    base = os.path.realpath(submission)
+    part = submission
+    for piece in path.split("/"):
+        part = os.path.join(part, piece)
+        if os.path.islink(part):
+            raise AssignmentError(f"{path} is a symbolic link in the submission ({part} -> {os.readlink(part)}); "
+                                  f"only the submission's own files are graded")
+    if not os.path.exists(full):
+        raise AssignmentError(f"{path} is missing from the submission")
+    if not os.path.isfile(full) or not os.path.realpath(full).startswith(base + os.sep):
+        raise AssignmentError(f"{path} in the submission is not a regular file")
+    if os.path.getsize(full) > SUBMITTED_FILE_LIMIT:
+        raise AssignmentError(f"{path} in the submission is {os.path.getsize(full):,} bytes; the limit is "
+                              f"{SUBMITTED_FILE_LIMIT:,}")
+    try:
+        with open(full, encoding="utf-8") as f:
+            return f.read()
+    except (OSError, UnicodeDecodeError) as err:
+        raise AssignmentError(f"{path} in the submission cannot be read as UTF-8 text ({err})") from None
+
+
 def transplant(submission, copy, names, log=print, root=ROOT):
     """Carry a submission's answers into a fresh copy made from the instructor's repository: the
     bodies of the selected regions, an experiment's answer sheet, and for a bug hunt the minihil
-    files its bug was planted in. Nothing else of the submission is used: not its tests, not its
-    grader, not its selected.json. Returns {name: problem} for answers that could not be found
-    (those assignments keep their stub and fail)."""
+    files its bug was planted in (each read by ``submitted_text``). No other file of the submission
+    is used: not its tests, not its grader. Returns {name: problem} for answers that could not be
+    taken (those assignments keep their stub, or their empty sheet, and fail)."""
     problems = {}
     by_file = {}
     for name, spans in all_regions(copy).items():
@@ -377,14 +426,12 @@ def transplant(submission, copy, names, log=print, root=ROOT):
             for path, _, _ in spans:
                 by_file.setdefault(path, set()).add(name)
     for path, wanted in sorted(by_file.items()):
-        theirs_path = os.path.join(submission, path)
         try:
-            with open(theirs_path, encoding="utf-8") as f:
-                theirs = f.read()
+            theirs = submitted_text(submission, path)
             their_regions = find_regions(theirs, path)
-        except (OSError, UnicodeDecodeError, AssignmentError) as err:
+        except AssignmentError as err:
             for n in wanted:
-                problems[n] = f"{path}: {err}"
+                problems[n] = str(err)
             continue
         with open(os.path.join(copy, path), encoding="utf-8") as f:
             ours = f.read()
@@ -404,19 +451,17 @@ def transplant(submission, copy, names, log=print, root=ROOT):
             f.write("\n".join(our_lines))
     for n in names:
         a = graders.ASSIGNMENTS[n]
-        if a.answer_sheet:
-            sheet = os.path.join(ANSWERS, f"{n}.md")
-            if os.path.exists(os.path.join(submission, sheet)):
-                shutil.copyfile(os.path.join(submission, sheet), os.path.join(copy, sheet))
-            else:
-                problems[n] = f"{sheet} is missing from the submission"
+        files = [os.path.join(ANSWERS, f"{n}.md")] if a.answer_sheet else []
         if a.kind == "bughunt":
-            for path in sorted(load_plants([n], root)):
-                if path.startswith("minihil/"):
-                    if os.path.exists(os.path.join(submission, path)):
-                        shutil.copyfile(os.path.join(submission, path), os.path.join(copy, path))
-                    else:
-                        problems[n] = f"{path} is missing from the submission"
+            files += [p for p in sorted(load_plants([n], root)) if p.startswith("minihil/")]
+        for path in files:
+            try:
+                text = submitted_text(submission, path)
+            except AssignmentError as err:
+                problems[n] = str(err)
+                continue
+            with open(os.path.join(copy, path), "w", encoding="utf-8") as f:
+                f.write(text)
     for n, why in problems.items():
         log(f"note: {n}: {why}")
     return problems
@@ -431,6 +476,9 @@ def grade(submission, names=None, root=ROOT, log=print, timeout=GRADE_TIMEOUT_S)
         raise AssignmentError(f"grade: {submission} is not a folder (expected a student copy made by make)")
     if names:
         names = resolve(names)
+    elif not os.path.exists(os.path.join(submission, SELECTED)):
+        raise AssignmentError(f"grade: {submission} has no {SELECTED}, so it is not a copy made by make; "
+                              f"name the assignments to grade: grade SUBMISSION NAME ...")
     else:
         names = selected_here(submission)
         log(f"grade: the assignments {', '.join(names)} (the submission's {SELECTED}; name them to grade others)")

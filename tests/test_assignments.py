@@ -15,6 +15,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -367,6 +368,44 @@ def test_grade_uses_only_the_submissions_answers(tmp_path):
     assert results["intervention-routing"][0] == 0, "the faked grader or tests counted"
     with pytest.raises(assignments.AssignmentError, match="not a folder"):
         assignments.grade(str(tmp_path / "nothing"), log=lines.append)
+    os.makedirs(tmp_path / "empty")
+    with pytest.raises(assignments.AssignmentError, match="not a copy made by make"):
+        assignments.grade(str(tmp_path / "empty"), log=lines.append)
+
+
+def test_grade_takes_no_file_through_a_link_or_of_the_wrong_kind(tmp_path):
+    """A submission whose region file links to the instructor's solution, or whose answer sheet is
+    a folder or links to /dev/zero, is graded as unanswered, with a note and no traceback."""
+    sub = make_copy(tmp_path / "sub", ["se3-adjoint", "reward-threshold"])
+    os.remove(os.path.join(sub, "minihil", "se3.py"))
+    os.symlink(os.path.join(ROOT, "minihil", "se3.py"), os.path.join(sub, "minihil", "se3.py"))
+    sheet = os.path.join(sub, "assignments", "answers", "reward-threshold.md")
+    for kind in ("link", "folder"):
+        os.remove(sheet) if os.path.lexists(sheet) and not os.path.isdir(sheet) else shutil.rmtree(sheet, ignore_errors=True)
+        os.symlink("/dev/zero", sheet) if kind == "link" else os.makedirs(sheet)
+        lines = []
+        passed, total, results = assignments.grade(str(sub), ["se3-adjoint", "reward-threshold"], log=lines.append)
+        notes = "\n".join(line for line in lines if line.startswith("note:"))
+        assert results["se3-adjoint"][0] < results["se3-adjoint"][1], "a link to the solution was graded"
+        said = "is a symbolic link" if kind == "link" else "in the submission is not a regular file"
+        assert "se3-adjoint: minihil/se3.py is a symbolic link" in notes, notes
+        assert f"reward-threshold: assignments/answers/reward-threshold.md {said}" in notes, notes
+        assert results["reward-threshold"][0] < results["reward-threshold"][1]
+
+
+def test_a_damaged_result_file_or_a_leftover_process_is_handled(tmp_path):
+    copy = make_copy(tmp_path / "copy", ["se3-adjoint"])
+    _put(copy, "minihil/se3.py", "se3-adjoint", ["import os, sys", "open(sys.argv[3], 'w').write('garbage')", "os._exit(0)"])
+    outcomes = assignments.grade_in_child("se3-adjoint", str(copy), timeout=60)
+    assert len(outcomes) == 1 and not outcomes[0][0] and "damaged" in outcomes[0][2], outcomes
+    marker, late = tmp_path / "still-running", tmp_path / "late.py"
+    late.write_text(f"import time\ntime.sleep(2)\nopen({str(marker)!r}, 'w').close()\n")
+    _put(copy, "minihil/se3.py", "se3-adjoint",
+         ["import subprocess, sys", f"subprocess.Popen([sys.executable, {str(late)!r}])", "while True:", "    pass"])
+    outcomes = assignments.grade_in_child("se3-adjoint", str(copy), timeout=1)
+    assert "stopped after 1 s" in outcomes[0][2], outcomes
+    time.sleep(3)
+    assert not os.path.exists(marker), "a process the student's code started outlived the grading"
 
 
 @pytest.mark.skipif(os.environ.get("MINIHIL_TEST_INSTALL") != "1",
