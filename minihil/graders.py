@@ -413,6 +413,7 @@ TANH = ("HIL-SERL Eq. (2)'s policy, tanh-squashed: a = tanh(u), u = mean + exp(l
         "  log pi(a) = sum_i [log N(u_i; mean_i, std_i) - log(1 - tanh(u_i)^2)],\n"
         "  with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) (finite for large |u|)")
 
+
 def _reference_logp(mean, log_std, eps):
     u = mean + np.exp(log_std) * eps
     log_normal = -0.5 * eps ** 2 - 0.5 * np.log(2 * np.pi) - log_std
