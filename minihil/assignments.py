@@ -436,9 +436,10 @@ def transplant(submission, copy, names, log=print, root=ROOT):
         with open(os.path.join(copy, path), encoding="utf-8") as f:
             ours = f.read()
         our_lines, their_lines = ours.split("\n"), theirs.split("\n")
+        our_regions = find_regions(ours, path)
         pairs = []  # (our region, their region) of the same name, in order
         for name in sorted(wanted):
-            mine = [r for r in find_regions(ours, path) if r[0] == name]
+            mine = [r for r in our_regions if r[0] == name]
             them = [r for r in their_regions if r[0] == name]
             if len(mine) != len(them):
                 problems[name] = (f"{path}: the submission has {len(them)} region(s) {name} where the assignment "
