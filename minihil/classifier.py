@@ -23,6 +23,7 @@ import datetime
 import os
 import sys
 import time
+import typing
 
 import numpy as np
 
@@ -97,17 +98,62 @@ def confusion(clf, data, idx=None):
 
 # ========================================= data =================================================
 
-SOURCE = {"expert": 0, "wander": 1, "policy": 2}  # data["source"]: where each frame comes from
+SOURCE = {"expert": 0, "wander": 1, "policy": 2, "near_miss": 3}  # data["source"]: where each frame comes from
+
+
+NEAR_MISS_DEFAULTS = {"pick_insert": 0.3}  # --near-misses when not given; the tasks that have them
+
+
+def check_near_misses(task, near_misses, wander):
+    """Refuse near misses for a task without them, or shares of the negatives above 1 in all."""
+    if near_misses and task not in NEAR_MISS_DEFAULTS:
+        raise ValueError(f"--near-misses: only {', '.join(NEAR_MISS_DEFAULTS)} has near-miss episodes "
+                         f"(the part let go near the slot); --task {task} takes 0")
+    if not 0.0 <= near_misses <= 1.0 or wander + near_misses > 1.0:
+        raise ValueError(f"--near-misses {near_misses} and --wander {wander} are shares of the negatives: "
+                         f"each in [0, 1], together at most 1")
+
+
+def near_miss_episode(env, expert, rng, record, ep, settle=12, max_wiggle=3):
+    """One near miss (pick_insert): the expert carries the part towards the slot; once it is pinched
+    within 3 cm of the slot's axis, at a random step (more likely the closer it is), a few small
+    random moves, then the gripper opens and the arm holds still while the part settles beside,
+    on or tilted in the slot's mouth: the places an RL policy finds where a classifier trained on
+    the expert alone says "success". Only the frames from the drop on are recorded."""
+    obs, info = env.reset(seed=int(rng.integers(2 ** 31)))
+    expert.reset()
+    A = env.action_space.shape[0]
+    for _ in range(env.max_steps):
+        s = env.expert_state()
+        e = s["part_in_slot"]
+        lateral = np.hypot(e[0], e[1])
+        pinched = s["closed"] and s["pads_touching"] == 2
+        if pinched and lateral < 0.03 and e[2] < 0.035 and rng.random() < (0.4 if lateral < 0.008 else 0.1):
+            moves = [np.concatenate([rng.uniform(-0.5, 0.5, 2), rng.uniform(-0.6, 0.2, 1), np.zeros(A - 4), [0.0]])
+                     for _ in range(int(rng.integers(0, max_wiggle + 1)))]
+            opening = [np.concatenate([np.zeros(A - 1), [-1.0]])] + [np.zeros(A)] * settle
+            for action in moves + opening:
+                obs, _, terminated, truncated, info = env.step(np.clip(action, -1, 1))
+                record(obs, info, ep)
+                if terminated or truncated:
+                    return
+            return
+        obs, _, terminated, truncated, info = env.step(np.clip(expert.act(env, obs), -1, 1))
+        if terminated or truncated:
+            return
 
 
 def collect(task, views, positives, negatives, rng, backbone, image_size=64, hold_steps=2,
-            noise=0.0, max_episodes=200, wander=0.0, log=None):
+            noise=0.0, max_episodes=200, wander=0.0, log=None, near_misses=0.0):
     """Frames from scripted-expert episodes, labelled by the simulator's success flag.
 
     Half of the episodes add Gaussian noise of std ``noise`` to the expert's actions (failures and
     near-misses: the negatives that matter). After a success the arm holds nearly still for up to
     hold_steps steps, as the person in the paper keeps the button down while the task stays done.
-    Then ``wander`` (a fraction) of the negatives come from episodes of smooth random motion
+    Then ``near_misses`` (a fraction; pick_insert) of the negatives come from ``near_miss_episode``:
+    the part let go near the slot but not in it, the states four pixel runs found where classifiers
+    trained without them said "success" (README, issue 9). Then ``wander`` (a fraction) of the
+    negatives come from episodes of smooth random motion
     (``wander_actions``) that cover the whole workspace: an RL policy explores far from the
     expert's path, and a classifier that has never seen those places may call them a success
     (found here: an insert policy that learnt to park the peg 3 cm beside the slot, where the
@@ -120,11 +166,12 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
     from minihil import human
 
     check_wander(wander)
+    check_near_misses(task, near_misses, wander)
     env = envs.make(task, obs="pixels", image_size=image_size, cameras=tuple(views))
     expert = human.make_expert(task, rng=np.random.default_rng(rng.integers(2 ** 31)))
     frames = {v: [] for v in views}
     labels, episodes = [], []
-    expert_negatives = negatives - int(round(wander * negatives))
+    expert_negatives = negatives - int(round(wander * negatives)) - int(round(near_misses * negatives))
 
     def record(obs, info, ep):
         for v in views:
@@ -159,10 +206,16 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
         ep += 1
         show_progress()
     n_expert_frames = len(labels)
-    n_wander = negatives - expert_negatives
+    n_near = int(round(near_misses * negatives))
+    n_wander = negatives - expert_negatives - n_near
+    while n_near and len(labels) - n_expert_frames - sum(labels[n_expert_frames:]) < 3 * n_near and ep < 3 * max_episodes:
+        near_miss_episode(env, expert, rng, record, ep)
+        ep += 1
+        show_progress()
+    n_near_frames = len(labels)
     # Three times the frames needed, of which a random third is kept: more episodes (start states
     # and paths) for the same count, fewer near-duplicate neighbours.
-    while (n_wander and len(labels) - n_expert_frames - sum(labels[n_expert_frames:]) < 3 * n_wander
+    while (n_wander and len(labels) - n_near_frames - sum(labels[n_near_frames:]) < 3 * n_wander
            and ep < 2 * max_episodes):
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)))
         for action in wander_actions(env.action_space.shape[0], env.max_steps, rng):
@@ -174,20 +227,26 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
         show_progress()
     env.close()
     labels, episodes = np.asarray(labels), np.asarray(episodes)
-    from_expert = np.arange(len(labels)) < n_expert_frames
+    index = np.arange(len(labels))
+    from_expert = index < n_expert_frames
+    from_near = (index >= n_expert_frames) & (index < n_near_frames)
+    from_wander = index >= n_near_frames
     keep = np.concatenate([rng.permutation(np.flatnonzero(labels))[:positives],
                            rng.permutation(np.flatnonzero(~labels & from_expert))[:expert_negatives],
-                           rng.permutation(np.flatnonzero(~labels & ~from_expert))[:n_wander]])
+                           rng.permutation(np.flatnonzero(~labels & from_near))[:n_near],
+                           rng.permutation(np.flatnonzero(~labels & from_wander))[:n_wander]])
     keep.sort()
+    source = np.where(from_expert, SOURCE["expert"], np.where(from_near, SOURCE["near_miss"], SOURCE["wander"]))
     data = {"label": labels[keep].astype(np.float32), "episode": episodes[keep],
-            "source": np.where(from_expert[keep], SOURCE["expert"], SOURCE["wander"]).astype(np.int8)}
+            "source": source[keep].astype(np.int8)}
     for v in views:
         images = np.stack(frames[v])[keep]
         data[f"images/{v}"] = images
         data[f"codes/{v}"] = backbone.codes(images)
     if log:
         log(f"  {ep} episodes -> {int(labels.sum())} positive and {int((~labels).sum())} negative frames "
-            f"({int((~labels & ~from_expert).sum())} of them wandering); "
+            f"({int((~labels & from_wander).sum())} of them wandering"
+            f"{f', {int((~labels & from_near).sum())} near misses' if n_near else ''}); "
             f"kept {int(data['label'].sum())} and {int((1 - data['label']).sum())}")
     return data
 
@@ -313,7 +372,7 @@ class ClassifierConfig:
     task: str = "flip"
     """task: flip, insert, pick_insert or handover"""
     views: str = ""
-    """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist,wrist2, pick_insert: side,wrist, handover: side,left_wrist,right_wrist)"""
+    """comma-separated cameras the classifier sees (default: the task's, flip: wrist, insert: wrist,wrist2, pick_insert: slot,wrist, handover: side,left_wrist,right_wrist)"""
     positives: int = cli.field(200, low=1)
     """success frames to collect (the paper: about 200)"""
     negatives: int = cli.field(1000, low=1)
@@ -347,6 +406,8 @@ class ClassifierConfig:
     wander: float = cli.field(0.3, low=0, high=1)
     """fraction of the negatives taken from episodes of smooth random motion over the workspace
     (where an exploring policy goes and the expert never does)"""
+    near_misses: typing.Optional[float] = cli.field(None, low=0, high=1)
+    """fraction of the negatives taken from near-miss episodes: the part let go beside, on or tilted in the slot's mouth (pick_insert only); default 0.3 for pick_insert (NEAR_MISS_DEFAULTS), 0 for the other tasks"""
     hold_steps: int = cli.field(2, low=0)
     """steps kept after each success (few per episode: positives from many episodes, many places)"""
     image_size: int = cli.field(64, low=16, high=1024)
@@ -364,15 +425,19 @@ def run(cfg, argv=None, log=print):
         raise ValueError(f"unknown task {cfg.task!r}; known tasks: {', '.join(DEFAULT_VIEWS)}")
     views = tuple(v for v in cfg.views.split(",") if v) or DEFAULT_VIEWS[cfg.task]
     check_wander(cfg.wander)  # now, not after minutes of collecting
+    near = NEAR_MISS_DEFAULTS.get(cfg.task, 0.0) if cfg.near_misses is None else cfg.near_misses
+    check_near_misses(cfg.task, near, cfg.wander)
     hard_runs = hard_policy_runs(cfg.hard_policy)
     for run_dir in hard_runs:
         check_policy_run(run_dir, cfg.task)
     rng = np.random.default_rng(cfg.seed)
     backbone = vision.load_backbone()
     log(f"classifier[{cfg.task}]: collecting ~{cfg.positives} positive and ~{cfg.negatives} negative frames "
-        f"(views: {', '.join(views)}) with the scripted expert")
+        f"(views: {', '.join(views)}) with the scripted expert"
+        f"{f' ({near:g} of the negatives near misses)' if near else ''}")
     data = collect(cfg.task, views, cfg.positives, cfg.negatives, rng, backbone, cfg.image_size,
-                   hold_steps=cfg.hold_steps, noise=cfg.noise, wander=cfg.wander, log=log)
+                   hold_steps=cfg.hold_steps, noise=cfg.noise, wander=cfg.wander, log=log,
+                   near_misses=near)
     train, held = holdout_split(data, cfg.holdout, rng)
     clf = RewardClassifier(views, rng, backbone=backbone, hidden=cfg.hidden, threshold=cfg.threshold)
     log(f"classifier[{cfg.task}]: training on {len(train['label'])} frames ({int(train['label'].sum())} positive), "
@@ -383,7 +448,8 @@ def run(cfg, argv=None, log=print):
     if cfg.hard_examples:
         sources["fresh"] = collect(cfg.task, views, cfg.positives // 2, cfg.negatives // 2, rng, backbone,
                                    cfg.image_size, hold_steps=cfg.hold_steps, noise=2 * cfg.noise,
-                                   max_episodes=cfg.hard_episodes, wander=cfg.wander, log=log)
+                                   max_episodes=cfg.hard_episodes, wander=cfg.wander, log=log,
+                                   near_misses=near)
     for i, run_dir in enumerate(hard_runs):  # one source per run: "policy", "policy2", ...
         sources["policy" + (str(i + 1) if i else "")] = policy_frames(run_dir, views, cfg.hard_policy_episodes,
                                                                       rng, backbone, task=cfg.task, log=log)

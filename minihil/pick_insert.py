@@ -20,7 +20,8 @@ grasp critic's penalty is paid only then); ``info["gripper_command"]`` is the in
 Observations (insert's, plus): ``gripper_pos`` (1,) the opening, 0 closed .. 1 fully open;
 state mode: ``part_pose`` (7,) the part's centre and orientation in the tcp frame (m,
 quaternion w-x-y-z, w >= 0) and ``target_pose`` (7,) the slot bottom in the tcp frame (as
-insert's); pixel mode: ``wrist`` and ``side`` cameras.
+insert's); pixel mode: ``wrist`` and ``side`` cameras (and ``slot``, a close view of the slot's
+mouth from the side, which only the reward classifier sees).
 
 The task: a 30 x 16 x 40 mm part stands on the table at a random pose (+-2 cm in x and y,
 +-10 deg in yaw: the paper's table), 10 cm from a slot 15 mm deep with 1.5 mm clearance per
@@ -93,7 +94,10 @@ def tool_xml():
 
 
 def scene_xml():
-    """The part (a free body) and the slot block with its hole; the side camera.
+    """The part (a free body) and the slot block with its hole; the side camera, and the slot
+    camera for the reward classifier (15 cm from the slot on +y, level with its top: a part seated
+    stands 25 mm above the block, one let go on it 40 mm, about 1.5 mm a pixel at 64x64; the policy
+    does not see it).
 
     Each of the four walls is a lower box (full thickness, up to SLOT_CHAMFER below the top), an
     upper box set back by SLOT_CHAMFER, and a box turned 45 deg whose face is the lead-in chamfer
@@ -141,6 +145,7 @@ def scene_xml():
             <site name="slot_bottom" pos="0 0 {-d}" quat="0 0 1 0" size="0.003" group="3"/>
           </body>
           <camera name="side" pos="0.78 0.0 0.22" xyaxes="0 1 0 -0.55 0 0.835" fovy="45"/>
+          <camera name="slot" pos="{sx} {sy + 0.15} 0.045" xyaxes="-1 0 0 0 -0.05 0.9987" fovy="30"/>
         """
 
 

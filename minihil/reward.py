@@ -32,7 +32,7 @@ from minihil.spaces import Box
 # wrist_2"). Measured here, on rollouts of an insert policy that parks the peg part-way down the
 # slot: a wrist-only classifier called 541 of 823 frames a success, a wrist + wrist2 one 60 of
 # 1,002 (other rollouts of the same policy): the second view resolves the depth.
-DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("side", "wrist"),
+DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert": ("slot", "wrist"),
                  "handover": ("side", "left_wrist", "right_wrist")}
 # pick_insert: the paper's "USB Grasp-Insertion" table names side_1 only. Two pixel runs here
 # learnt to fool side-only classifiers: the first held the part in front of the slot (where the
@@ -40,7 +40,13 @@ DEFAULT_VIEWS = {"flip": ("wrist",), "insert": ("wrist", "wrist2"), "pick_insert
 # of the part tilted on the slot's mouth (12 of 12 of its rollouts ended on a false positive,
 # 2026-12-16 16:00 UTC). The file shipped since sees the wrist too (the policy sees it) and was
 # trained with both runs' frames as hard negatives (README, issue 9); a third run fooled that one
-# as well (the part let go beside the mouth), and its frames were added (20:19 UTC).
+# as well (the part let go beside the mouth), and its frames were added (20:19 UTC); a fourth run
+# fooled that one too (the part let go on the block's top, beside the hole). Since 2026-12-17 the
+# classifier sees ``slot``, a close side view of the slot's mouth that only it sees (a seated part
+# stands 25 mm above the block, one let go on it 40 mm), and is trained on near misses too (the
+# part let go near the slot; classifier.near_miss_episode): trained with the first two runs'
+# frames only, it called 34 of 600 frames of the third run's policy and 0 of 600 of the fourth's
+# a success, where the side + wrist file trained on the same runs was fooled in 12 of 12 episodes.
 # handover: the paper's table names "side" only, but at 64x64 the side view cannot tell the left
 # gripper closed on the bar in the basket (not yet a success) from open (success): the finger gap
 # is about a pixel. A side-only classifier made at 08:21 UTC on 2026-12-16 fired on the expert's

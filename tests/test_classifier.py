@@ -343,3 +343,56 @@ def test_demo_collection_says_when_the_classifier_ends_the_expert_s_episodes_ear
     with pytest.raises(loop.TrainingStopped) as err:  # a plain failure: no word of the classifier
         loop.collect_demos(EarlyRewardEnv(), Expert(), 1, np.random.default_rng(0), ["x"], max_attempts=2)
     assert "classifier" not in str(err.value)
+
+
+def test_near_miss_episodes_record_the_part_let_go_near_the_slot_from_the_drop_on():
+    """pick_insert's near misses (the states four pixel runs found): each episode records only
+    the frames from the drop on (a few small moves, the gripper opened, the part settling), ends
+    with the gripper open and the part near the slot, and is mostly not a success."""
+    from minihil import env as envs
+    from minihil import human
+    env = envs.make("pick_insert", obs="pixels", image_size=16, cameras=("slot",))
+    expert = human.make_expert("pick_insert", rng=np.random.default_rng(1))
+    rng, ends = np.random.default_rng(5), []
+    for ep in range(4):
+        got = []
+        classifier.near_miss_episode(env, expert, rng, lambda obs, info, k: got.append((obs, info, k)), ep)
+        s = env.expert_state()
+        assert 1 <= len(got) <= 3 + 1 + 12  # wiggle moves, the opening, the settling: no carry frames
+        assert all(k == ep for _, _, k in got) and got[0][0]["slot"].shape == (16, 16, 3)
+        assert not s["closed"]
+        assert np.hypot(*s["part_in_slot"][:2]) < 0.05
+        ends.append(bool(got[-1][1]["success"]))
+    env.close()
+    assert sum(ends) <= 2  # mostly failures: the negatives they are for
+
+
+@pytest.mark.skipif(not os.path.exists(vision.DEFAULT_WEIGHTS), reason="shipped backbone weights missing")
+def test_collect_takes_the_asked_share_of_negatives_from_near_misses_and_refuses_other_tasks():
+    bb = vision.load_backbone()
+    data = classifier.collect("pick_insert", ("slot",), 2, 20, np.random.default_rng(0), bb, wander=0.0,
+                              near_misses=0.25, max_episodes=20)
+    near = data["source"] == classifier.SOURCE["near_miss"]
+    assert int(np.sum(near & (data["label"] < 0.5))) == 5 and int(np.sum(data["label"] < 0.5)) == 20
+    assert not set(data["episode"][near]) & set(data["episode"][~near])
+    with pytest.raises(ValueError, match="only pick_insert"):
+        classifier.collect("flip", ("wrist",), 2, 20, np.random.default_rng(0), bb, near_misses=0.2)
+    with pytest.raises(ValueError, match="together at most 1"):
+        classifier.collect("pick_insert", ("slot",), 2, 20, np.random.default_rng(0), bb, wander=0.8,
+                           near_misses=0.3)
+
+
+@pytest.mark.skipif(not os.path.exists(vision.DEFAULT_WEIGHTS), reason="shipped backbone weights missing")
+def test_pick_insert_pixel_env_renders_the_slot_view_for_the_classifier_only():
+    env = classifier.make_pixel_env("pick_insert")
+    assert env.clf.views == ("slot", "wrist")
+    obs, _ = env.reset(seed=0)
+    assert {"wrist", "side"} <= set(obs) and "slot" not in obs and set(env.observation_space) == set(obs)
+    obs, _, _, _, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    assert "slot" not in obs and 0.0 <= info["classifier_p"] <= 1.0
+    env.close()
+    from minihil import env as envs
+    raw = envs.make("pick_insert", obs="pixels", cameras=("slot",))
+    first = raw.reset(seed=0)[0]["slot"]
+    assert first.std() > 10  # the block and the table, not a blank frame
+    raw.close()

@@ -126,14 +126,15 @@ def test_probe_forces_the_part_out_and_the_expert_regrasps():
 
 def test_pick_insert_from_pixels_with_its_classifier_reward(tmp_path):
     """The paper's setup for the gripper task, tiny: wrist + side codes, gripper_pos, the shipped
-    side-view classifier as the reward, the grasp critic on the PixelEncoder's features."""
+    classifier (slot + wrist views; the slot view the policy does not see) as the reward, the
+    grasp critic on the PixelEncoder's features."""
     out = tmp_path / "pix"
     assert train.main(["--task", "pick_insert", "--demos", "1", "--steps", "40", "--eval-trials", "1",
                        "--batch-size", "8", "--hidden", "16", "--learning-starts", "20", "--no-gif",
                        "--out", str(out)]) == 0
     config = json.loads((out / "config.json").read_text())
-    assert config["reward_classifier"]["views"] == ["side", "wrist"] and "grasp" in config
-    assert {"wrist", "side", "gripper_pos"} <= set(config["policy_keys"])
+    assert config["reward_classifier"]["views"] == ["slot", "wrist"] and "grasp" in config
+    assert {"wrist", "side", "gripper_pos"} <= set(config["policy_keys"]) and "slot" not in config["policy_keys"]
     with np.load(out / "checkpoint" / "learner.npz") as f:
         assert any(k.startswith("agent/grasp/") for k in f.files)
 
@@ -142,8 +143,10 @@ def test_classifier_command_runs_for_pick_insert(tmp_path):
     from minihil import classifier
     cfg = classifier.ClassifierConfig(task="pick_insert", positives=6, negatives=20, steps=5, batch_size=8,
                                       out=str(tmp_path / "c.npz"))
-    clf, report = classifier.run(cfg, argv=[], log=lambda *a: None)
-    assert clf.views == ("side", "wrist") and (tmp_path / "c.npz").is_file() and "held_out" in report
+    lines = []
+    clf, report = classifier.run(cfg, argv=[], log=lines.append)
+    assert clf.views == ("slot", "wrist") and (tmp_path / "c.npz").is_file() and "held_out" in report
+    assert any("0.3 of the negatives near misses" in line for line in lines)  # pick_insert's default
 
 
 def test_bad_grasp_flags_are_refused_with_a_clear_message(tmp_path, capsys):
