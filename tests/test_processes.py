@@ -115,13 +115,15 @@ def test_a_learner_killed_mid_run_resumes_and_no_acknowledged_transition_is_lost
         bad = dict(sent[0])
         key = next(k for k in bad if k.startswith("obs/"))
         bad[key] = np.zeros((len(bad["action"]), 3, 3), np.float32)
-        liar = transport.connect(("127.0.0.1", port), KEY.encode(), timeout=5.0)
+        # (30 s, not the transport's 5: a learner busy with its updates on a loaded 2-core machine
+        # was seen to take longer than 5 s to welcome a newcomer, CI of 2026-12-17 01:05 UTC)
+        liar = transport.connect(("127.0.0.1", port), KEY.encode(), timeout=30.0)
         transport.send_frame(liar, "hello", 0, None, "liar")
-        assert transport.recv_frame(liar, 5.0)[0] == "welcome"
+        assert transport.recv_frame(liar, 30.0)[0] == "welcome"
         transport.send_frame(liar, "batch", 1, bad, "liar")
         with pytest.raises((EOFError, ConnectionResetError)):
             for _ in range(200):  # its heartbeats and snapshot, then the hang-up
-                transport.recv_frame(liar, 5.0)
+                transport.recv_frame(liar, 30.0)
         liar.close()
         # kill -9 once the actor's first 30 batches are acknowledged, 20 of them after the checkpoint
         until(lambda: len(sent) >= 30 and client.unacked == 0, 120, "the acks of the first 30 batches")
