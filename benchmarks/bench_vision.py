@@ -3,7 +3,7 @@
     python benchmarks/bench_vision.py                     # costs and memory (~1 min)
     python benchmarks/bench_vision.py --augmentation      # + classifier trained with each crop (~10 min)
     python benchmarks/bench_vision.py --classifiers       # + shipped classifiers on fresh rollouts (~2 min)
-    python benchmarks/bench_vision.py --reward-env        # + insert's training env with 2 vs 1 classifier views
+    python benchmarks/bench_vision.py --reward-env        # + insert's and pick_insert's training envs, classifier views the policy does not see
 
 1. Backbone cost per image (batch 1, 2 = one env step with two cameras, 256).
 2. Encoder cost per learner update (batch 256, two cameras, obs with gradient + next obs without):
@@ -15,8 +15,9 @@
    and wall time, also on fresh episodes with more action noise.
 5. (--classifiers) The shipped reward classifiers judged against the simulator on fresh episodes
    (seeds never used to train them; the expert with action noise 0.3 in every other episode).
-6. (--reward-env) What insert's second wrist view costs: steps per second of the training env
-   with the shipped classifier (wrist + wrist2) and with a wrist-only one.
+6. (--reward-env) What a camera only the classifier sees costs: steps per second of the training
+   env with the shipped classifier and without that camera (insert: wrist + wrist2 against wrist;
+   pick_insert: slot + wrist against side + wrist).
 
 The crops compared in RL are ``python -m minihil.train --task flip --steps 6000 --augment
 {codes,pixels,none}`` (README, Figures).
@@ -149,9 +150,10 @@ def shipped_classifiers(episodes, seed, tasks=("flip", "insert", "pick_insert", 
 
 
 def reward_env_cost(steps=300):
-    """Steps per second of insert's training env: the shipped classifier (wrist + wrist2, wrist2
-    rendered and coded only for the reward) against a wrist-only classifier (untrained: the cost
-    does not depend on the weights)."""
+    """Steps per second of a training env whose classifier sees a camera the policy does not:
+    insert's shipped classifier (wrist + wrist2) against a wrist-only one, pick_insert's (slot +
+    wrist) against a side + wrist one (the policy's cameras: nothing rendered for the reward
+    alone). The other classifiers are untrained: the cost does not depend on the weights."""
     from minihil import env as envs
     from minihil import reward
 
@@ -166,12 +168,14 @@ def reward_env_cost(steps=300):
         return steps / (time.perf_counter() - t)
 
     bb = vision.load_backbone()
-    two = reward.make_pixel_env("insert")
-    wrist_only = reward.RewardClassifier(("wrist",), np.random.default_rng(0), backbone=bb)
-    one = reward.ClassifierRewardEnv(vision.CachedFeaturesEnv(envs.make("insert", obs="pixels", image_size=bb.image_size), bb),
-                                     wrist_only)
-    print(f"6. insert training env ({steps} zero-action steps): classifier on wrist + wrist2 "
-          f"{rate(two):.0f} steps/s, on wrist only {rate(one):.0f} steps/s")
+    for task, other in (("insert", ("wrist",)), ("pick_insert", ("side", "wrist"))):
+        shipped = reward.make_pixel_env(task)
+        views = " + ".join(shipped.clf.views)
+        alt = reward.RewardClassifier(other, np.random.default_rng(0), backbone=bb)
+        plain = reward.ClassifierRewardEnv(vision.CachedFeaturesEnv(
+            envs.make(task, obs="pixels", image_size=bb.image_size), bb), alt)
+        print(f"6. {task} training env ({steps} zero-action steps): classifier on {views} "
+              f"{rate(shipped):.0f} steps/s, on {' + '.join(other)} {rate(plain):.0f} steps/s")
 
 
 def main():
@@ -181,7 +185,7 @@ def main():
     p.add_argument("--episodes", type=int, default=30, help="fresh episodes per task for --classifiers")
     p.add_argument("--classifier-tasks", default="flip,insert,pick_insert,handover",
                    help="comma-separated tasks whose shipped classifier --classifiers tests")
-    p.add_argument("--reward-env", action="store_true", help="also time insert's training env with each classifier")
+    p.add_argument("--reward-env", action="store_true", help="also time insert's and pick_insert's training envs with and without a classifier-only camera")
     p.add_argument("--task", default="flip")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()

@@ -208,15 +208,18 @@ def collect(task, views, positives, negatives, rng, backbone, image_size=64, hol
     n_expert_frames = len(labels)
     n_near = int(round(near_misses * negatives))
     n_wander = negatives - expert_negatives - n_near
-    while n_near and len(labels) - n_expert_frames - sum(labels[n_expert_frames:]) < 3 * n_near and ep < 3 * max_episodes:
+    # Three times the frames needed, of which a random third is kept: more episodes (start states
+    # and paths) for the same count, fewer near-duplicate neighbours. Each source has its own
+    # episode budget (the near misses' do not count against the wandering's).
+    near_episodes = 0
+    while (n_near and len(labels) - n_expert_frames - sum(labels[n_expert_frames:]) < 3 * n_near
+           and near_episodes < 2 * max_episodes):
         near_miss_episode(env, expert, rng, record, ep)
-        ep += 1
+        ep, near_episodes = ep + 1, near_episodes + 1
         show_progress()
     n_near_frames = len(labels)
-    # Three times the frames needed, of which a random third is kept: more episodes (start states
-    # and paths) for the same count, fewer near-duplicate neighbours.
     while (n_wander and len(labels) - n_near_frames - sum(labels[n_near_frames:]) < 3 * n_wander
-           and ep < 2 * max_episodes):
+           and ep - near_episodes < 2 * max_episodes):
         obs, info = env.reset(seed=int(rng.integers(2 ** 31)))
         for action in wander_actions(env.action_space.shape[0], env.max_steps, rng):
             obs, _, terminated, truncated, info = env.step(action)

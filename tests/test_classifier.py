@@ -375,6 +375,12 @@ def test_collect_takes_the_asked_share_of_negatives_from_near_misses_and_refuses
     near = data["source"] == classifier.SOURCE["near_miss"]
     assert int(np.sum(near & (data["label"] < 0.5))) == 5 and int(np.sum(data["label"] < 0.5)) == 20
     assert not set(data["episode"][near]) & set(data["episode"][~near])
+    # with a small episode budget the near misses must not use up the wandering's (they did once:
+    # the hard-example search of the shipped file's command found no wandering frames)
+    both = classifier.collect("pick_insert", ("slot",), 1, 20, np.random.default_rng(0), bb, wander=0.25,
+                              near_misses=0.25, max_episodes=1)
+    assert int(np.sum(both["source"] == classifier.SOURCE["wander"])) == 5
+    assert int(np.sum(both["source"] == classifier.SOURCE["near_miss"])) == 5
     with pytest.raises(ValueError, match="only pick_insert"):
         classifier.collect("flip", ("wrist",), 2, 20, np.random.default_rng(0), bb, near_misses=0.2)
     with pytest.raises(ValueError, match="together at most 1"):
