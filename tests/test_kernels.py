@@ -275,6 +275,21 @@ def test_c_crop_and_decode_of_codes_equals_the_numpy_take_and_decode_bit_for_bit
                                                             dtype=np.float32))
 
 
+@needs_c
+@pytest.mark.parametrize("shape, pad", [((3, 2, 1, 1), 2),       # one cell: every read is an edge
+                                        ((4, 3, 5, 3), 4),       # offsets beyond the map's width
+                                        ((9, 32, 16, 16), 1),    # the backbone's code maps
+                                        ((2, 1, 3, 300), 3)])    # rows longer than a vector loop
+def test_c_crop_and_decode_equals_numpy_at_the_edges_of_its_loops(shape, pad):
+    from minihil import vision
+    rng = np.random.default_rng(1)
+    codes = rng.integers(0, 256, shape, dtype=np.uint8)
+    scale = rng.uniform(0.1, 2.0, shape[1]).astype(np.float32)
+    fast, ref = _both(lambda: vision.random_crop_codes(codes, pad, np.random.default_rng(5), scale))
+    assert fast.shape == (shape[1], shape[0]) + shape[2:]
+    np.testing.assert_array_equal(fast, ref)
+
+
 def test_the_agents_polyak_step_moves_every_target_weight_by_tau():
     """RLPDAgent's Polyak step runs inside the critics' Adam pass (the target's flat span): every target
     parameter must end at (1 - tau) target + tau critic, the law of optim.polyak_update."""
