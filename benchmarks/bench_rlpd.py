@@ -1,6 +1,6 @@
 """Time one RLPDAgent.update (critic_actor_ratio critic steps + one actor/temperature step).
 
-    python benchmarks/bench_rlpd.py [--iters 20] [--blas-threads 1] [--with-plain] [--only NAME]
+    python benchmarks/bench_rlpd.py [--iters 20] [--blas-threads 1] [--with-plain] [--only NAME] [--beside-env]
 
 For each configuration it prints the median wall time of one ``update`` call and -- measured in
 the same run, interleaved, so that both see the same machine load -- the time of the bare NumPy
@@ -13,7 +13,10 @@ steadier than wall time, so the CPU ratio is the one to compare across runs.
 ``--with-plain`` also times, interleaved, the plain path: the NumPy references instead of the C
 loops (MINIHIL_KERNELS=numpy) and unfused Linear -> LayerNorm -> tanh nodes. ``--blas-threads``
 sets OPENBLAS_NUM_THREADS (and OMP/MKL) before NumPy loads; 1 is what ``minihil.train`` uses.
-The load average before and after is printed: the machine is shared.
+The load average before and after is printed: the machine is shared. ``--beside-env`` runs an
+actor's work in a second process during the timing (flip from pixels with random actions, the
+cameras and the backbone's codes, ``BESIDE_ENV`` below) and prints its steps/s at the end: what the
+learner's update costs while an actor shares the machine, as with ``train --processes``.
 
 Configurations: the RLPD defaults (10 critics, ratio 2), the official HIL-SERL code's 2 critics
 (the pixel default), cheaper variants (ratio 1, hidden 128), and "pixels": 2 critics, ratio 2, a
@@ -72,6 +75,9 @@ def _args():
     parser.add_argument("--blas-threads", type=int, default=1, help="BLAS threads (minihil.train uses 1)")
     parser.add_argument("--with-plain", action="store_true", help="also time the plain path (NumPy, unfused)")
     parser.add_argument("--only", default=None, help="run only configurations whose name contains this")
+    parser.add_argument("--beside-env", action="store_true",
+                        help="time the updates while a second process steps and renders flip from pixels (an "
+                             "actor's work: env, cameras, backbone codes) with random actions, as --processes runs them")
     return parser.parse_args()
 
 
@@ -210,6 +216,45 @@ def _timed(fn):
     return time.perf_counter() - t, time.process_time() - c
 
 
+# The actor's work for --beside-env: until killed, step flip from pixels with random actions.
+BESIDE_ENV = """
+import sys, time, numpy as np
+from minihil import env as E, vision
+env = vision.CachedFeaturesEnv(E.make("flip", obs="pixels"))
+rng = np.random.default_rng(0)
+env.reset(seed=0)
+print("ready", flush=True)
+t0, n = time.perf_counter(), 0
+try:
+    while True:
+        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        n += 1
+        if term or trunc:
+            env.reset(seed=n)
+except KeyboardInterrupt:
+    print(f"beside-env: {n / (time.perf_counter() - t0):.1f} env steps/s", flush=True)
+"""
+
+
+def start_beside_env():
+    """The --beside-env process, started and ready (its env built); stop it with stop_beside_env."""
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.Popen([sys.executable, "-c", BESIDE_ENV], stdout=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", "")))
+    if proc.stdout.readline().strip() != "ready":
+        proc.kill()
+        raise RuntimeError("--beside-env: the env process did not start (see its error above)")
+    return proc
+
+
+def stop_beside_env(proc):
+    import signal
+    proc.send_signal(signal.SIGINT)
+    print(proc.communicate(timeout=30)[0].strip())
+
+
 def main():
     args = ARGS
     D, A = args.obs_dim, args.act_dim
@@ -226,7 +271,18 @@ def main():
     print(f"obs_dim {D}, act_dim {A}, batch 256, hidden 256x256 unless noted, seed {args.seed}, "
           f"BLAS threads {args.blas_threads}, MINIHIL_THREADS {os.environ.get('MINIHIL_THREADS', 'default')}, "
           f"C kernels {'on' if kernels.available() else 'OFF'}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
-          f"load {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
+          f"load {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}" + (", beside an env process" if args.beside_env else ""))
+    beside = start_beside_env() if args.beside_env else None
+    try:
+        run_configs(args, configs, D, A)
+    finally:
+        if beside is not None:
+            stop_beside_env(beside)
+    load1 = os.getloadavg()
+    print(f"load after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}, {time.strftime('%H:%M UTC', time.gmtime())}")
+
+
+def run_configs(args, configs, D, A):
     for name, cfg in configs.items():
         if args.only and args.only not in name:
             continue
@@ -265,8 +321,6 @@ def main():
             line += (f"  plain {med['plain']:6.1f} ms (cpu {cmed['plain']:6.1f}) "
                      f"plain/floor {med['plain'] / med['floor']:4.2f} (cpu {cmed['plain'] / cmed['floor']:4.2f})")
         print(line, flush=True)
-    load1 = os.getloadavg()
-    print(f"load after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}, {time.strftime('%H:%M UTC', time.gmtime())}")
 
 
 if __name__ == "__main__":
