@@ -218,7 +218,7 @@ def _timed(fn):
 
 # The actor's work for --beside-env: until killed, step flip from pixels with random actions.
 BESIDE_ENV = """
-import sys, time, numpy as np
+import time, numpy as np
 from minihil import env as E, vision
 env = vision.CachedFeaturesEnv(E.make("flip", obs="pixels"))
 rng = np.random.default_rng(0)
